@@ -1,0 +1,20 @@
+//! Plumbing shared by every Cybo-Waiter service.
+//!
+//! - [`config`]: the typed configuration, a TOML file plus `CYBO_*` variables
+//!   (the environment is a parameter, so tests are hermetic);
+//! - [`telemetry`]: tracing set up from `CYBO_LOG` / `CYBO_LOG_FORMAT`;
+//! - [`shutdown`]: SIGTERM/SIGINT and an in-process trigger;
+//! - [`serve`]: the gRPC serve helper (health, reflection, the tower stack,
+//!   bounded drain);
+//! - [`error`]: each service's error enum mapped to a gRPC code and an HTTP status.
+
+pub mod config;
+pub mod error;
+pub mod serve;
+pub mod shutdown;
+pub mod telemetry;
+
+pub use config::{Config, ConfigError, ServerConfig};
+pub use error::{ServiceError, to_status};
+pub use serve::{ServeError, ServeOptions, serve};
+pub use telemetry::init_tracing;

@@ -1,0 +1,245 @@
+//! The gRPC serve helper and the one tower stack every server shares.
+//!
+//! [`serve`] takes a pre-bound listener (tests bind `127.0.0.1:0`), the
+//! service's [`Routes`], the fully qualified names it serves and a shutdown
+//! future. It mounts, next to the service:
+//! - `grpc.health.v1.Health`, SERVING for each name and for `""` from the
+//!   first accepted connection on;
+//! - reflection (`grpc.reflection.v1` and, for older tools, `v1alpha`) over
+//!   `cybo_proto::FILE_DESCRIPTOR_SET`, listing the service's names and health;
+//! - the stack of [`layer`], outermost first:
+//!   1. **request id**: keeps an incoming `x-request-id` or makes one, and
+//!      echoes it on the response;
+//!   2. **trace**: one `grpc` span per request with `method` and `request_id`
+//!      fields; gRPC error statuses count as failures;
+//!   3. **timeout**: `request_timeout` until the response headers, answered
+//!      as `DEADLINE_EXCEEDED` (streams, once started, are not cut);
+//!   4. **concurrency limit**: at most `concurrency_limit` requests in
+//!      flight per server; the rest wait (inside the timeout);
+//!   5. the handler.
+//!
+//! On shutdown: every health status turns NOT_SERVING, the listener closes,
+//! in-flight requests drain for at most `drain_timeout`, then [`serve`]
+//! returns. Connections still open at that point are abandoned to the
+//! runtime (they end with the process).
+
+use crate::config::ServerConfig;
+use http::{HeaderValue, Request};
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tonic::service::Routes;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+use tower::ServiceBuilder;
+use tower::layer::util::{Identity, Stack};
+use tower::limit::ConcurrencyLimitLayer;
+use tower::timeout::TimeoutLayer;
+use tower::util::MapErrLayer;
+use tower_http::classify::{GrpcErrorsAsFailures, SharedClassifier};
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
+use tower_http::trace::{MakeSpan, TraceLayer};
+
+/// Boxed error of the tower stack.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// The request-id header.
+pub const REQUEST_ID_HEADER: &str = "x-request-id";
+
+/// Fully qualified name of the health service.
+pub const HEALTH_SERVICE: &str = "grpc.health.v1.Health";
+/// Fully qualified name of the reflection service (v1).
+pub const REFLECTION_SERVICE: &str = "grpc.reflection.v1.ServerReflection";
+
+/// Settings of one server.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServeOptions {
+    /// After the shutdown future resolves, how long in-flight requests may finish.
+    pub drain_timeout: Duration,
+    /// Per-request timeout, until the response headers.
+    pub request_timeout: Duration,
+    /// In-flight requests per server.
+    pub concurrency_limit: usize,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self::from(&ServerConfig::default())
+    }
+}
+
+impl From<&ServerConfig> for ServeOptions {
+    fn from(c: &ServerConfig) -> Self {
+        Self {
+            drain_timeout: c.drain_timeout(),
+            request_timeout: c.request_timeout(),
+            concurrency_limit: c.concurrency_limit.max(1),
+        }
+    }
+}
+
+/// Why a server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The reflection service could not be built from the descriptors.
+    #[error("cannot build the reflection service: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The listener has no local address.
+    #[error("listener: {0}")]
+    Listener(#[source] std::io::Error),
+    /// The gRPC transport failed.
+    #[error("grpc server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Makes request ids `<pid>-<n>`, unique within this process and across
+/// processes on one host.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NextRequestId;
+
+static REQUEST_COUNTER: AtomicU64 = AtomicU64::new(1);
+
+impl MakeRequestId for NextRequestId {
+    fn make_request_id<B>(&mut self, _request: &Request<B>) -> Option<RequestId> {
+        let n = REQUEST_COUNTER.fetch_add(1, Ordering::Relaxed);
+        HeaderValue::from_str(&format!("{:x}-{n:x}", std::process::id()))
+            .ok()
+            .map(RequestId::new)
+    }
+}
+
+/// One `grpc` span per request, with the method path and the request id.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GrpcSpan;
+
+impl<B> MakeSpan<B> for GrpcSpan {
+    fn make_span(&mut self, request: &Request<B>) -> tracing::Span {
+        let request_id = request
+            .headers()
+            .get(REQUEST_ID_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
+        tracing::info_span!("grpc", method = %request.uri().path(), request_id = %request_id)
+    }
+}
+
+/// Turns the timeout layer's error into a `DEADLINE_EXCEEDED` status, which
+/// tonic answers as a normal gRPC response.
+fn timeout_to_status(error: BoxError) -> BoxError {
+    if error.is::<tower::timeout::error::Elapsed>() {
+        Box::new(tonic::Status::deadline_exceeded(
+            "request exceeded the server's request timeout",
+        ))
+    } else {
+        error
+    }
+}
+
+/// The stack type of [`layer`] (outermost layer last in this nesting).
+pub type CyboStack = Stack<
+    ConcurrencyLimitLayer,
+    Stack<
+        TimeoutLayer,
+        Stack<
+            MapErrLayer<fn(BoxError) -> BoxError>,
+            Stack<
+                TraceLayer<SharedClassifier<GrpcErrorsAsFailures>, GrpcSpan>,
+                Stack<PropagateRequestIdLayer, Stack<SetRequestIdLayer<NextRequestId>, Identity>>,
+            >,
+        >,
+    >,
+>;
+
+/// The tower stack shared by the gRPC servers (and later the HTTP API):
+/// request id → trace → timeout → concurrency limit → handler.
+pub fn layer(options: &ServeOptions) -> ServiceBuilder<CyboStack> {
+    let to_status: fn(BoxError) -> BoxError = timeout_to_status;
+    ServiceBuilder::new()
+        .layer(SetRequestIdLayer::x_request_id(NextRequestId))
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(TraceLayer::new_for_grpc().make_span_with(GrpcSpan))
+        .layer(MapErrLayer::new(to_status))
+        .layer(TimeoutLayer::new(options.request_timeout))
+        .layer(ConcurrencyLimitLayer::new(options.concurrency_limit.max(1)))
+}
+
+fn reflection_builder(service_names: &[&str]) -> tonic_reflection::server::Builder<'static> {
+    let mut builder = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(cybo_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .with_service_name(HEALTH_SERVICE)
+        .with_service_name(REFLECTION_SERVICE);
+    for name in service_names {
+        builder = builder.with_service_name(*name);
+    }
+    builder
+}
+
+/// Serves `routes` on `listener` until `shutdown` resolves, then drains.
+///
+/// `service_names` are the fully qualified gRPC service names in `routes`
+/// (e.g. [`cybo_proto::names::PLANNER`]); health and reflection report them.
+pub async fn serve<F>(
+    listener: TcpListener,
+    routes: Routes,
+    service_names: &[&str],
+    options: &ServeOptions,
+    shutdown: F,
+) -> Result<(), ServeError>
+where
+    F: Future<Output = ()> + Send,
+{
+    let addr = listener.local_addr().map_err(ServeError::Listener)?;
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let mut statuses: Vec<String> = service_names.iter().map(|s| (*s).to_owned()).collect();
+    statuses.push(String::new());
+    for name in &statuses {
+        health
+            .set_service_status(name, ServingStatus::Serving)
+            .await;
+    }
+    let routes = routes
+        .add_service(health_service)
+        .add_service(reflection_builder(service_names).build_v1()?)
+        .add_service(reflection_builder(service_names).build_v1alpha()?);
+
+    let drain_timeout = options.drain_timeout;
+    let (draining_tx, draining_rx) = tokio::sync::oneshot::channel::<()>();
+    let signal = async move {
+        shutdown.await;
+        for name in &statuses {
+            health
+                .set_service_status(name, ServingStatus::NotServing)
+                .await;
+        }
+        tracing::info!(%addr, drain_timeout_ms = drain_timeout.as_millis() as u64, "draining");
+        let _ = draining_tx.send(());
+    };
+    let drain_deadline = async move {
+        if draining_rx.await.is_ok() {
+            tokio::time::sleep(drain_timeout).await;
+        } else {
+            std::future::pending::<()>().await;
+        }
+    };
+
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let mut builder = tonic::transport::Server::builder().layer(layer(options));
+    let server = builder
+        .add_routes(routes)
+        .serve_with_incoming_shutdown(incoming, signal);
+    tracing::info!(%addr, services = ?service_names, "serving");
+    tokio::select! {
+        result = server => {
+            result?;
+            tracing::info!(%addr, "stopped");
+        }
+        () = drain_deadline => {
+            tracing::warn!(%addr, "drain timeout elapsed, abandoning open connections");
+        }
+    }
+    Ok(())
+}
