@@ -14,6 +14,8 @@ pub mod plan;
 pub mod predicate;
 pub mod schema;
 pub mod validate;
+pub mod verdict;
+pub mod workspace;
 
 pub use plan::{
     Action, Arm, Destination, FailureHandler, Gait, Locomotion, Manipulation, Plan, RecoveryAction, Relation,
