@@ -92,11 +92,7 @@ pub struct ServerConfig {
 
 impl Default for ServerConfig {
     fn default() -> Self {
-        Self {
-            drain_timeout_ms: 5_000,
-            request_timeout_ms: 30_000,
-            concurrency_limit: 64,
-        }
+        Self { drain_timeout_ms: 5_000, request_timeout_ms: 30_000, concurrency_limit: 64 }
     }
 }
 
@@ -135,10 +131,7 @@ pub struct LogConfig {
 
 impl Default for LogConfig {
     fn default() -> Self {
-        Self {
-            filter: "info".to_owned(),
-            format: LogFormat::Plain,
-        }
+        Self { filter: "info".to_owned(), format: LogFormat::Plain }
     }
 }
 
@@ -224,10 +217,7 @@ pub struct BridgeConfig {
 
 impl Default for BridgeConfig {
     fn default() -> Self {
-        Self {
-            listen: loopback(50056),
-            backend: BridgeBackend::Sim,
-        }
+        Self { listen: loopback(50056), backend: BridgeBackend::Sim }
     }
 }
 
@@ -272,52 +262,34 @@ pub enum ConfigError {
 
 /// The `CYBO_*` variables of this process, for binaries to pass to [`Config::load`].
 pub fn process_env() -> BTreeMap<String, String> {
-    std::env::vars()
-        .filter(|(k, _)| k.starts_with(ENV_PREFIX))
-        .collect()
+    std::env::vars().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect()
 }
 
 impl Config {
     /// Parses a TOML document (no environment). `origin` names it in errors.
     pub fn from_toml(origin: &str, text: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|source| ConfigError::File {
-            origin: origin.to_owned(),
-            source,
-        })
+        toml::from_str(text).map_err(|source| ConfigError::File { origin: origin.to_owned(), source })
     }
 
     /// Loads the configuration: the file at `path` (or at `CYBO_CONFIG` when
     /// `path` is `None`; defaults when neither is given), then the `CYBO_*`
     /// overrides from `env`. Variables without the `CYBO_` prefix are ignored.
     pub fn load(path: Option<&Path>, env: &BTreeMap<String, String>) -> Result<Self, ConfigError> {
-        let path = path
-            .map(Path::to_path_buf)
-            .or_else(|| env.get(ENV_CONFIG).map(PathBuf::from));
+        let path = path.map(Path::to_path_buf).or_else(|| env.get(ENV_CONFIG).map(PathBuf::from));
         let text = match &path {
-            Some(p) => std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
-                path: p.clone(),
-                source,
-            })?,
+            Some(p) => std::fs::read_to_string(p).map_err(|source| ConfigError::Read { path: p.clone(), source })?,
             None => String::new(),
         };
-        let origin = path
-            .as_deref()
-            .map_or_else(|| "<defaults>".to_owned(), |p| p.display().to_string());
+        let origin = path.as_deref().map_or_else(|| "<defaults>".to_owned(), |p| p.display().to_string());
         Self::from_sources(&origin, &text, env)
     }
 
     /// Like [`Config::load`], with the file's text given.
-    pub fn from_sources(
-        origin: &str,
-        text: &str,
-        env: &BTreeMap<String, String>,
-    ) -> Result<Self, ConfigError> {
+    pub fn from_sources(origin: &str, text: &str, env: &BTreeMap<String, String>) -> Result<Self, ConfigError> {
         // Validate the file alone first: its errors carry line, column and field name.
         let from_file = Self::from_toml(origin, text)?;
-        let overrides: Vec<(&String, &String)> = env
-            .iter()
-            .filter(|(k, _)| k.starts_with(ENV_PREFIX) && k.as_str() != ENV_CONFIG)
-            .collect();
+        let overrides: Vec<(&String, &String)> =
+            env.iter().filter(|(k, _)| k.starts_with(ENV_PREFIX) && k.as_str() != ENV_CONFIG).collect();
         if overrides.is_empty() {
             return Ok(from_file);
         }
@@ -326,13 +298,11 @@ impl Config {
             apply_env(&mut table, var, value)?;
         }
         let merged = toml::Value::Table(table);
-        merged
-            .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::InvalidEnv {
-                var: "CYBO_*".to_owned(),
-                value: String::new(),
-                reason: e.message().to_owned(),
-            })
+        merged.try_into().map_err(|e: toml::de::Error| ConfigError::InvalidEnv {
+            var: "CYBO_*".to_owned(),
+            value: String::new(),
+            reason: e.message().to_owned(),
+        })
     }
 }
 
@@ -358,9 +328,7 @@ fn setting_of(var: &str) -> Result<(String, String), ConfigError> {
         }
         _ => Err(ConfigError::UnknownEnv {
             var: var.to_owned(),
-            reason: format!(
-                "expected {ENV_CONFIG}, {ENV_LOG}, {ENV_LOG_FORMAT} or CYBO_<SECTION>__<FIELD>"
-            ),
+            reason: format!("expected {ENV_CONFIG}, {ENV_LOG}, {ENV_LOG_FORMAT} or CYBO_<SECTION>__<FIELD>"),
         }),
     }
 }
@@ -382,11 +350,7 @@ fn apply_env(table: &mut toml::Table, var: &str, value: &str) -> Result<(), Conf
             reason: format!("unknown field `{field}` in [{section}], expected one of {names}"),
         });
     };
-    let invalid = |reason: String| ConfigError::InvalidEnv {
-        var: var.to_owned(),
-        value: value.to_owned(),
-        reason,
-    };
+    let invalid = |reason: String| ConfigError::InvalidEnv { var: var.to_owned(), value: value.to_owned(), reason };
     let parsed = match current {
         toml::Value::String(_) => toml::Value::String(value.to_owned()),
         toml::Value::Integer(_) => value
@@ -429,10 +393,7 @@ mod tests {
     use super::*;
 
     fn env(pairs: &[(&str, &str)]) -> BTreeMap<String, String> {
-        pairs
-            .iter()
-            .map(|(k, v)| ((*k).to_owned(), (*v).to_owned()))
-            .collect()
+        pairs.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())).collect()
     }
 
     #[test]
@@ -446,7 +407,8 @@ mod tests {
 
     #[test]
     fn file_then_env_override() -> Result<(), ConfigError> {
-        let text = "[server]\ndrain_timeout_ms = 100\n[planner]\nlisten = \"127.0.0.1:7000\"\n[bridge]\nbackend = \"g1\"\n";
+        let text =
+            "[server]\ndrain_timeout_ms = 100\n[planner]\nlisten = \"127.0.0.1:7000\"\n[bridge]\nbackend = \"g1\"\n";
         let c = Config::from_sources(
             "<t>",
             text,
@@ -470,17 +432,12 @@ mod tests {
     #[test]
     fn unknown_file_fields_are_named() {
         for (text, field) in [
-            (
-                "[planner]\nlisten = \"127.0.0.1:1\"\nbackend = \"x\"\n",
-                "backend",
-            ),
+            ("[planner]\nlisten = \"127.0.0.1:1\"\nbackend = \"x\"\n", "backend"),
             ("[plannr]\n", "plannr"),
             ("[server]\ndrain_timeout = 3\n", "drain_timeout"),
         ] {
-            let err = Config::from_sources("cybo.toml", text, &env(&[]))
-                .err()
-                .map(|e| e.to_string())
-                .unwrap_or_default();
+            let err =
+                Config::from_sources("cybo.toml", text, &env(&[])).err().map(|e| e.to_string()).unwrap_or_default();
             assert!(err.contains(&format!("`{field}`")), "{err}");
             assert!(err.contains("cybo.toml"), "{err}");
         }
@@ -496,10 +453,8 @@ mod tests {
             ("CYBO_PLANNER__LISTEN", "nowhere", "CYBO_PLANNER__LISTEN"),
             ("CYBO_LOG_FORMAT", "xml", "CYBO_LOG_FORMAT"),
         ] {
-            let err = Config::from_sources("<t>", "", &env(&[(var, value)]))
-                .err()
-                .map(|e| e.to_string())
-                .unwrap_or_default();
+            let err =
+                Config::from_sources("<t>", "", &env(&[(var, value)])).err().map(|e| e.to_string()).unwrap_or_default();
             assert!(err.contains(needle), "{var}: {err}");
             assert!(err.contains(var), "{var}: {err}");
         }

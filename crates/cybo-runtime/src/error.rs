@@ -20,6 +20,25 @@ pub trait ServiceError: std::error::Error {
     }
 }
 
+/// An RPC whose logic arrives with a later issue: answered `UNIMPLEMENTED`
+/// with a message naming what is missing and which issue brings it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{rpc} is not implemented yet: {missing} (arrives with issue {issue})")]
+pub struct NotYet {
+    /// The RPC, e.g. `PlannerService.Plan`.
+    pub rpc: &'static str,
+    /// What is missing, in words.
+    pub missing: &'static str,
+    /// The issue that brings it.
+    pub issue: u32,
+}
+
+impl ServiceError for NotYet {
+    fn code(&self) -> Code {
+        Code::Unimplemented
+    }
+}
+
 /// Whether errors with `code` hide their details from clients.
 pub fn is_internal(code: Code) -> bool {
     matches!(code, Code::Internal | Code::Unknown | Code::DataLoss)
@@ -30,11 +49,7 @@ pub const INTERNAL_MESSAGE: &str = "internal error; details are in the server lo
 
 /// The client-facing message of `err`.
 pub fn public_message<E: ServiceError + ?Sized>(err: &E) -> String {
-    if is_internal(err.code()) {
-        INTERNAL_MESSAGE.to_owned()
-    } else {
-        err.to_string()
-    }
+    if is_internal(err.code()) { INTERNAL_MESSAGE.to_owned() } else { err.to_string() }
 }
 
 /// The gRPC status for `err`; internal errors are logged here (once) and
@@ -53,9 +68,7 @@ pub fn to_status<E: ServiceError + ?Sized>(err: &E) -> tonic::Status {
 pub fn http_status(code: Code) -> StatusCode {
     match code {
         Code::Ok => StatusCode::OK,
-        Code::InvalidArgument | Code::FailedPrecondition | Code::OutOfRange => {
-            StatusCode::BAD_REQUEST
-        }
+        Code::InvalidArgument | Code::FailedPrecondition | Code::OutOfRange => StatusCode::BAD_REQUEST,
         Code::Unauthenticated => StatusCode::UNAUTHORIZED,
         Code::PermissionDenied => StatusCode::FORBIDDEN,
         Code::NotFound => StatusCode::NOT_FOUND,
@@ -126,16 +139,17 @@ mod tests {
     }
 
     #[test]
+    fn not_yet_names_what_and_where() {
+        let s = to_status(&NotYet { rpc: "PlannerService.Plan", missing: "the rule planner", issue: 6 });
+        assert_eq!(s.code(), Code::Unimplemented);
+        assert_eq!(s.message(), "PlannerService.Plan is not implemented yet: the rule planner (arrives with issue 6)");
+    }
+
+    #[test]
     fn every_code_has_an_http_status() {
-        assert_eq!(
-            http_status(Code::Unimplemented),
-            StatusCode::NOT_IMPLEMENTED
-        );
+        assert_eq!(http_status(Code::Unimplemented), StatusCode::NOT_IMPLEMENTED);
         assert_eq!(http_status(Code::NotFound), StatusCode::NOT_FOUND);
         assert_eq!(http_status(Code::Cancelled).as_u16(), 499);
-        assert_eq!(
-            http_status(Code::DeadlineExceeded),
-            StatusCode::GATEWAY_TIMEOUT
-        );
+        assert_eq!(http_status(Code::DeadlineExceeded), StatusCode::GATEWAY_TIMEOUT);
     }
 }

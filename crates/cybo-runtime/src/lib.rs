@@ -6,8 +6,10 @@
 //! - [`shutdown`]: SIGTERM/SIGINT and an in-process trigger;
 //! - [`serve`]: the gRPC serve helper (health, reflection, the tower stack,
 //!   bounded drain);
+//! - [`args`]: the tiny command line of single-service binaries;
 //! - [`error`]: each service's error enum mapped to a gRPC code and an HTTP status.
 
+pub mod args;
 pub mod config;
 pub mod error;
 pub mod serve;
@@ -15,6 +17,6 @@ pub mod shutdown;
 pub mod telemetry;
 
 pub use config::{Config, ConfigError, ServerConfig};
-pub use error::{ServiceError, to_status};
+pub use error::{NotYet, ServiceError, to_status};
 pub use serve::{ServeError, ServeOptions, serve};
 pub use telemetry::init_tracing;

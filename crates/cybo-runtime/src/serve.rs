@@ -38,9 +38,7 @@ use tower::limit::ConcurrencyLimitLayer;
 use tower::timeout::TimeoutLayer;
 use tower::util::MapErrLayer;
 use tower_http::classify::{GrpcErrorsAsFailures, SharedClassifier};
-use tower_http::request_id::{
-    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
-};
+use tower_http::request_id::{MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer};
 use tower_http::trace::{MakeSpan, TraceLayer};
 
 /// Boxed error of the tower stack.
@@ -105,9 +103,7 @@ static REQUEST_COUNTER: AtomicU64 = AtomicU64::new(1);
 impl MakeRequestId for NextRequestId {
     fn make_request_id<B>(&mut self, _request: &Request<B>) -> Option<RequestId> {
         let n = REQUEST_COUNTER.fetch_add(1, Ordering::Relaxed);
-        HeaderValue::from_str(&format!("{:x}-{n:x}", std::process::id()))
-            .ok()
-            .map(RequestId::new)
+        HeaderValue::from_str(&format!("{:x}-{n:x}", std::process::id())).ok().map(RequestId::new)
     }
 }
 
@@ -117,11 +113,7 @@ pub struct GrpcSpan;
 
 impl<B> MakeSpan<B> for GrpcSpan {
     fn make_span(&mut self, request: &Request<B>) -> tracing::Span {
-        let request_id = request
-            .headers()
-            .get(REQUEST_ID_HEADER)
-            .and_then(|v| v.to_str().ok())
-            .unwrap_or("");
+        let request_id = request.headers().get(REQUEST_ID_HEADER).and_then(|v| v.to_str().ok()).unwrap_or("");
         tracing::info_span!("grpc", method = %request.uri().path(), request_id = %request_id)
     }
 }
@@ -130,9 +122,7 @@ impl<B> MakeSpan<B> for GrpcSpan {
 /// tonic answers as a normal gRPC response.
 fn timeout_to_status(error: BoxError) -> BoxError {
     if error.is::<tower::timeout::error::Elapsed>() {
-        Box::new(tonic::Status::deadline_exceeded(
-            "request exceeded the server's request timeout",
-        ))
+        Box::new(tonic::Status::deadline_exceeded("request exceeded the server's request timeout"))
     } else {
         error
     }
@@ -197,9 +187,7 @@ where
     let mut statuses: Vec<String> = service_names.iter().map(|s| (*s).to_owned()).collect();
     statuses.push(String::new());
     for name in &statuses {
-        health
-            .set_service_status(name, ServingStatus::Serving)
-            .await;
+        health.set_service_status(name, ServingStatus::Serving).await;
     }
     let routes = routes
         .add_service(health_service)
@@ -211,9 +199,7 @@ where
     let signal = async move {
         shutdown.await;
         for name in &statuses {
-            health
-                .set_service_status(name, ServingStatus::NotServing)
-                .await;
+            health.set_service_status(name, ServingStatus::NotServing).await;
         }
         tracing::info!(%addr, drain_timeout_ms = drain_timeout.as_millis() as u64, "draining");
         let _ = draining_tx.send(());
@@ -228,9 +214,7 @@ where
 
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let mut builder = tonic::transport::Server::builder().layer(layer(options));
-    let server = builder
-        .add_routes(routes)
-        .serve_with_incoming_shutdown(incoming, signal);
+    let server = builder.add_routes(routes).serve_with_incoming_shutdown(incoming, signal);
     tracing::info!(%addr, services = ?service_names, "serving");
     tokio::select! {
         result = server => {

@@ -61,9 +61,7 @@ impl ShutdownTrigger {
 
     /// Another listener.
     pub fn subscribe(&self) -> Shutdown {
-        Shutdown {
-            rx: self.tx.subscribe(),
-        }
+        Shutdown { rx: self.tx.subscribe() }
     }
 }
 

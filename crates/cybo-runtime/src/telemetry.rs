@@ -26,13 +26,9 @@ pub enum TelemetryError {
 /// Returns `Ok(false)` when a global subscriber was already installed (for
 /// example by a test harness); the existing one is kept.
 pub fn init_tracing(log: &LogConfig) -> Result<bool, TelemetryError> {
-    let filter = EnvFilter::try_new(&log.filter).map_err(|e| TelemetryError::Filter {
-        filter: log.filter.clone(),
-        reason: e.to_string(),
-    })?;
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+    let filter = EnvFilter::try_new(&log.filter)
+        .map_err(|e| TelemetryError::Filter { filter: log.filter.clone(), reason: e.to_string() })?;
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     let installed = match log.format {
         LogFormat::Plain => builder.try_init().is_ok(),
         LogFormat::Json => builder.json().flatten_event(true).try_init().is_ok(),
@@ -46,13 +42,7 @@ mod tests {
 
     #[test]
     fn a_bad_filter_is_an_error() {
-        let log = LogConfig {
-            filter: "info,[=".to_owned(),
-            format: LogFormat::Plain,
-        };
-        assert!(matches!(
-            init_tracing(&log),
-            Err(TelemetryError::Filter { .. })
-        ));
+        let log = LogConfig { filter: "info,[=".to_owned(), format: LogFormat::Plain };
+        assert!(matches!(init_tracing(&log), Err(TelemetryError::Filter { .. })));
     }
 }

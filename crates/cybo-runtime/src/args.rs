@@ -1,0 +1,98 @@
+//! The command line of a single-service binary (`cybo-planner`, ...):
+//! `[--config FILE] [--listen ADDR] [--help]`. The `cybo` CLI has its own,
+//! richer parser; this one keeps service binaries free of a CLI framework.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// Parsed arguments of a service binary.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ServiceArgs {
+    /// `--config FILE`: the TOML config file (else `CYBO_CONFIG`, else defaults).
+    pub config: Option<PathBuf>,
+    /// `--listen ADDR`: overrides the service's `listen` setting.
+    pub listen: Option<SocketAddr>,
+}
+
+/// What the command line asks for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Invocation {
+    /// Run the service.
+    Run(ServiceArgs),
+    /// Print this help text and exit successfully.
+    Help(String),
+}
+
+/// A command line that does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}\n\n{usage}")]
+pub struct ArgsError {
+    /// What is wrong.
+    pub message: String,
+    /// The usage text.
+    pub usage: String,
+}
+
+/// The usage text of service binary `bin`.
+pub fn usage(bin: &str, about: &str) -> String {
+    format!(
+        "{about}\n\nUsage: {bin} [--config FILE] [--listen ADDR]\n\nOptions:\n  \
+         --config FILE  TOML config file (default: $CYBO_CONFIG, else built-in defaults)\n  \
+         --listen ADDR  address to listen on (default: the service's `listen` setting)\n  \
+         -h, --help     print this help\n\nEnvironment: CYBO_LOG, CYBO_LOG_FORMAT=json|plain, \
+         CYBO_<SECTION>__<FIELD> overrides any setting."
+    )
+}
+
+/// Parses `args` (without the program name).
+pub fn parse<I, S>(bin: &str, about: &str, args: I) -> Result<Invocation, ArgsError>
+where
+    I: IntoIterator<Item = S>,
+    S: Into<String>,
+{
+    let fail = |message: String| ArgsError { message, usage: usage(bin, about) };
+    let mut out = ServiceArgs::default();
+    let mut args = args.into_iter().map(Into::into);
+    while let Some(arg) = args.next() {
+        let (flag, inline) = match arg.split_once('=') {
+            Some((f, v)) if f.starts_with("--") => (f.to_owned(), Some(v.to_owned())),
+            _ => (arg.clone(), None),
+        };
+        match flag.as_str() {
+            "-h" | "--help" => return Ok(Invocation::Help(usage(bin, about))),
+            "--config" | "--listen" => {
+                let value = inline.or_else(|| args.next()).ok_or_else(|| fail(format!("{flag} needs a value")))?;
+                if flag == "--config" {
+                    out.config = Some(PathBuf::from(value));
+                } else {
+                    let addr = value.parse().map_err(|e| fail(format!("--listen {value:?}: {e}")))?;
+                    out.listen = Some(addr);
+                }
+            }
+            other => return Err(fail(format!("unexpected argument {other:?}"))),
+        }
+    }
+    Ok(Invocation::Run(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_parse_both_ways() -> Result<(), ArgsError> {
+        let inv = parse("b", "a", ["--config", "c.toml", "--listen=127.0.0.1:1"])?;
+        assert_eq!(
+            inv,
+            Invocation::Run(ServiceArgs {
+                config: Some(PathBuf::from("c.toml")),
+                listen: Some(crate::config::loopback(1)),
+            })
+        );
+        assert!(matches!(parse("b", "a", ["-h"])?, Invocation::Help(_)));
+        assert!(parse("b", "a", ["--listen", "nope"]).is_err());
+        assert!(parse("b", "a", ["--config"]).is_err());
+        assert!(parse("b", "a", ["extra"]).is_err());
+        Ok(())
+    }
+}
