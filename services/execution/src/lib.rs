@@ -1,1 +1,15 @@
-//! The execution service.
+//! Execution core of Cybo-Waiter (paper §III-E): turns one subtask, its
+//! grounded target handle, the workspace obstacles and the robot state into
+//! body commands, tick by tick.
+//!
+//! Pure and synchronous; the gRPC `ExecutionService` wraps [`coordinator::Executor`].
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
+pub mod error;
+pub mod gait;
+pub mod kinematics;
+pub mod mpc;
+pub mod onnx;
+pub mod policy;
+
+pub use error::{ErrorKind, ExecError, Result};

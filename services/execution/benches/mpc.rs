@@ -1,0 +1,150 @@
+//! Upper-body MPC (7 DoF, N = 20) in closed loop over 1000 correlated ticks.
+//!
+//! Prints the median and p99 of Clarabel's solve time and of the whole tick
+//! (linearisation + update + solve), writes them to
+//! `target/cybo-bench/mpc.json`, and with `CYBO_MPC_DUMP=<file>` dumps every
+//! QP of the loop for the OSQP peer (`tests/peers/mpc_osqp.py`).
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use cybo_execution::kinematics::{ArmKinematics, SerialChain, Side};
+use cybo_execution::mpc::{BodyPoint, HalfSpace, MpcConfig, MpcTarget, UpperBodyMpc};
+use nalgebra::Vector3;
+use std::io::Write;
+use std::time::Instant;
+
+const TICKS: usize = 1000;
+
+fn arm() -> Box<dyn ArmKinematics> {
+    Box::new(SerialChain::g1_like(Side::Right, false))
+}
+
+/// A slowly moving target in front of the right shoulder, above the table.
+fn target(k: usize) -> MpcTarget {
+    let t = k as f64 * 0.05;
+    MpcTarget {
+        position: Vector3::new(
+            0.30 + 0.06 * (0.7 * t).sin(),
+            -0.20 + 0.08 * (0.45 * t).sin(),
+            0.02 + 0.06 * (0.9 * t).cos(),
+        ),
+        orientation: None,
+    }
+}
+
+fn halfspaces() -> Vec<HalfSpace> {
+    let table = -0.05;
+    vec![
+        HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: table + 0.02 },
+        HalfSpace { point: BodyPoint::Elbow, normal: [0.0, 0.0, 1.0], offset: table + 0.05 },
+        // a box to the robot's right: keep the hand left of y = -0.32
+        HalfSpace { point: BodyPoint::Hand, normal: [0.0, 1.0, 0.0], offset: -0.32 },
+        // keep the elbow out of the torso
+        HalfSpace { point: BodyPoint::Elbow, normal: [0.0, -1.0, 0.0], offset: 0.08 },
+    ]
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len() as f64 - 1.0) * q).round() as usize;
+    v[i]
+}
+
+struct Loop {
+    arm: Box<dyn ArmKinematics>,
+    mpc: UpperBodyMpc,
+    q: Vec<f64>,
+    u: Vec<f64>,
+    k: usize,
+    hs: Vec<HalfSpace>,
+}
+
+impl Loop {
+    fn new() -> Self {
+        let arm = arm();
+        let mpc = UpperBodyMpc::new(arm.as_ref(), MpcConfig::default()).unwrap();
+        let q = arm.rest_posture();
+        let u = vec![0.0; arm.dof()];
+        Self { arm, mpc, q, u, k: 0, hs: halfspaces() }
+    }
+    fn tick(&mut self) -> (f64, f64) {
+        let t0 = Instant::now();
+        let sol = self
+            .mpc
+            .solve(self.arm.as_ref(), &self.q, &self.u, &target(self.k), &self.hs)
+            .unwrap();
+        let wall = t0.elapsed().as_secs_f64();
+        self.q.clone_from(&sol.positions[0]);
+        self.u.clone_from(&sol.velocities[0]);
+        self.k += 1;
+        (sol.solve_time, wall)
+    }
+}
+
+fn closed_loop_stats() {
+    let mut l = Loop::new();
+    let dump_path = std::env::var_os("CYBO_MPC_DUMP");
+    let mut dump = dump_path.as_ref().map(|p| std::io::BufWriter::new(std::fs::File::create(p).unwrap()));
+    let mut solve = Vec::with_capacity(TICKS);
+    let mut wall = Vec::with_capacity(TICKS);
+    let mut errors = Vec::with_capacity(TICKS);
+    let mut not_solved = 0;
+    for k in 0..TICKS {
+        let (s, w) = l.tick();
+        solve.push(s);
+        wall.push(w);
+        let err = (l.arm.fk(&l.q).translation.vector - target(k).position).norm();
+        errors.push(err);
+        let qp = l.mpc.last_qp();
+        if let Some(f) = dump.as_mut() {
+            if k == 0 {
+                let (nx, m, meq) = l.mpc.dimensions();
+                let (pc, pr, ac, ar) = l.mpc.pattern();
+                let header = format!(
+                    "{{\"n\":{nx},\"m\":{m},\"m_eq\":{meq},\"ticks\":{TICKS},\"tolerance\":{},\"p_colptr\":{:?},\"p_rowval\":{:?},\"a_colptr\":{:?},\"a_rowval\":{:?},\"dof\":{},\"horizon\":{}}}\n",
+                    l.mpc.config().tolerance, pc, pr, ac, ar, l.arm.dof(), l.mpc.config().horizon
+                );
+                f.write_all(header.as_bytes()).unwrap();
+            }
+            let x = l.mpc.last_raw_solution().unwrap().to_vec();
+            for v in qp.p.iter().chain(&qp.q).chain(&qp.a).chain(&qp.b).chain(&x).chain([&s]) {
+                f.write_all(&v.to_le_bytes()).unwrap();
+            }
+        }
+        if !matches!(l.mpc.last_raw_solution(), Some(_)) {
+            not_solved += 1;
+        }
+    }
+    drop(dump);
+    let med_s = quantile(&mut solve.clone(), 0.5);
+    let p99_s = quantile(&mut solve.clone(), 0.99);
+    let med_w = quantile(&mut wall.clone(), 0.5);
+    let p99_w = quantile(&mut wall.clone(), 0.99);
+    let med_e = quantile(&mut errors.clone(), 0.5);
+    println!(
+        "mpc closed loop, {TICKS} ticks, 7 DoF, N=20: clarabel solve median {:.1} µs, p99 {:.1} µs; whole tick median {:.1} µs, p99 {:.1} µs; median tracking error {:.2} mm; unsolved {not_solved}",
+        med_s * 1e6, p99_s * 1e6, med_w * 1e6, p99_w * 1e6, med_e * 1e3
+    );
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/cybo-bench");
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = format!(
+        "{{\"ticks\":{TICKS},\"solve_median_s\":{med_s},\"solve_p99_s\":{p99_s},\"tick_median_s\":{med_w},\"tick_p99_s\":{p99_w},\"median_error_m\":{med_e}}}\n"
+    );
+    std::fs::write(dir.join("mpc.json"), json).unwrap();
+}
+
+fn bench(c: &mut Criterion) {
+    closed_loop_stats();
+    let mut l = Loop::new();
+    c.bench_function("mpc_closed_loop_tick_7dof_n20", |b| {
+        b.iter(|| {
+            if l.k >= TICKS {
+                l = Loop::new();
+            }
+            l.tick()
+        })
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,77 @@
+//! Walking policy step, native and tract-onnx, on recorded-like inputs.
+//!
+//! Prints median and p99 of both paths, writes them to
+//! `target/cybo-bench/policy.json` for `tests/peers/policy_onnxruntime.py`.
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use cybo_execution::onnx::TractPolicy;
+use cybo_execution::policy::{NativePolicy, OBS_DIM};
+use std::hint::black_box;
+use std::path::PathBuf;
+use std::time::Instant;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn obs(k: usize) -> [f32; OBS_DIM] {
+    let mut o = [0.0f32; OBS_DIM];
+    for (i, v) in o.iter_mut().enumerate() {
+        *v = (0.37 * (i as f32) + 0.05 * k as f32).sin() * 0.5;
+    }
+    o
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() as f64 - 1.0) * q).round() as usize]
+}
+
+fn bench(c: &mut Criterion) {
+    let pt = std::fs::read(root().join("../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt")).unwrap();
+    let onnx = std::fs::read(root().join("data/g1_motion_policy.onnx")).unwrap();
+    let mut native = NativePolicy::from_torchscript_zip(&pt).unwrap();
+    let mut tract = TractPolicy::from_onnx_bytes(&onnx).unwrap();
+    let n = 20_000;
+    let mut tn = Vec::with_capacity(n);
+    let mut tt = Vec::with_capacity(n);
+    for k in 0..n {
+        let o = obs(k);
+        let t0 = Instant::now();
+        black_box(native.forward(black_box(&o)));
+        tn.push(t0.elapsed().as_secs_f64());
+        let t0 = Instant::now();
+        black_box(tract.forward(black_box(&o), None).unwrap());
+        tt.push(t0.elapsed().as_secs_f64());
+    }
+    let (nm, np) = (quantile(&mut tn.clone(), 0.5), quantile(&mut tn, 0.99));
+    let (tm, tp) = (quantile(&mut tt.clone(), 0.5), quantile(&mut tt, 0.99));
+    println!(
+        "policy step over {n} steps: native median {:.2} µs p99 {:.2} µs; tract-onnx median {:.2} µs p99 {:.2} µs",
+        nm * 1e6, np * 1e6, tm * 1e6, tp * 1e6
+    );
+    let dir = root().join("../../target/cybo-bench");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("policy.json"),
+        format!("{{\"steps\":{n},\"native_median_s\":{nm},\"native_p99_s\":{np},\"tract_median_s\":{tm},\"tract_p99_s\":{tp}}}\n"),
+    )
+    .unwrap();
+    let mut k = 0usize;
+    c.bench_function("policy_step_native", |b| {
+        b.iter(|| {
+            k += 1;
+            native.forward(&obs(k))
+        })
+    });
+    c.bench_function("policy_step_tract_onnx", |b| {
+        b.iter(|| {
+            k += 1;
+            tract.forward(&obs(k), None).unwrap()
+        })
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,982 @@
+//! Upper-body MPC with Clarabel (issue 7 item 4, `reference/control.md`).
+//!
+//! Sparse formulation over a horizon of `N` stages of `dt` seconds, for the
+//! `n` joints of one arm chain (7, or 8 with the waist yaw):
+//!
+//! * variables `x = [u_0 … u_{N−1} | q_1 … q_N]` (joint velocities and positions);
+//! * dynamics as equalities `q_{k+1} = q_k + dt·u_k`, `q_0` the measured state;
+//! * cost `Σ_k ½ w_k ‖J (q_k − q_0) − e‖²_W` (grasp-frame position, optionally
+//!   orientation, tracking through the arm Jacobian linearised at `q_0`; `w_N`
+//!   is the terminal weight), `½ w_post ‖N (q_k − q_rest)‖²` (posture in the
+//!   task's null space, `N = I − J⁺J`), `½ w_trust ‖q_k − q_0‖²` (keeps the
+//!   linearisation honest), `½ w_vel ‖u_k‖²` and `½ w_smooth ‖u_k − u_{k−1}‖²`
+//!   with `u_{−1}` the previously commanded velocity;
+//! * constraints: joint position limits (with a margin) on every `q_k`,
+//!   velocity limits `|u_k| ≤ min(v_joint, v_cap)`, optional acceleration
+//!   limits, and up to `max_halfspaces` half-spaces `nᵀ p(q_k) ≥ d + margin`
+//!   on the hand or the elbow, linearised with their Jacobians.
+//!
+//! The sparsity pattern is fixed when the controller is built: `P` and `A`
+//! are assembled once, and every tick only overwrites their values and
+//! `q`, `b` through Clarabel's `update_P/q/A/b` (presolve and zero-dropping
+//! off), which reuses the symbolic factorisation. Unused half-space slots
+//! stay in the pattern as rows `0 ≤ 1`. A `time_limit` bounds each solve; on
+//! `MaxTime` (or any non-solved status) the previous trajectory, shifted by
+//! one stage, is kept.
+//!
+//! Simplifications: one Jacobian (at `q_0`) for all stages, re-linearised
+//! every tick in closed loop; half-spaces are linear in the hand or elbow
+//! position only (the margin absorbs the linearisation error); the output is
+//! finally projected onto the joint and velocity boxes so tiny solver
+//! tolerance violations never reach the body.
+
+use crate::error::{ExecError, Result, all_finite};
+use crate::kinematics::ArmKinematics;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
+use nalgebra::{DMatrix, DVector, Matrix6xX, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// MPC parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MpcConfig {
+    /// Horizon length N.
+    pub horizon: usize,
+    /// Stage duration, s.
+    pub dt: f64,
+    /// Position tracking weight per stage (1/m²).
+    pub w_pos: f64,
+    /// Position tracking weight of the last stage.
+    pub w_terminal: f64,
+    /// Orientation weight relative to position, applied when the target has an orientation.
+    pub w_rot: f64,
+    /// Null-space posture weight.
+    pub w_posture: f64,
+    /// Trust-region weight towards the current posture.
+    pub w_trust: f64,
+    /// Velocity weight.
+    pub w_vel: f64,
+    /// Smoothness (velocity change) weight.
+    pub w_smooth: f64,
+    /// Cap on every joint speed, rad/s, on top of the joint's own limit.
+    pub max_joint_speed: f64,
+    /// Acceleration limit, rad/s², or none.
+    pub max_joint_accel: Option<f64>,
+    /// Margin kept from joint position limits, rad.
+    pub joint_margin: f64,
+    /// Number of half-space slots in the fixed structure.
+    pub max_halfspaces: usize,
+    /// Extra clearance added to every half-space, m.
+    pub halfspace_margin: f64,
+    /// Solver tolerance (gap and feasibility).
+    pub tolerance: f64,
+    /// Wall-clock limit of one solve, s.
+    pub time_limit: f64,
+    /// Iteration limit of one solve.
+    pub max_iter: u32,
+}
+
+impl Default for MpcConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 20,
+            dt: 0.05,
+            w_pos: 20.0,
+            w_terminal: 200.0,
+            w_rot: 0.1,
+            w_posture: 0.05,
+            w_trust: 0.02,
+            w_vel: 0.01,
+            w_smooth: 0.2,
+            max_joint_speed: 1.5,
+            max_joint_accel: None,
+            joint_margin: 0.02,
+            max_halfspaces: 4,
+            halfspace_margin: 0.01,
+            tolerance: 1e-6,
+            time_limit: 0.01,
+            max_iter: 50,
+        }
+    }
+}
+
+/// Which point of the arm a half-space applies to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum BodyPoint {
+    /// The grasp frame origin.
+    Hand,
+    /// The elbow.
+    Elbow,
+}
+
+/// `normal · p ≥ offset` for a point of the arm, pelvis frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HalfSpace {
+    /// Which point.
+    pub point: BodyPoint,
+    /// Outward normal (need not be unit; it is normalised).
+    pub normal: [f64; 3],
+    /// Offset, m.
+    pub offset: f64,
+}
+
+impl HalfSpace {
+    /// Signed clearance of `p` (positive = inside the allowed side).
+    pub fn clearance(&self, p: &Vector3<f64>) -> f64 {
+        let n = Vector3::from(self.normal);
+        let norm = n.norm();
+        if norm < 1e-12 {
+            return f64::INFINITY;
+        }
+        n.dot(p) / norm - self.offset / norm
+    }
+}
+
+/// The tracking target of one tick, pelvis frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcTarget {
+    /// Grasp-frame position, m.
+    pub position: Vector3<f64>,
+    /// Grasp-frame orientation, if it matters.
+    pub orientation: Option<UnitQuaternion<f64>>,
+}
+
+/// Outcome class of a solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MpcStatus {
+    /// Solved to tolerance.
+    Solved,
+    /// Solved to reduced accuracy.
+    AlmostSolved,
+    /// Time limit hit: previous trajectory kept.
+    KeptPreviousMaxTime,
+    /// Any other failure: previous trajectory kept (or hold when none).
+    KeptPrevious,
+}
+
+/// The plan of one tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSolution {
+    /// Joint positions `q_1 … q_N`.
+    pub positions: Vec<Vec<f64>>,
+    /// Joint velocities `u_0 … u_{N−1}`.
+    pub velocities: Vec<Vec<f64>>,
+    /// What happened.
+    pub status: MpcStatus,
+    /// Solver time as Clarabel measured it, s.
+    pub solve_time: f64,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// Current grasp-frame position error, m.
+    pub position_error: f64,
+}
+
+/// One QP of the sequence, as handed to Clarabel (for the OSQP peer).
+#[derive(Debug, Clone, PartialEq)]
+pub struct QpValues {
+    /// Values of P (upper triangle), in the fixed pattern's order.
+    pub p: Vec<f64>,
+    /// Linear cost.
+    pub q: Vec<f64>,
+    /// Values of A in the fixed pattern's order.
+    pub a: Vec<f64>,
+    /// Right-hand side.
+    pub b: Vec<f64>,
+}
+
+/// A CSC pattern under construction with stable slots.
+#[derive(Debug, Default)]
+struct Pattern {
+    entries: Vec<(usize, usize)>, // (row, col)
+}
+
+impl Pattern {
+    fn push(&mut self, row: usize, col: usize) -> usize {
+        self.entries.push((row, col));
+        self.entries.len() - 1
+    }
+    /// CSC arrays and, per entry, its index into `nzval`.
+    fn build(&self, m: usize, n: usize) -> (CscMatrix<f64>, Vec<usize>) {
+        let mut order: Vec<usize> = (0..self.entries.len()).collect();
+        order.sort_by_key(|&e| (self.entries[e].1, self.entries[e].0));
+        let mut colptr = vec![0usize; n + 1];
+        let mut rowval = Vec::with_capacity(order.len());
+        let mut slot = vec![0usize; self.entries.len()];
+        for (k, &e) in order.iter().enumerate() {
+            let (r, c) = self.entries[e];
+            colptr[c + 1] += 1;
+            rowval.push(r);
+            slot[e] = k;
+        }
+        for c in 0..n {
+            colptr[c + 1] += colptr[c];
+        }
+        let nz = vec![0.0; order.len()];
+        (CscMatrix::new(m, n, colptr, rowval, nz), slot)
+    }
+}
+
+/// The upper-body MPC of one arm chain; build once, call [`UpperBodyMpc::solve`] every tick.
+pub struct UpperBodyMpc {
+    cfg: MpcConfig,
+    n: usize,
+    vmax: Vec<f64>,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+    // P layout: slots of u diagonal, u off-diagonal, and q upper blocks
+    p_csc: CscMatrix<f64>,
+    p_udiag: Vec<usize>,
+    p_uoff: Vec<usize>,
+    p_qblk: Vec<usize>, // per stage, per (i ≤ j) in row-major upper order
+    a_csc: CscMatrix<f64>,
+    a_hs: Vec<usize>, // per slot, per stage, per joint
+    hs_row0: usize,
+    m_eq: usize,
+    m: usize,
+    p_vals: Vec<f64>,
+    a_vals: Vec<f64>,
+    q_vec: Vec<f64>,
+    b_vec: Vec<f64>,
+    solver: Option<DefaultSolver<f64>>,
+    previous: Option<(Vec<Vec<f64>>, Vec<Vec<f64>>)>,
+    a_static: Vec<f64>,
+}
+
+impl std::fmt::Debug for UpperBodyMpc {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("UpperBodyMpc")
+            .field("dof", &self.n)
+            .field("horizon", &self.cfg.horizon)
+            .field("variables", &(2 * self.n * self.cfg.horizon))
+            .field("constraints", &self.m)
+            .finish()
+    }
+}
+
+impl UpperBodyMpc {
+    /// Builds the fixed QP structure for `arm`.
+    pub fn new(arm: &dyn ArmKinematics, cfg: MpcConfig) -> Result<Self> {
+        if cfg.horizon == 0 {
+            return Err(ExecError::invalid("mpc.horizon", "must be at least 1"));
+        }
+        for (f, v) in [
+            ("mpc.dt", cfg.dt),
+            ("mpc.max_joint_speed", cfg.max_joint_speed),
+            ("mpc.tolerance", cfg.tolerance),
+            ("mpc.time_limit", cfg.time_limit),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ExecError::invalid(f, format!("must be positive, got {v}")));
+            }
+        }
+        let n = arm.dof();
+        let nn = cfg.horizon;
+        let bounds = arm.bounds();
+        if bounds.len() != n {
+            return Err(ExecError::invalid("arm.bounds", "one bound per joint"));
+        }
+        let vmax: Vec<f64> = bounds.iter().map(|b| b.velocity.min(cfg.max_joint_speed)).collect();
+        let lower: Vec<f64> = bounds.iter().map(|b| b.lower + cfg.joint_margin).collect();
+        let upper: Vec<f64> = bounds.iter().map(|b| b.upper - cfg.joint_margin).collect();
+        let nu = n * nn;
+        let nx = 2 * nu;
+        let ui = |k: usize, j: usize| k * n + j;
+        let qi = |k: usize, j: usize| nu + (k - 1) * n + j; // k = 1..=N
+
+        // ---- P (upper triangle)
+        let mut pp = Pattern::default();
+        let mut p_udiag = Vec::with_capacity(nu);
+        let mut p_uoff = Vec::with_capacity(nu);
+        for k in 0..nn {
+            for j in 0..n {
+                p_udiag.push(pp.push(ui(k, j), ui(k, j)));
+                if k >= 1 {
+                    p_uoff.push(pp.push(ui(k - 1, j), ui(k, j)));
+                }
+            }
+        }
+        let mut p_qblk = Vec::with_capacity(nn * n * (n + 1) / 2);
+        for k in 1..=nn {
+            for i in 0..n {
+                for j in i..n {
+                    p_qblk.push(pp.push(qi(k, i), qi(k, j)));
+                }
+            }
+        }
+        let (p_csc, p_slot) = pp.build(nx, nx);
+        let p_udiag = p_udiag.iter().map(|&e| p_slot[e]).collect();
+        let p_uoff = p_uoff.iter().map(|&e| p_slot[e]).collect();
+        let p_qblk = p_qblk.iter().map(|&e| p_slot[e]).collect();
+
+        // ---- A
+        let mut ap = Pattern::default();
+        let mut a_static_entries: Vec<(usize, f64)> = Vec::new();
+        let mut row = 0usize;
+        // dynamics: q_{k+1} − q_k − dt u_k = (k == 0 ? q0 : 0)
+        for k in 0..nn {
+            for j in 0..n {
+                a_static_entries.push((ap.push(row, qi(k + 1, j)), 1.0));
+                if k >= 1 {
+                    a_static_entries.push((ap.push(row, qi(k, j)), -1.0));
+                }
+                a_static_entries.push((ap.push(row, ui(k, j)), -cfg.dt));
+                row += 1;
+            }
+        }
+        let m_eq = row;
+        // position limits
+        for k in 1..=nn {
+            for j in 0..n {
+                a_static_entries.push((ap.push(row, qi(k, j)), 1.0));
+                a_static_entries.push((ap.push(row + 1, qi(k, j)), -1.0));
+                row += 2;
+            }
+        }
+        // velocity limits
+        for k in 0..nn {
+            for j in 0..n {
+                a_static_entries.push((ap.push(row, ui(k, j)), 1.0));
+                a_static_entries.push((ap.push(row + 1, ui(k, j)), -1.0));
+                row += 2;
+            }
+        }
+        // acceleration limits
+        if cfg.max_joint_accel.is_some() {
+            for k in 0..nn {
+                for j in 0..n {
+                    a_static_entries.push((ap.push(row, ui(k, j)), 1.0));
+                    a_static_entries.push((ap.push(row + 1, ui(k, j)), -1.0));
+                    if k >= 1 {
+                        a_static_entries.push((ap.push(row, ui(k - 1, j)), -1.0));
+                        a_static_entries.push((ap.push(row + 1, ui(k - 1, j)), 1.0));
+                    }
+                    row += 2;
+                }
+            }
+        }
+        // half-space slots
+        let hs_row0 = row;
+        let mut a_hs_e = Vec::with_capacity(cfg.max_halfspaces * nn * n);
+        for _s in 0..cfg.max_halfspaces {
+            for k in 1..=nn {
+                for j in 0..n {
+                    a_hs_e.push(ap.push(row, qi(k, j)));
+                }
+                row += 1;
+            }
+        }
+        let m = row;
+        let (a_csc, a_slot) = ap.build(m, nx);
+        let mut a_static = vec![0.0; a_csc.nzval.len()];
+        for (e, v) in a_static_entries {
+            a_static[a_slot[e]] = v;
+        }
+        let a_hs = a_hs_e.iter().map(|&e| a_slot[e]).collect();
+        Ok(Self {
+            n,
+            vmax,
+            lower,
+            upper,
+            p_vals: vec![0.0; p_csc.nzval.len()],
+            p_csc,
+            p_udiag,
+            p_uoff,
+            p_qblk,
+            a_vals: a_static.clone(),
+            a_csc,
+            a_hs,
+            hs_row0,
+            m_eq,
+            m,
+            q_vec: vec![0.0; nx],
+            b_vec: vec![0.0; m],
+            solver: None,
+            previous: None,
+            a_static,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &MpcConfig {
+        &self.cfg
+    }
+
+    /// Changes the per-solve time limit (seconds) of this and later solves.
+    pub fn set_time_limit(&mut self, seconds: f64) -> Result<()> {
+        if !(seconds.is_finite() && seconds > 0.0) {
+            return Err(ExecError::invalid("mpc.time_limit", format!("must be positive, got {seconds}")));
+        }
+        self.cfg.time_limit = seconds;
+        let settings = self.settings()?;
+        if let Some(solver) = self.solver.as_mut() {
+            solver
+                .update_settings(settings)
+                .map_err(|e| ExecError::Solver(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// Forgets the previous trajectory (call when a new primitive starts).
+    pub fn reset(&mut self) {
+        self.previous = None;
+    }
+
+    /// Number of variables and constraints `(n, m)`, and of equality rows.
+    pub fn dimensions(&self) -> (usize, usize, usize) {
+        (2 * self.n * self.cfg.horizon, self.m, self.m_eq)
+    }
+
+    /// The fixed sparsity pattern `(P colptr, P rowval, A colptr, A rowval)`.
+    pub fn pattern(&self) -> (&[usize], &[usize], &[usize], &[usize]) {
+        (&self.p_csc.colptr, &self.p_csc.rowval, &self.a_csc.colptr, &self.a_csc.rowval)
+    }
+
+    /// The values of the QP solved last.
+    pub fn last_qp(&self) -> QpValues {
+        QpValues {
+            p: self.p_vals.clone(),
+            q: self.q_vec.clone(),
+            a: self.a_vals.clone(),
+            b: self.b_vec.clone(),
+        }
+    }
+
+    /// Clarabel's raw primal solution of the last solve (QP variable order).
+    pub fn last_raw_solution(&self) -> Option<&[f64]> {
+        self.solver.as_ref().map(|s| s.solution.x.as_slice())
+    }
+
+    fn settings(&self) -> Result<DefaultSettings<f64>> {
+        let tol = self.cfg.tolerance;
+        DefaultSettingsBuilder::default()
+            .verbose(false)
+            .presolve_enable(false)
+            .input_sparse_dropzeros(false)
+            .max_iter(self.cfg.max_iter)
+            .time_limit(self.cfg.time_limit)
+            .tol_gap_abs(tol)
+            .tol_gap_rel(tol)
+            .tol_feas(tol)
+            .tol_ktratio(tol.sqrt().min(1e-3).max(1e-6))
+            .iterative_refinement_enable(false)
+            .build()
+            .map_err(|e| ExecError::Solver(e.to_string()))
+    }
+
+    /// Plans one tick.
+    ///
+    /// `q0` is the measured arm posture, `u_prev` the velocity commanded last
+    /// tick, `target` the grasp-frame target and `halfspaces` at most
+    /// `max_halfspaces` constraints (extra ones are an error naming the field).
+    pub fn solve(
+        &mut self,
+        arm: &dyn ArmKinematics,
+        q0: &[f64],
+        u_prev: &[f64],
+        target: &MpcTarget,
+        halfspaces: &[HalfSpace],
+    ) -> Result<MpcSolution> {
+        let n = self.n;
+        let nn = self.cfg.horizon;
+        let dt = self.cfg.dt;
+        if q0.len() != n {
+            return Err(ExecError::invalid("arm.q", format!("{} values, expected {n}", q0.len())));
+        }
+        if u_prev.len() != n {
+            return Err(ExecError::invalid("arm.u_prev", format!("{} values, expected {n}", u_prev.len())));
+        }
+        all_finite("arm.q", q0)?;
+        all_finite("arm.u_prev", u_prev)?;
+        all_finite("target.position", target.position.as_slice())?;
+        if halfspaces.len() > self.cfg.max_halfspaces {
+            return Err(ExecError::invalid(
+                "halfspaces",
+                format!("{} given, at most {}", halfspaces.len(), self.cfg.max_halfspaces),
+            ));
+        }
+        for (i, h) in halfspaces.iter().enumerate() {
+            all_finite(&format!("halfspaces[{i}].normal"), &h.normal)?;
+            crate::error::finite(&format!("halfspaces[{i}].offset"), h.offset)?;
+        }
+
+        // ---- linearisation
+        let pose = arm.fk(q0);
+        let jac = arm.jacobian(q0);
+        let p0 = pose.translation.vector;
+        let mut e = [0.0; 6];
+        let pe = target.position - p0;
+        e[..3].copy_from_slice(pe.as_slice());
+        let mut wdiag = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0];
+        if let Some(rot) = target.orientation {
+            let er = (rot * pose.rotation.inverse()).scaled_axis();
+            e[3..].copy_from_slice(er.as_slice());
+            wdiag[3..].fill(self.cfg.w_rot);
+        }
+        let jd = DMatrix::from_fn(6, n, |r, c| jac[(r, c)]);
+        let w = DMatrix::from_diagonal(&DVector::from_row_slice(&wdiag));
+        let jtw = jd.transpose() * &w; // n×6
+        let h_task = &jtw * &jd; // n×n
+        let q0v = DVector::from_row_slice(q0);
+        let ev = DVector::from_row_slice(&e);
+        let g_task = &jtw * (&jd * &q0v + &ev); // n
+        // null-space projector of the weighted task rows
+        let rows: Vec<usize> = (0..6).filter(|&r| wdiag[r] > 0.0).collect();
+        let jt = DMatrix::from_fn(rows.len(), n, |r, c| jd[(rows[r], c)]);
+        let lam2 = 1e-4;
+        let jjt = &jt * jt.transpose() + DMatrix::identity(rows.len(), rows.len()) * lam2;
+        let pinv = match jjt.clone().cholesky() {
+            Some(ch) => jt.transpose() * ch.inverse(),
+            None => DMatrix::zeros(n, rows.len()),
+        };
+        let nsp = DMatrix::identity(n, n) - &pinv * &jt;
+        let ntn = nsp.transpose() * &nsp;
+        let rest = DVector::from_vec(arm.rest_posture());
+        let g_post = &ntn * &rest;
+
+        // ---- P values
+        let (ws, wv) = (self.cfg.w_smooth, self.cfg.w_vel);
+        for k in 0..nn {
+            for j in 0..n {
+                let smooth = if k + 1 < nn { 2.0 * ws } else { ws };
+                self.p_vals[self.p_udiag[k * n + j]] = wv + smooth;
+            }
+        }
+        for s in &self.p_uoff {
+            self.p_vals[*s] = -ws;
+        }
+        let mut idx = 0;
+        for k in 1..=nn {
+            let wk = if k == nn { self.cfg.w_terminal } else { self.cfg.w_pos };
+            for i in 0..n {
+                for j in i..n {
+                    let mut v = wk * h_task[(i, j)] + self.cfg.w_posture * ntn[(i, j)];
+                    if i == j {
+                        v += self.cfg.w_trust;
+                    }
+                    self.p_vals[self.p_qblk[idx]] = v;
+                    idx += 1;
+                }
+            }
+        }
+        // ---- q
+        self.q_vec.fill(0.0);
+        for j in 0..n {
+            self.q_vec[j] = -ws * u_prev[j];
+        }
+        let nu = n * nn;
+        for k in 1..=nn {
+            let wk = if k == nn { self.cfg.w_terminal } else { self.cfg.w_pos };
+            for j in 0..n {
+                self.q_vec[nu + (k - 1) * n + j] =
+                    -wk * g_task[j] - self.cfg.w_posture * g_post[j] - self.cfg.w_trust * q0[j];
+            }
+        }
+        // ---- b (and the half-space rows of A)
+        let mut r = 0;
+        for k in 0..nn {
+            for j in 0..n {
+                self.b_vec[r] = if k == 0 { q0[j] } else { 0.0 };
+                r += 1;
+            }
+        }
+        for _k in 1..=nn {
+            for j in 0..n {
+                // never demand more than the current state satisfies
+                self.b_vec[r] = self.upper[j].max(q0[j]);
+                self.b_vec[r + 1] = -(self.lower[j].min(q0[j]));
+                r += 2;
+            }
+        }
+        for _k in 0..nn {
+            for j in 0..n {
+                self.b_vec[r] = self.vmax[j];
+                self.b_vec[r + 1] = self.vmax[j];
+                r += 2;
+            }
+        }
+        if let Some(acc) = self.cfg.max_joint_accel {
+            for k in 0..nn {
+                for j in 0..n {
+                    let base = if k == 0 { u_prev[j] } else { 0.0 };
+                    self.b_vec[r] = acc * dt + base;
+                    self.b_vec[r + 1] = acc * dt - base;
+                    r += 2;
+                }
+            }
+        }
+        debug_assert_eq!(r, self.hs_row0);
+        self.a_vals.copy_from_slice(&self.a_static);
+        let hand_j = jac.fixed_rows::<3>(0).into_owned();
+        let mut elbow_cache: Option<(Vector3<f64>, nalgebra::Matrix3xX<f64>)> = None;
+        for s in 0..self.cfg.max_halfspaces {
+            let (coef, rhs): (Vec<f64>, f64) = match halfspaces.get(s) {
+                Some(h) => {
+                    let nv = Vector3::from(h.normal);
+                    let norm = nv.norm();
+                    if norm < 1e-12 {
+                        (vec![0.0; n], 1.0)
+                    } else {
+                        let nv = nv / norm;
+                        let d = h.offset / norm + self.cfg.halfspace_margin;
+                        let (pt, jp) = match h.point {
+                            BodyPoint::Hand => (p0, hand_j.clone()),
+                            BodyPoint::Elbow => {
+                                let c = elbow_cache
+                                    .get_or_insert_with(|| (arm.elbow(q0), arm.elbow_jacobian(q0)));
+                                (c.0, c.1.clone())
+                            }
+                        };
+                        let nj = (nv.transpose() * &jp).transpose(); // n
+                        // nᵀ(p0 + J(q − q0)) ≥ d  ⇔  −nᵀJ q ≤ nᵀp0 − nᵀJ q0 − d,
+                        // relaxed to the current clearance if already closer.
+                        let c0 = nv.dot(&pt);
+                        let d = d.min(c0);
+                        let rhs = c0 - nj.dot(&q0v) - d;
+                        (nj.iter().map(|v| -v).collect(), rhs)
+                    }
+                }
+                None => (vec![0.0; n], 1.0),
+            };
+            for k in 0..nn {
+                for j in 0..n {
+                    self.a_vals[self.a_hs[(s * nn + k) * n + j]] = coef[j];
+                }
+                self.b_vec[self.hs_row0 + s * nn + k] = rhs;
+            }
+        }
+        let position_error = pe.norm();
+
+        // ---- solve
+        let status;
+        let (solve_time, iterations);
+        match self.solver.as_mut() {
+            Some(solver) => {
+                let upd = solver
+                    .update_P(&self.p_vals)
+                    .and_then(|_| solver.update_q(&self.q_vec))
+                    .and_then(|_| solver.update_A(&self.a_vals))
+                    .and_then(|_| solver.update_b(&self.b_vec));
+                upd.map_err(|e| ExecError::Solver(e.to_string()))?;
+                solver.solve();
+            }
+            None => {
+                let mut p = self.p_csc.clone();
+                p.nzval.copy_from_slice(&self.p_vals);
+                let mut a = self.a_csc.clone();
+                a.nzval.copy_from_slice(&self.a_vals);
+                let cones = [
+                    SupportedConeT::ZeroConeT(self.m_eq),
+                    SupportedConeT::NonnegativeConeT(self.m - self.m_eq),
+                ];
+                let mut solver =
+                    DefaultSolver::new(&p, &self.q_vec, &a, &self.b_vec, &cones, self.settings()?)
+                        .map_err(|e| ExecError::Solver(e.to_string()))?;
+                solver.solve();
+                self.solver = Some(solver);
+            }
+        }
+        let solver = self
+            .solver
+            .as_ref()
+            .ok_or_else(|| ExecError::Solver("solver missing after setup".into()))?;
+        solve_time = solver.info.solve_time;
+        iterations = solver.info.iterations;
+        let st = solver.solution.status;
+        let x = &solver.solution.x;
+        let ok = matches!(st, SolverStatus::Solved | SolverStatus::AlmostSolved)
+            && x.iter().all(|v| v.is_finite());
+        let (positions, velocities) = if ok {
+            status = if st == SolverStatus::Solved {
+                MpcStatus::Solved
+            } else {
+                MpcStatus::AlmostSolved
+            };
+            // integrate the clipped velocities and clip positions: exact box feasibility
+            let mut pos = Vec::with_capacity(nn);
+            let mut vel = Vec::with_capacity(nn);
+            let mut q = q0.to_vec();
+            for k in 0..nn {
+                let mut u = x[k * n..(k + 1) * n].to_vec();
+                for j in 0..n {
+                    let lo = self.lower[j].min(q0[j]);
+                    let hi = self.upper[j].max(q0[j]);
+                    u[j] = u[j].clamp(-self.vmax[j], self.vmax[j]);
+                    let next = (q[j] + dt * u[j]).clamp(lo, hi);
+                    u[j] = (next - q[j]) / dt;
+                    q[j] = next;
+                }
+                pos.push(q.clone());
+                vel.push(u);
+            }
+            (pos, vel)
+        } else {
+            status = if st == SolverStatus::MaxTime {
+                MpcStatus::KeptPreviousMaxTime
+            } else {
+                MpcStatus::KeptPrevious
+            };
+            self.shifted_previous(q0)
+        };
+        self.previous = Some((positions.clone(), velocities.clone()));
+        Ok(MpcSolution {
+            positions,
+            velocities,
+            status,
+            solve_time,
+            iterations,
+            position_error,
+        })
+    }
+
+    /// The previous plan advanced by one stage (hold at the end), or a hold.
+    fn shifted_previous(&self, q0: &[f64]) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+        let nn = self.cfg.horizon;
+        match &self.previous {
+            Some((pos, vel)) if pos.len() == nn => {
+                let mut p: Vec<Vec<f64>> = pos[1..].to_vec();
+                let mut v: Vec<Vec<f64>> = vel[1..].to_vec();
+                let last = pos[nn - 1].clone();
+                p.push(last);
+                v.push(vec![0.0; self.n]);
+                (p, v)
+            }
+            _ => (vec![q0.to_vec(); nn], vec![vec![0.0; self.n]; nn]),
+        }
+    }
+
+    /// Signed clearance of the hand and elbow from every half-space at `q`.
+    pub fn clearances(arm: &dyn ArmKinematics, q: &[f64], halfspaces: &[HalfSpace]) -> Vec<f64> {
+        let hand = arm.fk(q).translation.vector;
+        let elbow = arm.elbow(q);
+        halfspaces
+            .iter()
+            .map(|h| match h.point {
+                BodyPoint::Hand => h.clearance(&hand),
+                BodyPoint::Elbow => h.clearance(&elbow),
+            })
+            .collect()
+    }
+}
+
+/// Differential IK (damped least squares) for when `use_upper_body_mpc` is false.
+///
+/// `dq = Jᵀ(JJᵀ + λ²I)⁻¹ · k·e + (I − J⁺J)·k_null·(q_rest − q)`, clipped to
+/// the velocity caps, integrated over `dt` and clamped into the joint limits.
+/// Half-spaces are enforced only by scaling the step down until the hand and
+/// elbow clearances do not get worse (no look-ahead: that is what the MPC is for).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DlsIk {
+    /// Damping λ.
+    pub damping: f64,
+    /// Task gain, 1/s.
+    pub gain: f64,
+    /// Null-space posture gain, 1/s.
+    pub null_gain: f64,
+    /// Joint speed cap, rad/s.
+    pub max_joint_speed: f64,
+    /// Margin from joint limits, rad.
+    pub joint_margin: f64,
+}
+
+impl Default for DlsIk {
+    fn default() -> Self {
+        Self {
+            damping: 0.05,
+            gain: 2.0,
+            null_gain: 0.5,
+            max_joint_speed: 1.5,
+            joint_margin: 0.02,
+        }
+    }
+}
+
+impl DlsIk {
+    /// One step of `dt` seconds; returns the next posture and the velocity used.
+    pub fn step(
+        &self,
+        arm: &dyn ArmKinematics,
+        q: &[f64],
+        target: &MpcTarget,
+        halfspaces: &[HalfSpace],
+        dt: f64,
+    ) -> Result<(Vec<f64>, Vec<f64>)> {
+        let n = arm.dof();
+        if q.len() != n {
+            return Err(ExecError::invalid("arm.q", format!("{} values, expected {n}", q.len())));
+        }
+        all_finite("arm.q", q)?;
+        all_finite("target.position", target.position.as_slice())?;
+        let pose = arm.fk(q);
+        let jac: Matrix6xX<f64> = arm.jacobian(q);
+        let mut rows = vec![0usize, 1, 2];
+        let mut err = vec![];
+        err.extend_from_slice((target.position - pose.translation.vector).as_slice());
+        if let Some(rot) = target.orientation {
+            let er = (rot * pose.rotation.inverse()).scaled_axis();
+            err.extend_from_slice(er.as_slice());
+            rows.extend([3, 4, 5]);
+        }
+        let j = DMatrix::from_fn(rows.len(), n, |r, c| jac[(rows[r], c)]);
+        let e = DVector::from_vec(err) * self.gain;
+        let jjt = &j * j.transpose() + DMatrix::identity(rows.len(), rows.len()) * self.damping.powi(2);
+        let inv = jjt
+            .cholesky()
+            .ok_or_else(|| ExecError::Solver("damped JJᵀ not positive definite".into()))?
+            .inverse();
+        let pinv = j.transpose() * inv;
+        let qv = DVector::from_row_slice(q);
+        let rest = DVector::from_vec(arm.rest_posture());
+        let nsp = DMatrix::identity(n, n) - &pinv * &j;
+        let mut dq = &pinv * e + nsp * (rest - &qv) * self.null_gain;
+        let bounds = arm.bounds();
+        let mut scale: f64 = 1.0;
+        for (k, b) in bounds.iter().enumerate() {
+            let cap = b.velocity.min(self.max_joint_speed);
+            if dq[k].abs() > cap {
+                scale = scale.min(cap / dq[k].abs());
+            }
+        }
+        dq *= scale;
+        let before = UpperBodyMpc::clearances(arm, q, halfspaces);
+        let mut alpha = 1.0;
+        for _ in 0..8 {
+            let next = self.integrate(bounds, q, &dq, alpha * dt);
+            let after = UpperBodyMpc::clearances(arm, &next, halfspaces);
+            let fine = after.iter().zip(&before).all(|(a, b)| *a >= 0.0 || *a >= *b);
+            if fine {
+                let vel = next.iter().zip(q).map(|(a, b)| (a - b) / dt).collect();
+                return Ok((next, vel));
+            }
+            alpha *= 0.5;
+        }
+        Ok((q.to_vec(), vec![0.0; n]))
+    }
+
+    fn integrate(&self, bounds: &[crate::kinematics::JointBounds], q: &[f64], dq: &DVector<f64>, dt: f64) -> Vec<f64> {
+        q.iter()
+            .zip(bounds)
+            .enumerate()
+            .map(|(k, (qi, b))| {
+                let lo = (b.lower + self.joint_margin).min(*qi);
+                let hi = (b.upper - self.joint_margin).max(*qi);
+                (qi + dq[k] * dt).clamp(lo, hi)
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::{SerialChain, Side};
+
+    fn closed_loop(
+        arm: &dyn ArmKinematics,
+        mpc: &mut UpperBodyMpc,
+        q: &mut Vec<f64>,
+        target: &MpcTarget,
+        hs: &[HalfSpace],
+        ticks: usize,
+    ) -> f64 {
+        let mut u = vec![0.0; arm.dof()];
+        let mut err = f64::INFINITY;
+        for _ in 0..ticks {
+            let sol = mpc.solve(arm, q, &u, target, hs).unwrap();
+            assert!(matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved), "{:?}", sol.status);
+            *q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+            err = (arm.fk(q).translation.vector - target.position).norm();
+        }
+        err
+    }
+
+    #[test]
+    fn planar_arm_reaches_a_target() {
+        let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig::default()).unwrap();
+        let mut q = vec![0.3, -0.6, 0.0];
+        let target = MpcTarget {
+            position: Vector3::new(0.4, 0.0, 0.85),
+            orientation: None,
+        };
+        let err = closed_loop(&arm, &mut mpc, &mut q, &target, &[], 60);
+        assert!(err < 5e-3, "error {err}");
+    }
+
+    #[test]
+    fn g1_arm_reaches_with_table_and_elbow_constraints() {
+        let arm = SerialChain::g1_like(Side::Right, false);
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { time_limit: 1.0, ..MpcConfig::default() }).unwrap();
+        let mut q = arm.rest_posture();
+        let table = -0.05; // table top 5 cm below the pelvis origin
+        let hs = [
+            HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: table + 0.02 },
+            HalfSpace { point: BodyPoint::Elbow, normal: [0.0, 0.0, 1.0], offset: table + 0.05 },
+        ];
+        let target = MpcTarget {
+            position: Vector3::new(0.32, -0.2, table + 0.03),
+            orientation: None,
+        };
+        for c in UpperBodyMpc::clearances(&arm, &q, &hs) {
+            assert!(c > 0.0, "rest posture clears the table: {c}");
+        }
+        let mut u = vec![0.0; 7];
+        for _ in 0..80 {
+            let sol = mpc.solve(&arm, &q, &u, &target, &hs).unwrap();
+            q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+            for c in UpperBodyMpc::clearances(&arm, &q, &hs) {
+                assert!(c > -2e-3, "clearance {c}");
+            }
+        }
+        let err = (arm.fk(&q).translation.vector - target.position).norm();
+        assert!(err < 0.02, "error {err}");
+    }
+
+    #[test]
+    fn bad_input_names_the_field() {
+        let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25], 2.0);
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig::default()).unwrap();
+        let t = MpcTarget { position: Vector3::new(0.3, 0.0, 1.0), orientation: None };
+        let err = mpc.solve(&arm, &[0.0, f64::NAN], &[0.0, 0.0], &t, &[]).unwrap_err();
+        assert_eq!(err.field(), Some("arm.q[1]"));
+        let err = mpc.solve(&arm, &[0.0], &[0.0, 0.0], &t, &[]).unwrap_err();
+        assert_eq!(err.field(), Some("arm.q"));
+        let many = vec![HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: 0.0 }; 9];
+        let err = mpc.solve(&arm, &[0.0, 0.0], &[0.0, 0.0], &t, &many).unwrap_err();
+        assert_eq!(err.field(), Some("halfspaces"));
+    }
+
+    #[test]
+    fn time_limit_keeps_the_previous_trajectory() {
+        let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
+        let cfg = MpcConfig::default();
+        let mut mpc = UpperBodyMpc::new(&arm, cfg.clone()).unwrap();
+        let t = MpcTarget { position: Vector3::new(0.4, 0.0, 0.85), orientation: None };
+        let q = vec![0.3, -0.6, 0.0];
+        let first = mpc.solve(&arm, &q, &[0.0; 3], &t, &[]).unwrap();
+        // the smallest time limit Clarabel accepts: it stops before converging
+        mpc.set_time_limit(1e-9).unwrap();
+        let second = mpc.solve(&arm, &first.positions[0], &first.velocities[0], &t, &[]).unwrap();
+        assert_eq!(second.status, MpcStatus::KeptPreviousMaxTime);
+        assert_eq!(second.positions[0], first.positions[1]);
+    }
+
+    #[test]
+    fn dls_fallback_converges() {
+        let arm = SerialChain::g1_like(Side::Left, false);
+        let ik = DlsIk::default();
+        let mut q = arm.rest_posture();
+        let target = MpcTarget { position: Vector3::new(0.3, 0.25, 0.0), orientation: None };
+        for _ in 0..200 {
+            q = ik.step(&arm, &q, &target, &[], 0.05).unwrap().0;
+        }
+        let err = (arm.fk(&q).translation.vector - target.position).norm();
+        assert!(err < 5e-3, "error {err}");
+    }
+}

@@ -1,0 +1,522 @@
+//! The pretrained G1 walking policy of unitree_rl_gym, run natively.
+//!
+//! The TorchScript zip (`motion.pt`) stores its tensors as raw little-endian
+//! f32 zip entries `<archive>/data/N` (facts in `reference/g1-protocol.md`):
+//! 0 hidden state h, 1 cell state c, 2 `actor.0.weight` [32, 64], 3 its bias,
+//! 4 `actor.2.weight` [12, 32], 5 its bias, 6 `weight_ih` [256, 47],
+//! 7 `weight_hh` [256, 64], 8 `bias_ih`, 9 `bias_hh`. The network is
+//! LSTM(47 → 64) → Linear(64 → 32) → ELU(α = 1) → Linear(32 → 12), the LSTM
+//! gate order is i, f, g, o. It runs at 50 Hz with 12 leg actions; the
+//! targets are `action × 0.25 + default` tracked by PD gains on the body.
+//!
+//! We never unpickle anything: the tensor order and shapes are fixed facts of
+//! this file, and every entry's byte size is checked before use.
+
+use crate::error::{ExecError, Result, all_finite};
+use crate::gait::{BaseVelocity, GaitId};
+use std::io::Read;
+
+/// Observation length.
+pub const OBS_DIM: usize = 47;
+/// LSTM hidden size.
+pub const HIDDEN: usize = 64;
+/// Width of the MLP's hidden layer.
+pub const MLP_HIDDEN: usize = 32;
+/// Number of leg actions (6 per leg, G1 joint order 0–11).
+pub const ACTIONS: usize = 12;
+/// LSTM input width of the fused gate matrix `[W_ih | W_hh]`.
+pub const FUSED_IN: usize = OBS_DIM + HIDDEN;
+/// Rows of the gate matrices (4 gates × hidden).
+pub const GATES: usize = 4 * HIDDEN;
+
+/// Policy rate, Hz (physics 2 ms × decimation 10).
+pub const POLICY_HZ: f64 = 50.0;
+/// Gait phase period, s.
+pub const PHASE_PERIOD: f64 = 0.8;
+/// Action scale.
+pub const ACTION_SCALE: f64 = 0.25;
+/// Angular velocity scale.
+pub const ANG_VEL_SCALE: f64 = 0.25;
+/// Joint velocity scale.
+pub const DOF_VEL_SCALE: f64 = 0.05;
+/// Command scale (vx, vy, yaw rate).
+pub const CMD_SCALE: [f64; 3] = [2.0, 2.0, 0.25];
+/// Default leg joint angles (left leg then right leg), rad.
+pub const DEFAULT_ANGLES: [f64; ACTIONS] = [
+    -0.1, 0.0, 0.0, 0.3, -0.2, 0.0, -0.1, 0.0, 0.0, 0.3, -0.2, 0.0,
+];
+/// PD stiffness per leg joint, N·m/rad.
+pub const KP: [f64; ACTIONS] = [
+    100.0, 100.0, 100.0, 150.0, 40.0, 40.0, 100.0, 100.0, 100.0, 150.0, 40.0, 40.0,
+];
+/// PD damping per leg joint, N·m·s/rad.
+pub const KD: [f64; ACTIONS] = [2.0, 2.0, 2.0, 4.0, 2.0, 2.0, 2.0, 2.0, 2.0, 4.0, 2.0, 2.0];
+
+/// The raw weights of the policy, row-major as stored.
+#[derive(Clone, PartialEq)]
+pub struct PolicyWeights {
+    /// Initial hidden state stored in the file, [64].
+    pub h0: Vec<f32>,
+    /// Initial cell state stored in the file, [64].
+    pub c0: Vec<f32>,
+    /// `weight_ih`, [256, 47].
+    pub w_ih: Vec<f32>,
+    /// `weight_hh`, [256, 64].
+    pub w_hh: Vec<f32>,
+    /// `bias_ih`, [256].
+    pub b_ih: Vec<f32>,
+    /// `bias_hh`, [256].
+    pub b_hh: Vec<f32>,
+    /// `actor.0.weight`, [32, 64].
+    pub w1: Vec<f32>,
+    /// `actor.0.bias`, [32].
+    pub b1: Vec<f32>,
+    /// `actor.2.weight`, [12, 32].
+    pub w2: Vec<f32>,
+    /// `actor.2.bias`, [12].
+    pub b2: Vec<f32>,
+}
+
+impl std::fmt::Debug for PolicyWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyWeights")
+            .field("lstm", &format_args!("LSTM({OBS_DIM}->{HIDDEN})"))
+            .field("mlp", &format_args!("{HIDDEN}->{MLP_HIDDEN}->ELU->{ACTIONS}"))
+            .finish()
+    }
+}
+
+impl PolicyWeights {
+    /// Reads the weights from the bytes of unitree_rl_gym's `motion.pt`.
+    pub fn from_torchscript_zip(bytes: &[u8]) -> Result<Self> {
+        let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
+            .map_err(|e| ExecError::PolicyFormat(format!("not a zip archive: {e}")))?;
+        // The archive's top-level folder name is the module name; find the
+        // `data/N` entries under it whatever it is called.
+        let mut prefix = None;
+        for i in 0..zip.len() {
+            let entry = zip
+                .by_index(i)
+                .map_err(|e| ExecError::PolicyFormat(format!("entry {i}: {e}")))?;
+            if let Some(p) = entry.name().strip_suffix("data.pkl") {
+                prefix = Some(p.to_owned());
+                break;
+            }
+        }
+        let prefix = prefix
+            .ok_or_else(|| ExecError::PolicyFormat("no data.pkl: not a TorchScript file".into()))?;
+        let mut tensor = |index: usize, len: usize| -> Result<Vec<f32>> {
+            let name = format!("{prefix}data/{index}");
+            let mut entry = zip
+                .by_name(&name)
+                .map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            let mut raw = Vec::with_capacity(len * 4);
+            entry
+                .read_to_end(&mut raw)
+                .map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            if raw.len() != len * 4 {
+                return Err(ExecError::PolicyFormat(format!(
+                    "{name}: {} bytes, expected {} f32 values",
+                    raw.len(),
+                    len
+                )));
+            }
+            let vals: Vec<f32> = raw
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
+                return Err(ExecError::PolicyFormat(format!("{name}[{i}] is not finite")));
+            }
+            Ok(vals)
+        };
+        Ok(Self {
+            h0: tensor(0, HIDDEN)?,
+            c0: tensor(1, HIDDEN)?,
+            w1: tensor(2, MLP_HIDDEN * HIDDEN)?,
+            b1: tensor(3, MLP_HIDDEN)?,
+            w2: tensor(4, ACTIONS * MLP_HIDDEN)?,
+            b2: tensor(5, ACTIONS)?,
+            w_ih: tensor(6, GATES * OBS_DIM)?,
+            w_hh: tensor(7, GATES * HIDDEN)?,
+            b_ih: tensor(8, GATES)?,
+            b_hh: tensor(9, GATES)?,
+        })
+    }
+
+    /// `[W_ih | W_hh]` row-major, [256, 111], the gate matrix acting on `[obs, h]`.
+    pub fn fused_gate_matrix(&self) -> Vec<f32> {
+        let mut w = Vec::with_capacity(GATES * FUSED_IN);
+        for r in 0..GATES {
+            w.extend_from_slice(&self.w_ih[r * OBS_DIM..(r + 1) * OBS_DIM]);
+            w.extend_from_slice(&self.w_hh[r * HIDDEN..(r + 1) * HIDDEN]);
+        }
+        w
+    }
+
+    /// `b_ih + b_hh`, [256].
+    pub fn fused_gate_bias(&self) -> Vec<f32> {
+        self.b_ih.iter().zip(&self.b_hh).map(|(a, b)| a + b).collect()
+    }
+}
+
+/// The recurrent state of the LSTM.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LstmState {
+    /// Hidden state.
+    pub h: [f32; HIDDEN],
+    /// Cell state.
+    pub c: [f32; HIDDEN],
+}
+
+impl LstmState {
+    /// All zeros (what the exporter's `reset_memory` sets).
+    pub fn zeros() -> Self {
+        Self {
+            h: [0.0; HIDDEN],
+            c: [0.0; HIDDEN],
+        }
+    }
+}
+
+/// How a policy is conditioned on the selected gait.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Conditioning {
+    /// The policy declares a gait input and is fed the gait id.
+    GaitInput,
+    /// The policy has no gait input; the gait's command profile shapes its
+    /// velocity command instead.
+    CommandProfile,
+}
+
+/// A 50 Hz leg policy: 47 observations in, 12 actions out, with its own recurrent state.
+pub trait LegPolicy: std::fmt::Debug + Send {
+    /// Whether the policy declares a gait input.
+    fn conditioning(&self) -> Conditioning;
+    /// One step; `gait` is `Some` only for [`Conditioning::GaitInput`] policies.
+    fn step(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]>;
+    /// Zeroes the recurrent state.
+    fn reset(&mut self);
+}
+
+/// Dot product with eight independent accumulators, so the compiler can vectorise it.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ac, ar) = a.split_at(a.len() - a.len() % 8);
+    let (bc, br) = b.split_at(ac.len());
+    for (x, y) in ac.chunks_exact(8).zip(bc.chunks_exact(8)) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (x, y) in ar.iter().zip(br) {
+        s += x * y;
+    }
+    s
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The policy evaluated natively from the raw weights.
+#[derive(Debug, Clone)]
+pub struct NativePolicy {
+    w_gate: Vec<f32>,
+    b_gate: Vec<f32>,
+    w1: Vec<f32>,
+    b1: Vec<f32>,
+    w2: Vec<f32>,
+    b2: Vec<f32>,
+    initial: LstmState,
+    state: LstmState,
+    x: [f32; FUSED_IN],
+    gates: [f32; GATES],
+}
+
+impl NativePolicy {
+    /// Builds the runtime; the recurrent state starts at the file's stored h, c.
+    pub fn new(w: &PolicyWeights) -> Self {
+        let mut initial = LstmState::zeros();
+        initial.h.copy_from_slice(&w.h0);
+        initial.c.copy_from_slice(&w.c0);
+        Self {
+            w_gate: w.fused_gate_matrix(),
+            b_gate: w.fused_gate_bias(),
+            w1: w.w1.clone(),
+            b1: w.b1.clone(),
+            w2: w.w2.clone(),
+            b2: w.b2.clone(),
+            state: initial.clone(),
+            initial,
+            x: [0.0; FUSED_IN],
+            gates: [0.0; GATES],
+        }
+    }
+
+    /// Loads straight from the TorchScript zip bytes.
+    pub fn from_torchscript_zip(bytes: &[u8]) -> Result<Self> {
+        Ok(Self::new(&PolicyWeights::from_torchscript_zip(bytes)?))
+    }
+
+    /// The current recurrent state.
+    pub fn state(&self) -> &LstmState {
+        &self.state
+    }
+
+    /// Overwrites the recurrent state.
+    pub fn set_state(&mut self, s: LstmState) {
+        self.state = s;
+    }
+
+    /// Restores the state stored in the file.
+    pub fn reset_to_initial(&mut self) {
+        self.state = self.initial.clone();
+    }
+
+    /// One step of the network.
+    pub fn forward(&mut self, obs: &[f32; OBS_DIM]) -> [f32; ACTIONS] {
+        self.x[..OBS_DIM].copy_from_slice(obs);
+        self.x[OBS_DIM..].copy_from_slice(&self.state.h);
+        for (r, g) in self.gates.iter_mut().enumerate() {
+            *g = dot(&self.w_gate[r * FUSED_IN..(r + 1) * FUSED_IN], &self.x) + self.b_gate[r];
+        }
+        for j in 0..HIDDEN {
+            let i = sigmoid(self.gates[j]);
+            let f = sigmoid(self.gates[HIDDEN + j]);
+            let g = self.gates[2 * HIDDEN + j].tanh();
+            let o = sigmoid(self.gates[3 * HIDDEN + j]);
+            let c = f * self.state.c[j] + i * g;
+            self.state.c[j] = c;
+            self.state.h[j] = o * c.tanh();
+        }
+        let mut z = [0.0f32; MLP_HIDDEN];
+        for (r, zr) in z.iter_mut().enumerate() {
+            let v = dot(&self.w1[r * HIDDEN..(r + 1) * HIDDEN], &self.state.h) + self.b1[r];
+            *zr = if v > 0.0 { v } else { v.exp_m1() };
+        }
+        let mut out = [0.0f32; ACTIONS];
+        for (r, o) in out.iter_mut().enumerate() {
+            *o = dot(&self.w2[r * MLP_HIDDEN..(r + 1) * MLP_HIDDEN], &z) + self.b2[r];
+        }
+        out
+    }
+}
+
+impl LegPolicy for NativePolicy {
+    fn conditioning(&self) -> Conditioning {
+        Conditioning::CommandProfile
+    }
+    fn step(&mut self, obs: &[f32; OBS_DIM], _gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
+        Ok(self.forward(obs))
+    }
+    fn reset(&mut self) {
+        self.state = LstmState::zeros();
+    }
+}
+
+/// Proprioception the observation is built from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LegProprio {
+    /// Pelvis angular velocity (IMU gyro), rad/s, body frame.
+    pub gyro: [f64; 3],
+    /// Pelvis orientation quaternion (w, x, y, z).
+    pub quat_wxyz: [f64; 4],
+    /// Leg joint positions, G1 order 0–11, rad.
+    pub q: [f64; ACTIONS],
+    /// Leg joint velocities, rad/s.
+    pub dq: [f64; ACTIONS],
+}
+
+/// Gravity `(0, 0, -1)` expressed in the body frame of the `(w, x, y, z)` quaternion.
+pub fn projected_gravity(quat_wxyz: [f64; 4]) -> [f64; 3] {
+    let [w, x, y, z] = quat_wxyz;
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    let g = q.inverse_transform_vector(&nalgebra::Vector3::new(0.0, 0.0, -1.0));
+    [g.x, g.y, g.z]
+}
+
+/// Builds the 47-value observation exactly as the policy was trained:
+/// `[0:3]` gyro × 0.25, `[3:6]` projected gravity, `[6:9]` command × (2, 2, 0.25),
+/// `[9:21]` q − default, `[21:33]` dq × 0.05, `[33:45]` previous action,
+/// `[45:47]` sin and cos of 2π·phase with phase = (t mod 0.8) / 0.8.
+///
+/// Non-finite inputs are rejected naming the field (`proprio.q[3]`, …).
+pub fn build_observation(
+    proprio: &LegProprio,
+    command: BaseVelocity,
+    last_action: &[f32; ACTIONS],
+    t: f64,
+) -> Result<[f32; OBS_DIM]> {
+    all_finite("proprio.gyro", &proprio.gyro)?;
+    all_finite("proprio.quat_wxyz", &proprio.quat_wxyz)?;
+    all_finite("proprio.q", &proprio.q)?;
+    all_finite("proprio.dq", &proprio.dq)?;
+    all_finite("command", &[command.vx, command.vy, command.wz])?;
+    crate::error::finite("t", t)?;
+    let norm = proprio.quat_wxyz.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if norm < 1e-6 {
+        return Err(ExecError::invalid("proprio.quat_wxyz", "zero quaternion"));
+    }
+    if let Some(i) = last_action.iter().position(|v| !v.is_finite()) {
+        return Err(ExecError::invalid(format!("last_action[{i}]"), "must be finite"));
+    }
+    let mut o = [0.0f32; OBS_DIM];
+    for k in 0..3 {
+        o[k] = (proprio.gyro[k] * ANG_VEL_SCALE) as f32;
+    }
+    let g = projected_gravity(proprio.quat_wxyz);
+    for k in 0..3 {
+        o[3 + k] = g[k] as f32;
+    }
+    let cmd = [command.vx, command.vy, command.wz];
+    for k in 0..3 {
+        o[6 + k] = (cmd[k] * CMD_SCALE[k]) as f32;
+    }
+    for j in 0..ACTIONS {
+        o[9 + j] = (proprio.q[j] - DEFAULT_ANGLES[j]) as f32;
+        o[21 + j] = (proprio.dq[j] * DOF_VEL_SCALE) as f32;
+        o[33 + j] = last_action[j];
+    }
+    let phase = t.rem_euclid(PHASE_PERIOD) / PHASE_PERIOD;
+    let a = 2.0 * std::f64::consts::PI * phase;
+    o[45] = a.sin() as f32;
+    o[46] = a.cos() as f32;
+    Ok(o)
+}
+
+/// Leg joint targets for the body's PD loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LegTargets {
+    /// Target positions, rad, G1 order 0–11.
+    pub q: [f64; ACTIONS],
+    /// Stiffness, N·m/rad.
+    pub kp: [f64; ACTIONS],
+    /// Damping, N·m·s/rad.
+    pub kd: [f64; ACTIONS],
+    /// The raw policy action (fed back in the next observation).
+    pub action: [f32; ACTIONS],
+}
+
+/// Runs a [`LegPolicy`] at 50 Hz: builds the observation, conditions the
+/// policy on the gait (its id or its command profile), and turns actions
+/// into PD targets.
+#[derive(Debug)]
+pub struct WalkingController<P: LegPolicy> {
+    policy: P,
+    last_action: [f32; ACTIONS],
+}
+
+impl<P: LegPolicy> WalkingController<P> {
+    /// Wraps a policy.
+    pub fn new(policy: P) -> Self {
+        Self {
+            policy,
+            last_action: [0.0; ACTIONS],
+        }
+    }
+
+    /// The wrapped policy.
+    pub fn policy(&self) -> &P {
+        &self.policy
+    }
+
+    /// Zeroes the recurrent state and the previous action.
+    pub fn reset(&mut self) {
+        self.policy.reset();
+        self.last_action = [0.0; ACTIONS];
+    }
+
+    /// One 50 Hz step at observation time `t` (seconds).
+    pub fn step(
+        &mut self,
+        proprio: &LegProprio,
+        gait: GaitId,
+        command: BaseVelocity,
+        t: f64,
+    ) -> Result<LegTargets> {
+        let (cmd, gait_in) = match self.policy.conditioning() {
+            Conditioning::GaitInput => (command, Some(gait)),
+            Conditioning::CommandProfile => (gait.profile().clamp(command), None),
+        };
+        let obs = build_observation(proprio, cmd, &self.last_action, t)?;
+        let action = self.policy.step(&obs, gait_in)?;
+        if let Some(i) = action.iter().position(|v| !v.is_finite()) {
+            return Err(ExecError::Onnx(format!("policy produced non-finite action[{i}]")));
+        }
+        self.last_action = action;
+        let mut q = [0.0; ACTIONS];
+        for j in 0..ACTIONS {
+            q[j] = f64::from(action[j]) * ACTION_SCALE + DEFAULT_ANGLES[j];
+        }
+        Ok(LegTargets {
+            q,
+            kp: KP,
+            kd: KD,
+            action,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projected_gravity_of_identity_and_tilt() {
+        assert_eq!(projected_gravity([1.0, 0.0, 0.0, 0.0]), [0.0, 0.0, -1.0]);
+        // 90° pitch about y: gravity moves onto body x.
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        let g = projected_gravity([s, 0.0, s, 0.0]);
+        assert!((g[0] - 1.0).abs() < 1e-12 && g[2].abs() < 1e-12, "{g:?}");
+        // matches unitree's closed form for an arbitrary quaternion
+        let (w, x, y, z) = (0.9, 0.1, -0.3, 0.2);
+        let n = f64::sqrt(w * w + x * x + y * y + z * z);
+        let (w, x, y, z) = (w / n, x / n, y / n, z / n);
+        let g = projected_gravity([w, x, y, z]);
+        let closed = [
+            2.0 * (-z * x + w * y),
+            -2.0 * (z * y + w * x),
+            1.0 - 2.0 * (w * w + z * z),
+        ];
+        for k in 0..3 {
+            assert!((g[k] - closed[k]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn observation_layout() {
+        let p = LegProprio {
+            gyro: [0.4, -0.8, 1.2],
+            quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+            q: DEFAULT_ANGLES,
+            dq: [2.0; ACTIONS],
+        };
+        let cmd = BaseVelocity { vx: 0.5, vy: -0.1, wz: 0.4 };
+        let last = [0.5f32; ACTIONS];
+        let o = build_observation(&p, cmd, &last, 0.2).unwrap();
+        assert_eq!(&o[0..3], &[0.1, -0.2, 0.3]);
+        assert_eq!(&o[3..6], &[0.0, 0.0, -1.0]);
+        assert_eq!(&o[6..9], &[1.0, -0.2, 0.1]);
+        assert!(o[9..21].iter().all(|v| *v == 0.0));
+        assert!(o[21..33].iter().all(|v| (*v - 0.1).abs() < 1e-7));
+        assert!(o[33..45].iter().all(|v| *v == 0.5));
+        // t = 0.2 → phase 0.25 → sin 1, cos 0
+        assert!((o[45] - 1.0).abs() < 1e-6 && o[46].abs() < 1e-6);
+        let mut bad = p.clone();
+        bad.q[3] = f64::NAN;
+        let err = build_observation(&bad, cmd, &last, 0.0).unwrap_err();
+        assert_eq!(err.field(), Some("proprio.q[3]"));
+    }
+
+    #[test]
+    fn rejects_what_is_not_the_policy_file() {
+        assert!(matches!(
+            PolicyWeights::from_torchscript_zip(b"not a zip"),
+            Err(ExecError::PolicyFormat(_))
+        ));
+    }
+}

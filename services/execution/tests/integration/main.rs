@@ -1,0 +1,4 @@
+//! The integration tests of cybo-execution (one binary).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod policy;
