@@ -1,1 +1,1 @@
-//! Contract tests live in tests/.
+//! Contract tests live in `tests/contract.rs` (one binary, one module per service).

@@ -1,0 +1,11 @@
+//! The `cybo` command as a library, so tests drive the same code:
+//! - [`cli`]: the clap command tree (`up`, `serve`, `validate`, `schema`;
+//!   later issues add `run`, `plan`, `bench`, `sim`);
+//! - [`up`]: the in-process starter of all six services;
+//! - [`services`]: the six services behind one enum;
+//! - [`validate`]: plan validation with error paths and exit codes.
+
+pub mod cli;
+pub mod services;
+pub mod up;
+pub mod validate;

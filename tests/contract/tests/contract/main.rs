@@ -1,0 +1,14 @@
+//! Contract tests: each module starts one service's real gRPC server on
+//! `127.0.0.1:0` (bound before the server starts, so no readiness sleeps)
+//! and checks health, reflection and every RPC's current contract.
+
+mod support;
+
+mod agent;
+mod bridge;
+mod execution;
+mod grounding;
+mod planner;
+mod runtime;
+mod supervisor;
+mod up;
