@@ -6,6 +6,8 @@
 //! what is missing; the loop, the task store and the HTTP/JSON API arrive
 //! with issue 8.
 
+pub mod episode;
+
 use cybo_proto::v1::agent_service_server::{AgentService, AgentServiceServer};
 use cybo_proto::v1::{
     CancelTaskRequest, CancelTaskResponse, GetTaskRequest, ListTasksRequest, ListTasksResponse, SubmitTaskRequest,

@@ -1,0 +1,1007 @@
+//! The closed loop of one task (paper §III-D, Fig. 1): plan → for each
+//! subtask, tick by tick in observation time: observe → ground → supervise →
+//! execute → step the body; on failure the subtask's failure handlers, then a
+//! retry within `max_retry`, then `Replan` with the feedback record F_t,
+//! keeping completed subtasks.
+//!
+//! The loop talks to the other five services through their gRPC clients
+//! only ([`Clients`]); it never reads the wall clock for decisions — elapsed
+//! time is the difference of observation stamps.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use cybo_model::{Plan, RecoveryAction, Subtask, SubtaskType, Trigger};
+use cybo_proto::v1 as pb;
+use pb::bridge_service_client::BridgeServiceClient;
+use pb::execution_service_client::ExecutionServiceClient;
+use pb::grounding_service_client::GroundingServiceClient;
+use pb::planner_service_client::PlannerServiceClient;
+use pb::supervisor_service_client::SupervisorServiceClient;
+use tonic::transport::Channel;
+
+/// Largest gRPC message the loop accepts (RGB-D frames are several MiB).
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// Why a task could not run to an outcome.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    /// A service answered with an error.
+    #[error("{service}.{rpc} failed: {code:?}: {message}")]
+    Upstream {
+        service: &'static str,
+        rpc: &'static str,
+        code: tonic::Code,
+        message: String,
+    },
+    /// A service could not be reached.
+    #[error("cannot connect to the {service} at {endpoint}: {source}")]
+    Connect {
+        service: &'static str,
+        endpoint: String,
+        source: tonic::transport::Error,
+    },
+    /// A service answered without a field the loop needs.
+    #[error("{service}.{rpc} answered without `{field}`")]
+    Missing {
+        service: &'static str,
+        rpc: &'static str,
+        field: &'static str,
+    },
+    /// The planner returned a plan that does not validate.
+    #[error("the planner returned an invalid plan: {0}")]
+    InvalidPlan(cybo_model::ValidationErrors),
+}
+
+fn upstream(service: &'static str, rpc: &'static str) -> impl FnOnce(tonic::Status) -> EpisodeError {
+    move |s| EpisodeError::Upstream {
+        service,
+        rpc,
+        code: s.code(),
+        message: s.message().to_owned(),
+    }
+}
+
+/// Addresses of the five services the loop drives.
+#[derive(Debug, Clone)]
+pub struct Endpoints {
+    pub planner: String,
+    pub grounding: String,
+    pub supervisor: String,
+    pub execution: String,
+    pub bridge: String,
+}
+
+/// gRPC clients of the five services.
+#[derive(Debug, Clone)]
+pub struct Clients {
+    pub planner: PlannerServiceClient<Channel>,
+    pub grounding: GroundingServiceClient<Channel>,
+    pub supervisor: SupervisorServiceClient<Channel>,
+    pub execution: ExecutionServiceClient<Channel>,
+    pub bridge: BridgeServiceClient<Channel>,
+}
+
+async fn channel(service: &'static str, endpoint: &str) -> Result<Channel, EpisodeError> {
+    let uri = if endpoint.contains("://") {
+        endpoint.to_owned()
+    } else {
+        format!("http://{endpoint}")
+    };
+    let connect_err = |source| EpisodeError::Connect {
+        service,
+        endpoint: endpoint.to_owned(),
+        source,
+    };
+    Channel::from_shared(uri)
+        .map_err(|e| EpisodeError::Upstream {
+            service,
+            rpc: "connect",
+            code: tonic::Code::InvalidArgument,
+            message: format!("bad endpoint {endpoint:?}: {e}"),
+        })?
+        .tcp_nodelay(true)
+        .connect()
+        .await
+        .map_err(connect_err)
+}
+
+impl Clients {
+    /// Connects to every service.
+    pub async fn connect(e: &Endpoints) -> Result<Self, EpisodeError> {
+        let max = MAX_MESSAGE_BYTES;
+        Ok(Clients {
+            planner: PlannerServiceClient::new(channel("planner", &e.planner).await?)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            grounding: GroundingServiceClient::new(channel("grounding", &e.grounding).await?)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            supervisor: SupervisorServiceClient::new(channel("supervisor", &e.supervisor).await?)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            execution: ExecutionServiceClient::new(channel("execution", &e.execution).await?)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            bridge: BridgeServiceClient::new(channel("bridge", &e.bridge).await?)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+        })
+    }
+}
+
+/// Settings of one episode, including the paper's ablations.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeOptions {
+    /// A subtask ends when execution reports its primitive complete; no
+    /// stable-frame checks, no recovery (the paper's "W/O Supervisor").
+    pub no_supervisor: bool,
+    /// Overrides every predicate's `stable_frames` (e.g. 1).
+    pub stable_frames: Option<u32>,
+    /// Failures beyond the retry budget end the task instead of replanning.
+    pub no_replan: bool,
+    /// Simulation: scene to reset the body to (None: leave the body as is).
+    pub scene: Option<String>,
+    pub seed: u64,
+    /// Observation time per tick, seconds (10 Hz by default).
+    pub tick_sec: f64,
+    /// Replans allowed per task.
+    pub max_replans: u32,
+    /// Observation-time cap for the whole task, seconds.
+    pub max_task_sec: f64,
+    /// Consecutive uncertain ticks before the entities are re-grounded.
+    pub reground_after_uncertain: u32,
+    /// Ticks to hold still for a re-observation.
+    pub reobserve_ticks: u32,
+    /// Phrases looked for before planning, to tell the planner what is
+    /// around (the scene summary).
+    pub survey_phrases: Vec<String>,
+}
+
+impl Default for EpisodeOptions {
+    fn default() -> Self {
+        EpisodeOptions {
+            no_supervisor: false,
+            stable_frames: None,
+            no_replan: false,
+            scene: None,
+            seed: 0,
+            tick_sec: 0.1,
+            max_replans: 3,
+            max_task_sec: 900.0,
+            reground_after_uncertain: 10,
+            reobserve_ticks: 3,
+            survey_phrases: ["table", "desk", "counter", "shelf", "container", "person", "object"]
+                .into_iter()
+                .map(str::to_owned)
+                .collect(),
+        }
+    }
+}
+
+/// How an episode ended, with its bookkeeping.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeReport {
+    /// The agent believes every subtask is done.
+    pub agent_success: bool,
+    /// The task was cancelled.
+    pub cancelled: bool,
+    pub outcome: String,
+    /// The body's ground truth at the end (simulation only).
+    pub ground_truth: Option<pb::GroundTruthResponse>,
+    pub revisions: Vec<pb::PlanRevision>,
+    pub subtasks: Vec<pb::SubtaskProgress>,
+    pub retries: u32,
+    pub replans: u32,
+    pub recoveries: u32,
+    pub ticks: u64,
+    pub task_sec: f64,
+    pub last_verdict: Option<pb::Verdict>,
+}
+
+impl EpisodeReport {
+    /// Success as the ground truth says (falls back to the agent's belief
+    /// on a body without ground truth).
+    pub fn success(&self) -> bool {
+        match &self.ground_truth {
+            Some(gt) => gt.goal_satisfied,
+            None => self.agent_success,
+        }
+    }
+
+    /// The agent declared success while the ground truth disagrees.
+    pub fn premature_done(&self) -> bool {
+        self.agent_success && self.ground_truth.as_ref().is_some_and(|g| !g.goal_satisfied)
+    }
+}
+
+/// What the loop reports as it goes.
+pub trait EventSink: Send {
+    fn emit(&mut self, event: pb::TaskEvent);
+}
+
+impl<F: FnMut(pb::TaskEvent) + Send> EventSink for F {
+    fn emit(&mut self, event: pb::TaskEvent) {
+        self(event)
+    }
+}
+
+/// Tells the loop to stop; checked every tick.
+pub trait CancelFlag: Send + Sync {
+    fn cancelled(&self) -> bool;
+}
+
+impl CancelFlag for std::sync::atomic::AtomicBool {
+    fn cancelled(&self) -> bool {
+        self.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+/// How one attempt at a subtask ended.
+enum SubtaskEnd {
+    Done,
+    Failed(Box<pb::Feedback>),
+    Cancelled,
+    OutOfTime,
+}
+
+fn stamp_sec(s: Option<&pb::Stamp>) -> f64 {
+    s.map(|s| s.nanos as f64 * 1e-9).unwrap_or(0.0)
+}
+
+/// One task's loop state.
+struct Episode<'a> {
+    clients: &'a mut Clients,
+    opts: &'a EpisodeOptions,
+    task_id: String,
+    sink: &'a mut dyn EventSink,
+    cancel: &'a dyn CancelFlag,
+    seq: u64,
+    report: EpisodeReport,
+    start_sec: Option<f64>,
+    now_sec: f64,
+    completed: BTreeSet<u32>,
+    retries: BTreeMap<u32, u32>,
+    revision: u32,
+    scene: pb::SceneSummary,
+    last_image: Option<pb::Image>,
+}
+
+impl Episode<'_> {
+    fn emit(&mut self, kind: pb::TaskEventKind, message: impl Into<String>, fill: impl FnOnce(&mut pb::TaskEvent)) {
+        self.seq += 1;
+        let mut ev = pb::TaskEvent {
+            task_id: self.task_id.clone(),
+            seq: self.seq,
+            stamp: Some(pb::Stamp {
+                nanos: (self.now_sec * 1e9) as i64,
+            }),
+            kind: kind as i32,
+            message: message.into(),
+            ..Default::default()
+        };
+        fill(&mut ev);
+        self.sink.emit(ev);
+    }
+
+    fn elapsed(&self) -> f64 {
+        self.now_sec - self.start_sec.unwrap_or(self.now_sec)
+    }
+
+    async fn observe(&mut self) -> Result<pb::Observation, EpisodeError> {
+        let obs = self
+            .clients
+            .bridge
+            .observe(pb::ObserveRequest { state_only: false })
+            .await
+            .map_err(upstream("bridge", "Observe"))?
+            .into_inner();
+        self.now_sec = stamp_sec(obs.stamp.as_ref());
+        if self.start_sec.is_none() {
+            self.start_sec = Some(self.now_sec);
+        }
+        Ok(obs)
+    }
+
+    async fn ground(
+        &mut self,
+        obs: &pb::Observation,
+        queries: &[pb::EntityQuery],
+    ) -> Result<pb::GroundResponse, EpisodeError> {
+        let resp = self
+            .clients
+            .grounding
+            .ground(pb::GroundRequest {
+                session_id: self.task_id.clone(),
+                observation: Some(obs.clone()),
+                queries: queries.to_vec(),
+            })
+            .await
+            .map_err(upstream("grounding", "Ground"))?
+            .into_inner();
+        if let Some(ws) = &resp.workspace {
+            self.remember(ws);
+        }
+        Ok(resp)
+    }
+
+    /// Adds what was grounded to the scene summary the planner sees.
+    fn remember(&mut self, ws: &pb::WorkspaceState) {
+        for o in &ws.objects {
+            if !o.visible || o.confidence <= 0.0 {
+                continue;
+            }
+            let support = support_of(o, ws);
+            let container = is_container(&o.category);
+            match self.scene.entities.iter_mut().find(|e| e.r#ref == o.r#ref) {
+                Some(e) => {
+                    if support.is_some() {
+                        e.support = support;
+                    }
+                }
+                None => self.scene.entities.push(pb::SceneEntity {
+                    r#ref: o.r#ref.clone(),
+                    category: o.category.clone(),
+                    phrases: vec![o.phrase.clone()],
+                    support,
+                    container,
+                }),
+            }
+        }
+    }
+
+    async fn step_body(&mut self, command: pb::BodyCommand) -> Result<pb::StepBodyResponse, EpisodeError> {
+        let resp = self
+            .clients
+            .bridge
+            .step(pb::StepBodyRequest {
+                command: Some(command),
+                dt: self.opts.tick_sec,
+            })
+            .await
+            .map_err(upstream("bridge", "Step"))?
+            .into_inner();
+        self.report.ticks += 1;
+        self.now_sec = stamp_sec(resp.stamp.as_ref()).max(self.now_sec);
+        Ok(resp)
+    }
+
+    /// A command that keeps the body still (base stopped, arms held).
+    async fn hold_command(&mut self, reason: &str) -> Result<pb::BodyCommand, EpisodeError> {
+        let resp = self
+            .clients
+            .execution
+            .halt(pb::HaltRequest {
+                session_id: self.task_id.clone(),
+                reason: reason.to_owned(),
+            })
+            .await
+            .map_err(upstream("execution", "Halt"))?
+            .into_inner();
+        Ok(resp.command.unwrap_or_default())
+    }
+
+    async fn hold_for(&mut self, ticks: u32, reason: &str) -> Result<(), EpisodeError> {
+        for _ in 0..ticks {
+            let cmd = self.hold_command(reason).await?;
+            self.step_body(cmd).await?;
+        }
+        Ok(())
+    }
+
+    async fn survey(&mut self) -> Result<(), EpisodeError> {
+        let obs = self.observe().await?;
+        self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
+        let queries: Vec<pb::EntityQuery> = self
+            .opts
+            .survey_phrases
+            .iter()
+            .map(|p| pb::EntityQuery {
+                phrase: p.clone(),
+                role: pb::EntityRole::Predicate as i32,
+                ..Default::default()
+            })
+            .collect();
+        self.ground(&obs, &queries).await?;
+        Ok(())
+    }
+
+    fn add_revision(&mut self, plan: &Plan, reason: String) {
+        self.revision += 1;
+        let rev = pb::PlanRevision {
+            revision: self.revision,
+            plan: Some(pb::Plan::from(plan)),
+            reason: reason.clone(),
+        };
+        self.report.revisions.push(rev.clone());
+        for st in &plan.subtasks {
+            if !self.report.subtasks.iter().any(|s| s.subtask_id == st.subtask_id) {
+                self.report.subtasks.push(pb::SubtaskProgress {
+                    subtask_id: st.subtask_id,
+                    name: st.name.clone(),
+                    status: pb::SubtaskStatus::Unspecified as i32,
+                    retries: 0,
+                    revision: self.revision,
+                });
+            }
+        }
+        self.emit(pb::TaskEventKind::Plan, reason, |e| e.plan = Some(rev));
+    }
+
+    fn set_status(&mut self, st: &Subtask, status: pb::SubtaskStatus) {
+        let retries = self.retries.get(&st.subtask_id).copied().unwrap_or(0);
+        let revision = self.revision;
+        let progress = match self.report.subtasks.iter_mut().find(|s| s.subtask_id == st.subtask_id) {
+            Some(p) => {
+                p.status = status as i32;
+                p.retries = retries;
+                p.clone()
+            }
+            None => {
+                let p = pb::SubtaskProgress {
+                    subtask_id: st.subtask_id,
+                    name: st.name.clone(),
+                    status: status as i32,
+                    retries,
+                    revision,
+                };
+                self.report.subtasks.push(p.clone());
+                p
+            }
+        };
+        let msg = format!("subtask {} ({}): {}", st.subtask_id, st.name, status.as_str_name());
+        self.emit(pb::TaskEventKind::Subtask, msg, |e| e.subtask = Some(progress));
+    }
+
+    /// Runs one attempt at a subtask until done, failed, cancelled or out of time.
+    async fn attempt(&mut self, st: &Subtask) -> Result<SubtaskEnd, EpisodeError> {
+        let wire = pb::Subtask::from(st);
+        let queries = entity_queries(st);
+        self.clients
+            .supervisor
+            .reset(pb::ResetSupervisorRequest {
+                session_id: self.task_id.clone(),
+                subtask_id: Some(st.subtask_id),
+            })
+            .await
+            .map_err(upstream("supervisor", "Reset"))?;
+
+        let obs = self.observe().await?;
+        let g = self.ground(&obs, &queries).await?;
+        self.clients
+            .execution
+            .begin(pb::BeginRequest {
+                session_id: self.task_id.clone(),
+                subtask: Some(wire.clone()),
+                handle: g.target.clone(),
+                workspace: g.workspace.clone(),
+                robot: obs.robot.clone(),
+            })
+            .await
+            .map_err(upstream("execution", "Begin"))?;
+        let begun_at = self.now_sec;
+        let mut uncertain_ticks = 0u32;
+        let mut last_status = pb::SubtaskStatus::Unspecified;
+        let mut last_failing: Vec<String> = Vec::new();
+        let mut obs = obs;
+        let mut g = g;
+        let mut first = true;
+        loop {
+            if self.cancel.cancelled() {
+                return Ok(SubtaskEnd::Cancelled);
+            }
+            if self.elapsed() > self.opts.max_task_sec {
+                return Ok(SubtaskEnd::OutOfTime);
+            }
+            if !first {
+                obs = self.observe().await?;
+                g = self.ground(&obs, &queries).await?;
+            }
+            first = false;
+            let verdict = if self.opts.no_supervisor {
+                None
+            } else {
+                let resp = self
+                    .clients
+                    .supervisor
+                    .evaluate(pb::EvaluateRequest {
+                        session_id: self.task_id.clone(),
+                        subtask: Some(wire.clone()),
+                        workspace: g.workspace.clone(),
+                        robot: obs.robot.clone(),
+                    })
+                    .await
+                    .map_err(upstream("supervisor", "Evaluate"))?
+                    .into_inner();
+                let v = resp.verdict.ok_or(EpisodeError::Missing {
+                    service: "supervisor",
+                    rpc: "Evaluate",
+                    field: "verdict",
+                })?;
+                let status = pb::SubtaskStatus::try_from(v.status).unwrap_or(pb::SubtaskStatus::Unspecified);
+                let failing: Vec<String> =
+                    v.predicates.iter().filter(|p| !p.satisfied).map(|p| p.path.clone()).collect();
+                if status != last_status || failing != last_failing {
+                    let msg = verdict_line(st, &v);
+                    let ev_verdict = v.clone();
+                    self.emit(pb::TaskEventKind::Verdict, msg, |e| e.verdict = Some(ev_verdict));
+                    last_status = status;
+                    last_failing = failing;
+                }
+                self.report.last_verdict = Some(v.clone());
+                match status {
+                    pb::SubtaskStatus::Done => return Ok(SubtaskEnd::Done),
+                    pb::SubtaskStatus::Failed => {
+                        let fb = resp.feedback.unwrap_or_else(|| feedback_from(&wire, &v));
+                        return Ok(SubtaskEnd::Failed(Box::new(fb)));
+                    }
+                    _ => {}
+                }
+                if v.uncertain && v.reobserve {
+                    uncertain_ticks += 1;
+                    if uncertain_ticks >= self.opts.reground_after_uncertain {
+                        self.report.recoveries += 1;
+                        let refs = st.entity_refs();
+                        self.emit(
+                            pb::TaskEventKind::Recovery,
+                            format!("re-ground {} after {uncertain_ticks} uncertain ticks", refs.join(", ")),
+                            |_| {},
+                        );
+                        self.reground(refs).await?;
+                        uncertain_ticks = 0;
+                    }
+                    let cmd = self.hold_command("re-observe").await?;
+                    self.step_body(cmd).await?;
+                    continue;
+                }
+                uncertain_ticks = 0;
+                Some(v)
+            };
+            let step = self
+                .clients
+                .execution
+                .step(pb::StepExecutionRequest {
+                    session_id: self.task_id.clone(),
+                    tick: obs.stamp,
+                    robot: obs.robot.clone(),
+                    workspace: g.workspace.clone(),
+                    handle: g.target.clone(),
+                    verdict: verdict.clone(),
+                })
+                .await
+                .map_err(upstream("execution", "Step"))?
+                .into_inner();
+            if self.opts.no_supervisor {
+                if step.primitive_complete {
+                    return Ok(SubtaskEnd::Done);
+                }
+                let overdue = self.now_sec - begun_at > st.timeout_sec;
+                if step.stuck || overdue {
+                    let v = pb::Verdict {
+                        subtask_id: st.subtask_id,
+                        status: pb::SubtaskStatus::Failed as i32,
+                        reason: if step.stuck {
+                            format!("execution is stuck: {}", step.detail)
+                        } else {
+                            "timeout".to_owned()
+                        },
+                        ..Default::default()
+                    };
+                    return Ok(SubtaskEnd::Failed(Box::new(feedback_from(&wire, &v))));
+                }
+            }
+            let cmd = step.command.unwrap_or_default();
+            self.step_body(cmd).await?;
+        }
+    }
+
+    async fn reground(&mut self, refs: Vec<String>) -> Result<(), EpisodeError> {
+        self.clients
+            .grounding
+            .reset(pb::ResetGroundingRequest {
+                session_id: self.task_id.clone(),
+                refs,
+            })
+            .await
+            .map_err(upstream("grounding", "Reset"))?;
+        Ok(())
+    }
+
+    /// Applies the subtask's failure handlers that match the feedback.
+    /// Returns `true` when one asks for a replan.
+    async fn recover(&mut self, st: &Subtask, fb: &pb::Feedback, plan: &mut Plan) -> Result<bool, EpisodeError> {
+        let status = pb::SubtaskStatus::try_from(fb.status).unwrap_or(pb::SubtaskStatus::Failed);
+        let failing: Vec<&str> =
+            fb.failing.iter().filter_map(|f| f.predicate.as_ref()).map(|p| p.key.as_str()).collect();
+        let mut wants_replan = false;
+        for h in &st.failure_handlers {
+            let trigger_ok = match h.on {
+                Trigger::Any => true,
+                Trigger::Blocked => status == pb::SubtaskStatus::Blocked,
+                Trigger::Failed => status == pb::SubtaskStatus::Failed,
+                Trigger::Uncertain => fb.uncertain,
+            };
+            let key_ok = h.predicate.is_none_or(|k| failing.contains(&k.as_str()));
+            if !(trigger_ok && key_ok) {
+                continue;
+            }
+            self.report.recoveries += 1;
+            let name = format!("{:?}", h.action).to_uppercase();
+            self.emit(pb::TaskEventKind::Recovery, format!("subtask {}: {name}", st.subtask_id), |_| {});
+            match h.action {
+                RecoveryAction::Reobserve => {
+                    let ticks = self.opts.reobserve_ticks;
+                    self.hold_for(ticks, "re-observe").await?;
+                }
+                RecoveryAction::Reground => self.reground(st.entity_refs()).await?,
+                RecoveryAction::Reposition => insert_reposition(plan, st),
+                RecoveryAction::Adapt | RecoveryAction::Retry => {}
+                RecoveryAction::Replan => wants_replan = true,
+            }
+        }
+        Ok(wants_replan)
+    }
+
+    async fn replan(&mut self, plan: &Plan, fb: pb::Feedback) -> Result<Plan, EpisodeError> {
+        let resp = self
+            .clients
+            .planner
+            .replan(pb::ReplanRequest {
+                plan: Some(pb::Plan::from(plan)),
+                feedback: Some(fb),
+                completed_subtask_ids: self.completed.iter().copied().collect(),
+                scene: Some(self.scene.clone()),
+                image: self.last_image.clone(),
+            })
+            .await
+            .map_err(upstream("planner", "Replan"))?
+            .into_inner();
+        let wire = resp.plan.ok_or(EpisodeError::Missing {
+            service: "planner",
+            rpc: "Replan",
+            field: "plan",
+        })?;
+        let mut new = Plan::try_from(wire).map_err(EpisodeError::InvalidPlan)?;
+        self.apply_overrides(&mut new);
+        self.report.replans += 1;
+        let why = if resp.rationale.is_empty() { "replan".to_owned() } else { format!("replan: {}", resp.rationale) };
+        self.add_revision(&new, why);
+        Ok(new)
+    }
+
+    fn apply_overrides(&self, plan: &mut Plan) {
+        if let Some(n) = self.opts.stable_frames {
+            for st in &mut plan.subtasks {
+                for p in st.preconditions.iter_mut().chain(st.success_conditions.iter_mut()) {
+                    p.stable_frames = n;
+                }
+            }
+        }
+    }
+
+    async fn run(&mut self, instruction: &str) -> Result<(), EpisodeError> {
+        self.emit(pb::TaskEventKind::State, "planning", |e| e.state = pb::TaskState::Planning as i32);
+        self.survey().await?;
+        let resp = self
+            .clients
+            .planner
+            .plan(pb::PlanRequest {
+                instruction: instruction.to_owned(),
+                image: self.last_image.clone(),
+                scene: Some(self.scene.clone()),
+                task_id: self.task_id.clone(),
+            })
+            .await
+            .map_err(upstream("planner", "Plan"))?
+            .into_inner();
+        let wire = resp.plan.ok_or(EpisodeError::Missing {
+            service: "planner",
+            rpc: "Plan",
+            field: "plan",
+        })?;
+        let mut plan = Plan::try_from(wire).map_err(EpisodeError::InvalidPlan)?;
+        self.apply_overrides(&mut plan);
+        self.add_revision(&plan, format!("initial plan ({} backend)", resp.backend));
+        self.emit(pb::TaskEventKind::State, "running", |e| e.state = pb::TaskState::Running as i32);
+
+        'plan: loop {
+            let pending: Vec<Subtask> =
+                plan.subtasks.iter().filter(|s| !self.completed.contains(&s.subtask_id)).cloned().collect();
+            for st in pending {
+                loop {
+                    self.set_status(&st, pb::SubtaskStatus::InProgress);
+                    match self.attempt(&st).await? {
+                        SubtaskEnd::Done => {
+                            self.completed.insert(st.subtask_id);
+                            self.set_status(&st, pb::SubtaskStatus::Done);
+                            break;
+                        }
+                        SubtaskEnd::Cancelled => {
+                            self.report.cancelled = true;
+                            self.report.outcome = "cancelled".to_owned();
+                            return Ok(());
+                        }
+                        SubtaskEnd::OutOfTime => {
+                            self.set_status(&st, pb::SubtaskStatus::Failed);
+                            self.report.outcome =
+                                format!("out of time after {:.1} s of observation time", self.elapsed());
+                            return Ok(());
+                        }
+                        SubtaskEnd::Failed(fb) => {
+                            self.set_status(&st, pb::SubtaskStatus::Failed);
+                            if self.opts.no_supervisor {
+                                // The ablation has no recovery.
+                                self.report.outcome = format!("subtask {} failed (no supervisor, no recovery)", st.subtask_id);
+                                return Ok(());
+                            }
+                            let before = plan.subtasks.len();
+                            let wants_replan = self.recover(&st, &fb, &mut plan).await?;
+                            if plan.subtasks.len() != before {
+                                // A reposition subtask was inserted before this one.
+                                let p = plan.clone();
+                                self.add_revision(&p, format!("reposition before subtask {}", st.subtask_id));
+                                continue 'plan;
+                            }
+                            let used = self.retries.entry(st.subtask_id).or_insert(0);
+                            if !wants_replan && *used < st.max_retry {
+                                *used += 1;
+                                self.report.retries += 1;
+                                let n = *used;
+                                self.emit(
+                                    pb::TaskEventKind::Recovery,
+                                    format!("retry subtask {} ({n}/{})", st.subtask_id, st.max_retry),
+                                    |_| {},
+                                );
+                                continue;
+                            }
+                            if self.opts.no_replan || self.report.replans >= self.opts.max_replans {
+                                self.report.outcome = format!(
+                                    "subtask {} failed after {} retries: {}",
+                                    st.subtask_id,
+                                    self.retries.get(&st.subtask_id).copied().unwrap_or(0),
+                                    failing_summary(&fb)
+                                );
+                                return Ok(());
+                            }
+                            plan = self.replan(&plan, *fb).await?;
+                            continue 'plan;
+                        }
+                    }
+                }
+            }
+            break;
+        }
+        self.report.agent_success = true;
+        self.report.outcome = "every subtask done".to_owned();
+        Ok(())
+    }
+}
+
+/// Runs one task to its outcome. `task_id` also names the sessions the
+/// grounding, supervisor and execution services keep.
+pub async fn run_episode(
+    clients: &mut Clients,
+    task_id: &str,
+    instruction: &str,
+    opts: &EpisodeOptions,
+    sink: &mut dyn EventSink,
+    cancel: &dyn CancelFlag,
+) -> Result<EpisodeReport, EpisodeError> {
+    if let Some(scene) = &opts.scene {
+        clients
+            .bridge
+            .reset(pb::ResetBodyRequest {
+                scene: scene.clone(),
+                seed: opts.seed,
+            })
+            .await
+            .map_err(upstream("bridge", "Reset"))?;
+    }
+    let mut ep = Episode {
+        clients,
+        opts,
+        task_id: task_id.to_owned(),
+        sink,
+        cancel,
+        seq: 0,
+        report: EpisodeReport::default(),
+        start_sec: None,
+        now_sec: 0.0,
+        completed: BTreeSet::new(),
+        retries: BTreeMap::new(),
+        revision: 0,
+        scene: pb::SceneSummary::default(),
+        last_image: None,
+    };
+    let result = ep.run(instruction).await;
+    // Whatever happened, leave the body at rest.
+    if let Ok(cmd) = ep.hold_command("task ended").await {
+        let _ = ep.step_body(cmd).await;
+    }
+    result?;
+    ep.report.task_sec = ep.elapsed();
+    if opts.scene.is_some()
+        && let Ok(gt) = ep.clients.bridge.ground_truth(pb::GroundTruthRequest {}).await
+    {
+        ep.report.ground_truth = Some(gt.into_inner());
+    }
+    let state = if ep.report.cancelled {
+        pb::TaskState::Cancelled
+    } else if ep.report.agent_success {
+        pb::TaskState::Succeeded
+    } else {
+        pb::TaskState::Failed
+    };
+    let outcome = ep.report.outcome.clone();
+    ep.emit(pb::TaskEventKind::State, outcome, |e| e.state = state as i32);
+    Ok(ep.report)
+}
+
+/// The entity queries E_i of a subtask (§III-B): target, destination,
+/// relation references and predicate references.
+pub fn entity_queries(st: &Subtask) -> Vec<pb::EntityQuery> {
+    let mut out: Vec<pb::EntityQuery> = Vec::new();
+    let wire = pb::Subtask::from(st);
+    let target = wire.target.clone().unwrap_or_default();
+    out.push(pb::EntityQuery {
+        r#ref: target.r#ref.clone().unwrap_or_default(),
+        phrase: target.phrase.clone(),
+        category: target.category.clone().filter(|c| c != "unknown"),
+        attributes: target.attributes.clone(),
+        relations: target.relations.clone(),
+        role: pb::EntityRole::Target as i32,
+    });
+    if let Some(d) = &st.destination {
+        out.push(pb::EntityQuery {
+            r#ref: d.r#ref.clone().unwrap_or_default(),
+            phrase: d.phrase.clone(),
+            category: d.category.clone(),
+            role: pb::EntityRole::Destination as i32,
+            ..Default::default()
+        });
+    }
+    let add = |r: &str, phrase: Option<&str>, role: pb::EntityRole, out: &mut Vec<pb::EntityQuery>| {
+        if r.is_empty() || out.iter().any(|q| q.r#ref == r) {
+            return;
+        }
+        let category = cybo_model::validate::groundable_category(r).map(str::to_owned);
+        let phrase = phrase
+            .map(str::to_owned)
+            .or_else(|| category.as_ref().map(|c| c.replace('_', " ")))
+            .unwrap_or_else(|| r.to_owned());
+        out.push(pb::EntityQuery {
+            r#ref: r.to_owned(),
+            phrase,
+            category,
+            role: role as i32,
+            ..Default::default()
+        });
+    };
+    for rel in &st.target.relations {
+        if let Some(r) = &rel.r#ref {
+            add(r, rel.phrase.as_deref(), pb::EntityRole::Relation, &mut out);
+        }
+    }
+    for (_, p) in st.predicates() {
+        for r in p.args.values() {
+            if !cybo_model::predicate::HAND_REFS.contains(&r.as_str()) {
+                add(r, None, pb::EntityRole::Predicate, &mut out);
+            }
+        }
+    }
+    out
+}
+
+/// Inserts a LOCOMOTION subtask that approaches `st`'s target right before it.
+fn insert_reposition(plan: &mut Plan, st: &Subtask) {
+    let Some(pos) = plan.subtasks.iter().position(|s| s.subtask_id == st.subtask_id) else {
+        return;
+    };
+    let id = plan.subtasks.iter().map(|s| s.subtask_id).max().unwrap_or(0) + 1;
+    let mut target = st.target.clone();
+    target.relations.clear();
+    let object = target.r#ref.clone();
+    let mut success = Vec::new();
+    if let Some(object) = object {
+        success.push(cybo_model::Predicate {
+            key: cybo_model::PredicateKey::Reachable,
+            args: [("object".to_owned(), object)].into_iter().collect(),
+            op: cybo_model::Op::Eq,
+            value: cybo_model::PredicateValue::Bool(true),
+            stable_frames: 3,
+            categories: vec![],
+        });
+    }
+    let reposition = Subtask {
+        subtask_id: id,
+        kind: SubtaskType::Locomotion,
+        name: format!("reposition_for_{}", st.subtask_id),
+        target,
+        destination: None,
+        manipulation: Default::default(),
+        locomotion: cybo_model::Locomotion {
+            gait: Some(cybo_model::Gait::Forward),
+            ..Default::default()
+        },
+        preconditions: vec![],
+        success_conditions: success,
+        failure_handlers: vec![],
+        timeout_sec: 30.0,
+        max_retry: 1,
+    };
+    plan.subtasks.insert(pos, reposition);
+}
+
+fn feedback_from(st: &pb::Subtask, v: &pb::Verdict) -> pb::Feedback {
+    pb::Feedback {
+        subtask: Some(st.clone()),
+        status: v.status,
+        failing: v
+            .predicates
+            .iter()
+            .filter(|p| !p.satisfied)
+            .map(|p| pb::FailingPredicate {
+                path: p.path.clone(),
+                predicate: p.predicate.clone(),
+                args: vec![],
+                measure: p.measure,
+                margin: p.margin,
+            })
+            .collect(),
+        diagnostics: v.diagnostics.clone(),
+        uncertain: v.uncertain,
+        stamp: v.stamp,
+        retries: 0,
+    }
+}
+
+fn failing_summary(fb: &pb::Feedback) -> String {
+    let names: Vec<String> = fb
+        .failing
+        .iter()
+        .map(|f| {
+            let key = f.predicate.as_ref().map(|p| p.key.as_str()).unwrap_or("?");
+            match f.measure {
+                Some(m) => format!("{} {key} (phi={m:.3})", f.path),
+                None => format!("{} {key}", f.path),
+            }
+        })
+        .collect();
+    if names.is_empty() { "no failing predicate reported".to_owned() } else { names.join(", ") }
+}
+
+/// One line for a verdict: status and the failing predicates.
+pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
+    let status = pb::SubtaskStatus::try_from(v.status).map(|s| s.as_str_name()).unwrap_or("?");
+    let failing: Vec<String> = v
+        .predicates
+        .iter()
+        .filter(|p| !p.satisfied)
+        .map(|p| {
+            let key = p.predicate.as_ref().map(|p| p.key.as_str()).unwrap_or("?");
+            let m = p.measure.map(|m| format!(" phi={m:.3}{}", if p.unit.is_empty() { String::new() } else { format!(" {}", p.unit) })).unwrap_or_default();
+            format!("{key}{m} [{}/{}]", p.stable_count, p.predicate.as_ref().map(|p| p.stable_frames).unwrap_or(0))
+        })
+        .collect();
+    let mut line = format!("subtask {} {}: {}", st.subtask_id, st.name, status.trim_start_matches("SUBTASK_STATUS_"));
+    if v.uncertain {
+        line.push_str(" (uncertain)");
+    }
+    if !failing.is_empty() {
+        line.push_str(" — failing: ");
+        line.push_str(&failing.join(", "));
+    }
+    line
+}
+
+/// The ref of what `o` rests on, judged from the pairwise relations.
+fn support_of(o: &pb::ObjectState, ws: &pb::WorkspaceState) -> Option<String> {
+    ws.relations
+        .iter()
+        .filter(|r| r.a == o.r#ref && r.footprint_overlap >= 0.5 && r.height_gap.abs() <= 0.05)
+        .min_by(|x, y| x.height_gap.abs().total_cmp(&y.height_gap.abs()))
+        .map(|r| r.b.clone())
+}
+
+fn is_container(category: &str) -> bool {
+    matches!(category, "tray" | "basket" | "bin" | "box" | "container")
+}
