@@ -27,11 +27,13 @@ fn report(result: anyhow::Result<()>) -> ExitCode {
 }
 
 fn run_async<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> anyhow::Result<()> {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the tokio runtime")?
-        .block_on(f)
+    let runtime =
+        tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the tokio runtime")?;
+    let result = runtime.block_on(f);
+    // The servers have drained (or hit their drain timeout) by now; anything
+    // still running is an abandoned connection and must not delay the exit.
+    runtime.shutdown_timeout(std::time::Duration::from_millis(100));
+    result
 }
 
 fn load(args: &ConfigArgs) -> anyhow::Result<Config> {

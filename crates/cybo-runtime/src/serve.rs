@@ -227,3 +227,54 @@ where
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::convert::Infallible;
+    use tower::{Service, ServiceExt, service_fn};
+
+    fn ok() -> http::Response<String> {
+        http::Response::new(String::new())
+    }
+
+    #[tokio::test]
+    async fn a_slow_handler_answers_deadline_exceeded() {
+        let options = ServeOptions { request_timeout: Duration::from_millis(20), ..ServeOptions::default() };
+        let svc = layer(&options).service(service_fn(|_req: Request<String>| async {
+            tokio::time::sleep(Duration::from_secs(30)).await;
+            Ok::<_, Infallible>(ok())
+        }));
+        let status =
+            svc.oneshot(Request::new(String::new())).await.err().and_then(|e| e.downcast::<tonic::Status>().ok());
+        assert_eq!(status.map(|s| s.code()), Some(tonic::Code::DeadlineExceeded));
+    }
+
+    #[tokio::test]
+    async fn requests_get_an_id_and_the_limit_queues_the_rest() -> Result<(), BoxError> {
+        let options = ServeOptions { concurrency_limit: 1, ..ServeOptions::default() };
+        let (release, held) = tokio::sync::oneshot::channel::<()>();
+        let held = std::sync::Arc::new(tokio::sync::Mutex::new(Some(held)));
+        let mut svc = layer(&options).service(service_fn(move |_req: Request<String>| {
+            let held = held.clone();
+            async move {
+                if let Some(rx) = held.lock().await.take() {
+                    let _ = rx.await;
+                }
+                Ok::<_, Infallible>(ok())
+            }
+        }));
+        let mut first = svc.clone();
+        first.ready().await?;
+        let first = tokio::spawn(first.call(Request::new(String::new())));
+        // The only permit is taken: a second request waits for it.
+        let waiting = tokio::time::timeout(Duration::from_millis(50), svc.ready()).await;
+        assert!(waiting.is_err(), "second request must wait for the permit");
+        let _ = release.send(());
+        let response = first.await??;
+        assert!(response.headers().get(REQUEST_ID_HEADER).is_some());
+        let response = svc.ready().await?.call(Request::new(String::new())).await?;
+        assert!(response.headers().get(REQUEST_ID_HEADER).is_some());
+        Ok(())
+    }
+}
