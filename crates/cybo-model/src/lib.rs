@@ -24,6 +24,12 @@ pub use plan::{
 pub use predicate::{KeySpec, Op, Predicate, PredicateKey, PredicateValue, REGISTRY, RoleKind, RoleSpec, ValueKind};
 pub use schema::{plan_json_schema, plan_json_schema_strict};
 pub use validate::{FieldError, ValidationErrors, validate_plan, validate_subtask};
+pub use verdict::{
+    ConditionKind, Diagnostic, FailingPredicate, Feedback, GroundedArg, PredicateResult, SubtaskStatus, Verdict,
+};
+pub use workspace::{
+    Aabb, EffectorState, HandSide, MaskRef, Obb, ObjectState, PairRelation, Pose, Quat, Stamp, Vec3, WorkspaceState,
+};
 
 /// Parses a plan from JSON and validates it. Syntax and type errors name
 /// their JSON path (`subtasks[0].preconditions[0].op`); then every
