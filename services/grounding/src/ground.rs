@@ -1,0 +1,697 @@
+//! The grounding pipeline of one request: validate, segment every phrase once,
+//! lift every candidate, select one candidate per entity, update the
+//! entity's track, and package the workspace state W_t with its pairwise
+//! relations and the target handle.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::{Arc, Mutex, PoisonError};
+
+use cybo_geom::{
+    Aabb, Obb, alignment_angle, containment_ratio, footprint_overlap, gap_distance, height_gap, point_aabb_distance,
+};
+use cybo_proto::v1 as pb;
+use nalgebra::{Isometry3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::frame::{Colour, FieldError, Frame, RayTable, pose_from_proto, pose_to_proto, vec3};
+use crate::lift::{LiftParams, LiftScratch, Lifted, lift};
+use crate::mask::Mask;
+use crate::segment::{PhraseCandidates, SegmentError, SegmentInput, Segmenter, SegmenterSettings, normalise_phrase};
+use crate::select::{
+    Context, RelKind, Scored, SelectionParams, attribute_factors, combine, geometry_score, relation_score,
+};
+use crate::track::{MaskOrigin, Measurement, Retired, Track, TrackingParams, UpdateOutcome, reidentifies};
+
+/// Everything the grounding service can be tuned with. Every field has a
+/// documented default; unknown fields are rejected.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundingSettings {
+    /// The segmenter port's backend and its noise model.
+    pub segmenter: SegmenterSettings,
+    /// The 3D lift.
+    pub lift: LiftParams,
+    /// Candidate selection S_e(k).
+    pub selection: SelectionParams,
+    /// Temporal tracking.
+    pub tracking: TrackingParams,
+    /// Sessions kept (least recently used ones are dropped beyond this).
+    pub max_sessions: usize,
+}
+
+impl GroundingSettings {
+    /// Parses settings from TOML; `origin` names the source in errors.
+    pub fn from_toml(origin: &str, text: &str) -> Result<Self, String> {
+        let mut s: Self = toml::from_str(text).map_err(|e| format!("invalid grounding settings {origin}: {e}"))?;
+        if s.max_sessions == 0 {
+            s.max_sessions = DEFAULT_MAX_SESSIONS;
+        }
+        Ok(s)
+    }
+}
+
+const DEFAULT_MAX_SESSIONS: usize = 256;
+
+/// Why a request failed (before the service maps it to a status).
+#[derive(Debug, thiserror::Error)]
+pub enum GroundError {
+    /// A bad request field.
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    /// The segmenter failed.
+    #[error(transparent)]
+    Segment(#[from] SegmentError),
+}
+
+/// One entity to ground, validated.
+#[derive(Debug, Clone, PartialEq)]
+struct EntitySpec {
+    /// The plan's ref, if any.
+    plan_ref: Option<String>,
+    /// Normalised phrase.
+    phrase: String,
+    category: Option<String>,
+    attributes: Vec<String>,
+    relations: Vec<(RelKind, Option<usize>)>,
+    role: pb::EntityRole,
+}
+
+impl EntitySpec {
+    fn signature(&self) -> String {
+        format!("{}|{}|{}", self.phrase, self.category.as_deref().unwrap_or(""), self.role.as_str_name())
+    }
+
+    fn category_or_noun(&self) -> String {
+        self.category.clone().unwrap_or_else(|| self.phrase.rsplit(' ').next().unwrap_or(&self.phrase).to_owned())
+    }
+}
+
+fn field(path: impl Into<String>, reason: impl Into<String>) -> FieldError {
+    FieldError::new(path, reason)
+}
+
+/// `table_1` → `table`: the paper's groundable predicate references.
+fn phrase_from_ref(r: &str) -> Option<String> {
+    let (stem, idx) = r.rsplit_once('_')?;
+    (!stem.is_empty() && !stem.starts_with('_') && idx.chars().all(|c| c.is_ascii_digit()))
+        .then(|| stem.replace('_', " "))
+}
+
+fn relation_kind(v: i32, path: &str) -> Result<RelKind, FieldError> {
+    use pb::RelationKind as K;
+    match K::try_from(v) {
+        Ok(K::On) => Ok(RelKind::On),
+        Ok(K::In) => Ok(RelKind::In),
+        Ok(K::Near) => Ok(RelKind::Near),
+        Ok(K::LeftOf) => Ok(RelKind::LeftOf),
+        Ok(K::RightOf) => Ok(RelKind::RightOf),
+        Ok(K::InFrontOf) => Ok(RelKind::InFrontOf),
+        Ok(K::Behind) => Ok(RelKind::Behind),
+        Ok(K::ClosestToRobot) => Ok(RelKind::ClosestToRobot),
+        Ok(K::Unspecified) => Err(field(path, "relation kind is unspecified")),
+        Err(_) => Err(field(path, format!("unknown relation kind {v}"))),
+    }
+}
+
+/// Validates the queries and resolves relation references (adding implicit
+/// entities for references that name no query).
+fn parse_queries(queries: &[pb::EntityQuery]) -> Result<Vec<EntitySpec>, FieldError> {
+    if queries.is_empty() {
+        return Err(field("queries", "at least one entity query is required"));
+    }
+    let mut specs: Vec<EntitySpec> = Vec::with_capacity(queries.len());
+    for (i, q) in queries.iter().enumerate() {
+        let path = format!("queries[{i}]");
+        let plan_ref = (!q.r#ref.trim().is_empty()).then(|| q.r#ref.trim().to_owned());
+        if let Some(r) = &plan_ref
+            && specs.iter().any(|s| s.plan_ref.as_deref() == Some(r))
+        {
+            return Err(field(format!("{path}.ref"), format!("duplicate ref {r:?}")));
+        }
+        let category = q.category.as_deref().map(normalise_phrase).filter(|c| !c.is_empty());
+        let phrase = Some(normalise_phrase(&q.phrase))
+            .filter(|p| !p.is_empty())
+            .or_else(|| category.clone())
+            .or_else(|| plan_ref.as_deref().and_then(phrase_from_ref))
+            .ok_or_else(|| {
+                field(format!("{path}.phrase"), "is empty (and no category or indexed ref to take it from)")
+            })?;
+        let role = pb::EntityRole::try_from(q.role)
+            .map_err(|_| field(format!("{path}.role"), format!("unknown entity role {}", q.role)))?;
+        specs.push(EntitySpec {
+            plan_ref,
+            phrase,
+            category,
+            attributes: q.attributes.iter().map(|a| a.trim().to_lowercase()).filter(|a| !a.is_empty()).collect(),
+            relations: Vec::new(),
+            role,
+        });
+    }
+    for (i, q) in queries.iter().enumerate() {
+        for (j, r) in q.relations.iter().enumerate() {
+            let path = format!("queries[{i}].relations[{j}]");
+            let kind = relation_kind(r.relation, &format!("{path}.relation"))?;
+            if kind == RelKind::ClosestToRobot {
+                specs[i].relations.push((kind, None));
+                continue;
+            }
+            let rref = r.r#ref.as_deref().map(str::trim).filter(|s| !s.is_empty());
+            let rphrase = r.phrase.as_deref().map(normalise_phrase).filter(|s| !s.is_empty());
+            let found = rref
+                .and_then(|rr| specs.iter().position(|s| s.plan_ref.as_deref() == Some(rr)))
+                .or_else(|| rphrase.as_ref().and_then(|p| specs.iter().position(|s| &s.phrase == p)));
+            let idx = match found {
+                Some(idx) if idx == i => return Err(field(format!("{path}.ref"), "an entity cannot relate to itself")),
+                Some(idx) => idx,
+                None => {
+                    let phrase = rphrase.clone().or_else(|| rref.and_then(phrase_from_ref)).ok_or_else(|| {
+                        field(format!("{path}.phrase"), "the reference needs a phrase or a known ref")
+                    })?;
+                    specs.push(EntitySpec {
+                        plan_ref: rref.map(str::to_owned),
+                        phrase,
+                        category: None,
+                        attributes: Vec::new(),
+                        relations: Vec::new(),
+                        role: pb::EntityRole::Relation,
+                    });
+                    specs.len() - 1
+                }
+            };
+            specs[i].relations.push((kind, Some(idx)));
+        }
+    }
+    Ok(specs)
+}
+
+/// Per-session memory: tracks by entity key, internal ids, retired tracks.
+#[derive(Debug, Default)]
+struct Session {
+    tracks: BTreeMap<String, Track>,
+    internal_ids: BTreeMap<String, String>,
+    graveyard: VecDeque<Retired>,
+    next_track: u64,
+    next_internal: u64,
+    last_used: u64,
+}
+
+impl Session {
+    fn key_of(&mut self, spec: &EntitySpec) -> (String, bool) {
+        if let Some(r) = &spec.plan_ref {
+            let internal = self.internal_ids.values().any(|v| v == r);
+            return (r.clone(), internal);
+        }
+        let sig = spec.signature();
+        if let Some(id) = self.internal_ids.get(&sig) {
+            return (id.clone(), true);
+        }
+        self.next_internal += 1;
+        let id = format!("_e{}", self.next_internal);
+        self.internal_ids.insert(sig, id.clone());
+        (id, true)
+    }
+}
+
+/// A lifted candidate of a phrase.
+#[derive(Debug, Clone)]
+struct LiftedCandidate {
+    index: u32,
+    lifted: Lifted,
+    colour: Option<[f64; 3]>,
+}
+
+/// The grounding core: holds the settings, the segmenter and the sessions.
+#[derive(Debug)]
+pub struct Grounder {
+    settings: GroundingSettings,
+    segmenter: Arc<dyn Segmenter>,
+    sessions: Mutex<BTreeMap<String, Session>>,
+    rays: Mutex<Option<Arc<RayTable>>>,
+    clock: std::sync::atomic::AtomicU64,
+}
+
+impl Grounder {
+    /// A grounder with these settings and segmenter.
+    pub fn new(settings: GroundingSettings, segmenter: Arc<dyn Segmenter>) -> Self {
+        Self {
+            settings,
+            segmenter,
+            sessions: Mutex::new(BTreeMap::new()),
+            rays: Mutex::new(None),
+            clock: std::sync::atomic::AtomicU64::new(0),
+        }
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &GroundingSettings {
+        &self.settings
+    }
+
+    /// The segmenter.
+    pub fn segmenter(&self) -> &Arc<dyn Segmenter> {
+        &self.segmenter
+    }
+
+    fn rays_for(&self, frame: &Frame) -> Arc<RayTable> {
+        let mut guard = self.rays.lock().unwrap_or_else(PoisonError::into_inner);
+        match &*guard {
+            Some(r) if r.intrinsics() == &frame.intrinsics => r.clone(),
+            _ => {
+                let r = Arc::new(RayTable::new(&frame.intrinsics));
+                *guard = Some(r.clone());
+                r
+            }
+        }
+    }
+
+    /// Resets a session's tracks (all of them when `refs` is empty).
+    pub fn reset(&self, session_id: &str, refs: &[String]) {
+        let mut sessions = self.sessions.lock().unwrap_or_else(PoisonError::into_inner);
+        if refs.is_empty() {
+            sessions.remove(session_id);
+        } else if let Some(s) = sessions.get_mut(session_id) {
+            for r in refs {
+                s.tracks.remove(r);
+                s.graveyard.retain(|g| &g.key != r);
+            }
+        }
+    }
+
+    /// Grounds one observation.
+    pub async fn ground(&self, req: &pb::GroundRequest) -> Result<pb::GroundResponse, GroundError> {
+        let obs = req.observation.as_ref().ok_or_else(|| field("observation", "is required"))?;
+        let frame_pb = obs.frame.as_ref().ok_or_else(|| field("observation.frame", "is required"))?;
+        let frame = Frame::from_proto(frame_pb, "observation.frame")?;
+        let stamp = obs.stamp.map_or(frame.stamp_nanos, |s| s.nanos);
+        let robot = RobotView::from_proto(obs.robot.as_ref())?;
+        let specs = parse_queries(&req.queries)?;
+
+        let mut phrases: Vec<String> = Vec::new();
+        for s in &specs {
+            if !phrases.contains(&s.phrase) {
+                phrases.push(s.phrase.clone());
+            }
+        }
+        let colour = frame.colour_proto();
+        let input = SegmentInput {
+            size: (frame.intrinsics.width, frame.intrinsics.height),
+            image: colour.as_ref(),
+            phrases: &phrases,
+            score_threshold: self.settings.segmenter.score_threshold,
+            instance_ids: frame.instance_ids.as_ref(),
+            labels: &frame.labels,
+            stamp_nanos: stamp,
+            depth: Some(&frame.depth),
+        };
+        let segments = self.segmenter.segment(&input).await?;
+        let lifted = self.lift_all(&frame, &segments);
+        let mut sessions = self.sessions.lock().unwrap_or_else(PoisonError::into_inner);
+        let tick = self.clock.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if !sessions.contains_key(&req.session_id) && sessions.len() >= self.max_sessions() {
+            let oldest = sessions.iter().min_by_key(|(_, s)| s.last_used).map(|(k, _)| k.clone());
+            if let Some(k) = oldest {
+                sessions.remove(&k);
+            }
+        }
+        let session = sessions.entry(req.session_id.clone()).or_default();
+        session.last_used = tick;
+        Ok(self.ground_session(session, &frame, stamp, &robot, &specs, &phrases, &lifted))
+    }
+
+    fn max_sessions(&self) -> usize {
+        if self.settings.max_sessions == 0 { DEFAULT_MAX_SESSIONS } else { self.settings.max_sessions }
+    }
+
+    fn lift_all(&self, frame: &Frame, segments: &[PhraseCandidates]) -> Vec<Vec<LiftedCandidate>> {
+        let rays = self.rays_for(frame);
+        let mut scratch = LiftScratch::default();
+        segments
+            .iter()
+            .map(|pc| {
+                pc.candidates
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, c)| {
+                        let l = lift(
+                            &frame.depth,
+                            &rays,
+                            &frame.camera_pose,
+                            &c.mask,
+                            c.score,
+                            &self.settings.lift,
+                            &mut scratch,
+                        )
+                        .ok()?;
+                        Some(LiftedCandidate { index: k as u32, lifted: l, colour: mean_colour(frame, &c.mask) })
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn ground_session(
+        &self,
+        session: &mut Session,
+        frame: &Frame,
+        stamp: i64,
+        robot: &RobotView,
+        specs: &[EntitySpec],
+        phrases: &[String],
+        lifted: &[Vec<LiftedCandidate>],
+    ) -> pb::GroundResponse {
+        let keys: Vec<(String, bool)> = specs.iter().map(|s| session.key_of(s)).collect();
+        let sel = &self.settings.selection;
+        let trk = &self.settings.tracking;
+        let ctx = Context {
+            camera: &frame.camera_pose,
+            robot: robot.base.map_or(frame.camera_pose.translation.vector, |b| b.translation.vector),
+        };
+        // Current estimate of every entity: its track (previous frames), then this frame's choice.
+        let mut estimates: Vec<Option<Lifted>> =
+            keys.iter().map(|(k, _)| session.tracks.get(k).map(track_estimate)).collect();
+        let mut chosen: Vec<Option<usize>> = vec![None; specs.len()];
+        let has_refs = |s: &EntitySpec| s.relations.iter().any(|(_, r)| r.is_some());
+        let order: Vec<usize> = (0..specs.len())
+            .filter(|&i| !has_refs(&specs[i]))
+            .chain((0..specs.len()).filter(|&i| has_refs(&specs[i])))
+            .chain((0..specs.len()).filter(|&i| has_refs(&specs[i])))
+            .collect();
+        for &i in &order {
+            let spec = &specs[i];
+            let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
+            let cands = &lifted[pi];
+            if cands.is_empty() {
+                chosen[i] = None;
+                continue;
+            }
+            let views: Vec<Scored<'_>> = cands.iter().map(|c| Scored { lifted: &c.lifted, colour: c.colour }).collect();
+            let attrs = attribute_factors(&spec.attributes, &views, sel.colour_sigma);
+            let closest_min = cands
+                .iter()
+                .map(|c| crate::select::horizontal_distance(&c.lifted.centroid, &ctx.robot))
+                .fold(f64::INFINITY, f64::min);
+            let category = spec.category_or_noun();
+            let track = session.tracks.get(&keys[i].0);
+            let mut best: Option<(usize, f64)> = None;
+            for (k, c) in cands.iter().enumerate() {
+                let sem = c.lifted.score * attrs[k];
+                let rel = if spec.relations.is_empty() {
+                    1.0
+                } else {
+                    let sum: f64 = spec
+                        .relations
+                        .iter()
+                        .map(|(kind, r)| {
+                            let reference = r.and_then(|j| estimates[j].as_ref());
+                            relation_score(*kind, &c.lifted, reference, &ctx, closest_min, sel)
+                        })
+                        .sum();
+                    sum / spec.relations.len() as f64
+                };
+                let geo = geometry_score(&c.lifted, Some(&category), sel);
+                let temp =
+                    track.map_or(0.5, |t| (-t.mahalanobis2(&c.lifted, stamp, trk) / trk.gate_chi2.max(1e-9)).exp());
+                let s = combine(sem, rel, geo, temp, sel).total;
+                if s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
+                    best = Some((k, s));
+                }
+            }
+            chosen[i] = best.map(|(k, _)| k);
+            if let Some(k) = chosen[i] {
+                estimates[i] = Some(cands[k].lifted.clone());
+            }
+        }
+
+        // Tracking.
+        for (i, spec) in specs.iter().enumerate() {
+            let key = &keys[i].0;
+            let m = chosen[i].and_then(|k| {
+                let pi = phrases.iter().position(|p| p == &spec.phrase)?;
+                let c = &lifted[pi][k];
+                Some(Measurement {
+                    lifted: c.lifted.clone(),
+                    origin: MaskOrigin { stamp_nanos: stamp, phrase: spec.phrase.clone(), candidate: c.index },
+                    colour: c.colour,
+                })
+            });
+            match session.tracks.get_mut(key) {
+                Some(t) => {
+                    let outcome = t.step(m, stamp, trk);
+                    if outcome != UpdateOutcome::Accepted {
+                        tracing::debug!(entity = %key, outcome = ?outcome, stale_for = t.stale_for, "track not updated");
+                    }
+                    if t.stale_for > trk.max_stale_frames {
+                        let retired = Retired {
+                            key: key.clone(),
+                            id: t.id,
+                            x: t.x,
+                            half_extents: t.half_extents,
+                            colour: t.last.colour,
+                        };
+                        session.tracks.remove(key);
+                        session.graveyard.push_back(retired);
+                        while session.graveyard.len() > trk.graveyard_size {
+                            session.graveyard.pop_front();
+                        }
+                    }
+                }
+                None => {
+                    if let Some(m) = m {
+                        let reid = session.graveyard.iter().position(|g| &g.key == key && reidentifies(g, &m, trk));
+                        let id = match reid.and_then(|p| session.graveyard.remove(p)) {
+                            Some(g) => g.id,
+                            None => {
+                                session.next_track += 1;
+                                session.next_track
+                            }
+                        };
+                        session.tracks.insert(key.clone(), Track::new(id, m, stamp));
+                    }
+                }
+            }
+        }
+
+        // Workspace state.
+        let mut objects = Vec::new();
+        let mut boxes: Vec<(String, Aabb, Vector3<f64>, Vector3<f64>)> = Vec::new();
+        let mut target = None;
+        for (i, spec) in specs.iter().enumerate() {
+            let (key, internal) = &keys[i];
+            let Some(t) = session.tracks.get(key) else { continue };
+            let est = track_estimate(t);
+            let confidence = t.last.lifted.confidence * trk.stale_confidence_decay.powi(t.stale_for as i32);
+            let mask = pb::MaskRef {
+                stamp: Some(pb::Stamp { nanos: t.last.origin.stamp_nanos }),
+                phrase: t.last.origin.phrase.clone(),
+                candidate: t.last.origin.candidate,
+            };
+            let extent = est.aabb.dims();
+            let q = est.obb.rotation.quaternion();
+            objects.push(pb::ObjectState {
+                r#ref: key.clone(),
+                internal: *internal,
+                phrase: spec.phrase.clone(),
+                category: spec.category_or_noun(),
+                centroid: Some(vec3(&t.x)),
+                extent: Some(vec3(&extent)),
+                aabb: Some(pb::Aabb { min: Some(vec3(&est.aabb.min)), max: Some(vec3(&est.aabb.max)) }),
+                obb: Some(pb::OrientedBox {
+                    center: Some(vec3(&est.obb.center)),
+                    half_extents: Some(vec3(&est.obb.half_extents)),
+                    orientation: Some(pb::Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+                }),
+                normal: est.normal.as_ref().map(vec3),
+                confidence,
+                mask: Some(mask.clone()),
+                stale_for: t.stale_for,
+                visible: t.stale_for == 0,
+                track_id: t.id,
+                position_sigma: t.position_sigma(),
+                inconsistent: t.inconsistent,
+                support_points: t.last.lifted.support_points as u32,
+            });
+            let major = est.obb.rotation * Vector3::x();
+            boxes.push((key.clone(), est.aabb, t.x, major));
+            if spec.role == pb::EntityRole::Target && target.is_none() {
+                target = Some(pb::TargetHandle {
+                    r#ref: key.clone(),
+                    mask: Some(mask),
+                    centroid: Some(vec3(&t.x)),
+                    extent: Some(vec3(&extent)),
+                    confidence,
+                });
+            }
+        }
+        let mut relations = Vec::new();
+        for (a, ab, ac, aax) in &boxes {
+            for (b, bb, bc, bax) in &boxes {
+                if a == b {
+                    continue;
+                }
+                relations.push(pb::PairRelation {
+                    a: a.clone(),
+                    b: b.clone(),
+                    centroid_distance: (ac - bc).norm(),
+                    gap_distance: gap_distance(ab, bb),
+                    height_gap: height_gap(ab, bb),
+                    footprint_overlap: footprint_overlap(ab, bb),
+                    containment_ratio: containment_ratio(ab, bb),
+                    alignment_angle: axis_angle(aax, bax),
+                });
+            }
+        }
+        let mut effectors = Vec::new();
+        for h in &robot.hands {
+            effectors.push(pb::EffectorState {
+                side: h.side as i32,
+                pose: Some(pose_to_proto(&h.pose)),
+                closure: h.closure,
+                has_object: h.has_object,
+            });
+            let name = match h.side {
+                pb::HandSide::Left => "left_hand",
+                pb::HandSide::Right => "right_hand",
+                pb::HandSide::Unspecified => continue,
+            };
+            let g = h.pose.translation.vector;
+            let approach = h.pose.rotation * Vector3::z();
+            for (b, bb, bc, bax) in &boxes {
+                let point = Aabb::new(g, g);
+                relations.push(pb::PairRelation {
+                    a: name.to_owned(),
+                    b: b.clone(),
+                    centroid_distance: (g - bc).norm(),
+                    gap_distance: point_aabb_distance(&g, bb),
+                    height_gap: height_gap(&point, bb),
+                    footprint_overlap: footprint_overlap(&point, bb),
+                    containment_ratio: containment_ratio(&point, bb),
+                    alignment_angle: axis_angle(&approach, bax),
+                });
+            }
+        }
+        pb::GroundResponse {
+            workspace: Some(pb::WorkspaceState {
+                stamp: Some(pb::Stamp { nanos: stamp }),
+                objects,
+                relations,
+                effectors,
+                base_pose: robot.base.as_ref().map(pose_to_proto),
+            }),
+            target,
+        }
+    }
+}
+
+/// Angle between two undirected axes, rad, in [0, π/2].
+fn axis_angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    let t = alignment_angle(a, b);
+    t.min(std::f64::consts::PI - t)
+}
+
+/// The track's estimate as a lift: the last box moved to the filtered
+/// centroid, with the averaged extents.
+fn track_estimate(t: &Track) -> Lifted {
+    let mut l = t.last.lifted.clone();
+    l.obb = Obb::new(t.x, t.half_extents, l.obb.rotation);
+    l.aabb = l.obb.aabb();
+    l.centroid = t.x;
+    l.covariance = t.p;
+    l
+}
+
+/// Mean colour of a mask (sampled), when the frame has RGB8.
+fn mean_colour(frame: &Frame, mask: &Mask) -> Option<[f64; 3]> {
+    let Colour::Rgb8(img) = &frame.colour else { return None };
+    let (u0, v0, u1, v1) = mask.bbox()?;
+    let step = ((((u1 - u0) * (v1 - v0)) as f64 / 1024.0).sqrt().max(1.0)) as usize;
+    let (mut sum, mut n) = ([0f64; 3], 0usize);
+    for v in (v0..v1).step_by(step) {
+        for u in (u0..u1).step_by(step) {
+            if mask.get(u, v) {
+                let c = img.get(u, v);
+                for (s, x) in sum.iter_mut().zip(c) {
+                    *s += f64::from(x);
+                }
+                n += 1;
+            }
+        }
+    }
+    (n > 0).then(|| sum.map(|s| s / n as f64))
+}
+
+/// The robot part of an observation, validated.
+#[derive(Debug, Clone, Default)]
+struct RobotView {
+    base: Option<Isometry3<f64>>,
+    hands: Vec<HandView>,
+}
+
+#[derive(Debug, Clone)]
+struct HandView {
+    side: pb::HandSide,
+    pose: Isometry3<f64>,
+    closure: f64,
+    has_object: bool,
+}
+
+impl RobotView {
+    fn from_proto(r: Option<&pb::RobotState>) -> Result<Self, FieldError> {
+        let Some(r) = r else { return Ok(Self::default()) };
+        let base = match &r.base_pose {
+            Some(p) => Some(pose_from_proto(Some(p), "observation.robot.base_pose")?),
+            None => None,
+        };
+        let mut hands = Vec::with_capacity(r.hands.len());
+        for (i, h) in r.hands.iter().enumerate() {
+            let path = format!("observation.robot.hands[{i}]");
+            let side = pb::HandSide::try_from(h.side)
+                .map_err(|_| field(format!("{path}.side"), format!("unknown hand side {}", h.side)))?;
+            let pose = pose_from_proto(h.pose.as_ref(), &format!("{path}.pose"))?;
+            if !h.closure.is_finite() {
+                return Err(field(format!("{path}.closure"), "must be finite"));
+            }
+            hands.push(HandView { side, pose, closure: h.closure, has_object: h.has_object });
+        }
+        Ok(Self { base, hands })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn q(r: &str, phrase: &str) -> pb::EntityQuery {
+        pb::EntityQuery { r#ref: r.to_owned(), phrase: phrase.to_owned(), ..Default::default() }
+    }
+
+    #[test]
+    fn queries_are_validated_with_paths() {
+        assert_eq!(parse_queries(&[]).err().map(|e| e.field), Some("queries".to_owned()));
+        let e = parse_queries(&[q("", "  ")]).err().map(|e| e.field);
+        assert_eq!(e, Some("queries[0].phrase".to_owned()));
+        let e = parse_queries(&[q("a", "cup"), q("a", "mug")]).err().map(|e| e.field);
+        assert_eq!(e, Some("queries[1].ref".to_owned()));
+        let mut bad = q("a", "cup");
+        bad.relations.push(pb::Relation { relation: 0, r#ref: None, phrase: Some("table".into()) });
+        let e = parse_queries(&[bad]).err().map(|e| e.field);
+        assert_eq!(e, Some("queries[0].relations[0].relation".to_owned()));
+    }
+
+    #[test]
+    fn indexed_refs_give_phrases_and_relations_add_entities() -> Result<(), FieldError> {
+        let specs = parse_queries(&[q("table_1", "")])?;
+        assert_eq!(specs[0].phrase, "table");
+        let mut cup = q("obj_1", "cup");
+        cup.relations.push(pb::Relation {
+            relation: pb::RelationKind::On as i32,
+            r#ref: None,
+            phrase: Some("the tray".into()),
+        });
+        let specs = parse_queries(&[cup])?;
+        assert_eq!(specs.len(), 2);
+        assert_eq!(specs[1].phrase, "tray");
+        assert_eq!(specs[0].relations, vec![(RelKind::On, Some(1))]);
+        Ok(())
+    }
+}

@@ -1,0 +1,464 @@
+//! The lifting hot path: one candidate mask and the aligned depth image
+//! become a compact geometric state (centroid, world AABB, oriented box,
+//! principal axis, dominant normal, confidence q).
+//!
+//! Steps, in order (each a parameter of [`LiftParams`]):
+//!
+//! 1. erode the mask by `erode_px` (flying pixels sit on edges); a mask too
+//!    small to survive erosion is used as it is;
+//! 2. touch only masked pixels (on a stride lattice when the mask holds more
+//!    than `max_points` pixels); keep depths in `[min_depth_m, max_depth_m]`;
+//! 3. gate around the median depth: `|z − median| ≤ max(median_gate_min_m,
+//!    median_gate_mad_k · 1.4826 · MAD) + 3σ_z(median)`;
+//! 4. back-project with the precomputed [`RayTable`];
+//! 5. statistical outlier removal on the organised cloud: for every point the
+//!    mean distance to its `sor_k` nearest of the 8 lattice neighbours; a point
+//!    is an outlier when that exceeds μ + `sor_std_ratio`·σ (or it has none);
+//! 6. centroid and covariance weighted by 1/σ_z² (σ_z = k·z²), in the camera
+//!    frame, then rotated to the world once;
+//! 7. axes: gravity-aligned (world z, yaw from the xy covariance, snapped to 0
+//!    when the footprint is isotropic) for tabletop objects, or full PCA;
+//!    deterministic order (major first) and signs (right-handed, first axis
+//!    with x ≥ 0);
+//! 8. extents as `extent_percentile`…`1 − extent_percentile` percentiles along
+//!    each axis; the box centre is the reported centroid (the mean of the
+//!    visible surface sits in front of an object's centre);
+//! 9. dominant normal when the cloud is flat (λ_min < `flat_ratio`·λ_mid),
+//!    facing the camera;
+//! 10. q = score × valid-depth fraction × min(1, inliers / `support_points_full`).
+
+use cybo_geom::{Aabb, Obb};
+use nalgebra::{Isometry3, Matrix3, Rotation3, SymmetricEigen, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::frame::{RayTable, U16Image};
+use crate::mask::Mask;
+
+/// Parameters of the lift (defaults in [`LiftParams::default`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LiftParams {
+    /// Mask erosion before lifting, pixels (2: flying pixels are 1–2 px wide).
+    pub erode_px: u32,
+    /// Nearest valid depth, m (a D435 sees from ≈ 0.11–0.28 m).
+    pub min_depth_m: f64,
+    /// Farthest depth kept, m (tabletop work: 3–4 m).
+    pub max_depth_m: f64,
+    /// Smallest half-width of the median-depth gate, m.
+    pub median_gate_min_m: f64,
+    /// The gate's half-width in robust sigmas (1.4826·MAD).
+    pub median_gate_mad_k: f64,
+    /// Neighbours averaged by the outlier removal (of the 8 lattice neighbours).
+    pub sor_k: usize,
+    /// Outlier threshold: μ + `sor_std_ratio`·σ of the mean neighbour distance.
+    pub sor_std_ratio: f64,
+    /// Lower percentile of the extents (the upper one is 1 − this).
+    pub extent_percentile: f64,
+    /// Gravity-aligned boxes (z up, yaw only) for tabletop objects; else full PCA.
+    pub gravity_aligned: bool,
+    /// Below this footprint anisotropy (λ1−λ2)/(λ1+λ2) the yaw is 0.
+    pub isotropy_ratio: f64,
+    /// The cloud is flat, and gets a normal, when λ_min < `flat_ratio`·λ_mid.
+    pub flat_ratio: f64,
+    /// Fewest valid points for an estimate.
+    pub min_points: usize,
+    /// Point support at which q's support factor reaches 1.
+    pub support_points_full: usize,
+    /// Pixels are taken on a stride lattice above this many mask pixels.
+    pub max_points: usize,
+    /// Stereo subpixel accuracy (D435: 0.08) of σ_z = z²·subpixel/(f·baseline).
+    pub stereo_subpixel: f64,
+    /// Stereo baseline, m (D435: 0.050).
+    pub stereo_baseline_m: f64,
+    /// Floor of the centroid's measurement sigma, m (partial views bias it).
+    pub sigma_floor_m: f64,
+}
+
+impl Default for LiftParams {
+    fn default() -> Self {
+        Self {
+            erode_px: 2,
+            min_depth_m: 0.15,
+            max_depth_m: 4.0,
+            median_gate_min_m: 0.05,
+            median_gate_mad_k: 4.0,
+            sor_k: 4,
+            sor_std_ratio: 2.0,
+            extent_percentile: 0.02,
+            gravity_aligned: true,
+            isotropy_ratio: 0.1,
+            flat_ratio: 0.05,
+            min_points: 30,
+            support_points_full: 400,
+            max_points: 8192,
+            stereo_subpixel: 0.08,
+            stereo_baseline_m: 0.050,
+            sigma_floor_m: 0.005,
+        }
+    }
+}
+
+impl LiftParams {
+    /// Depth noise σ_z at depth `z` (m) for focal length `f` (px), m.
+    pub fn depth_sigma(&self, z: f64, f: f64) -> f64 {
+        z * z * self.stereo_subpixel / (f * self.stereo_baseline_m).max(1e-9)
+    }
+}
+
+/// The geometric state of one lifted candidate (world frame, m).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lifted {
+    /// Centre of the oriented box.
+    pub centroid: Vector3<f64>,
+    /// World-aligned box enclosing the oriented box.
+    pub aabb: Aabb,
+    /// Oriented box (gravity-aligned or PCA).
+    pub obb: Obb,
+    /// Major principal axis of the cloud (deterministic sign).
+    pub principal_axis: Vector3<f64>,
+    /// Dominant surface normal, for flat clouds (faces the camera).
+    pub normal: Option<Vector3<f64>>,
+    /// q in [0, 1].
+    pub confidence: f64,
+    /// The segmentation score the lift was given.
+    pub score: f64,
+    /// Valid depths among the (eroded) mask pixels looked at.
+    pub valid_fraction: f64,
+    /// Inlier points behind the estimate.
+    pub support_points: usize,
+    /// Points dropped by the median gate and the outlier removal.
+    pub outliers_removed: usize,
+    /// Median depth of the mask, m.
+    pub median_depth_m: f64,
+    /// Measurement covariance of the centroid, world frame, m².
+    pub covariance: Matrix3<f64>,
+}
+
+impl Lifted {
+    /// 1-σ position uncertainty, m (root of the mean variance).
+    pub fn position_sigma(&self) -> f64 {
+        (self.covariance.trace() / 3.0).max(0.0).sqrt()
+    }
+}
+
+/// Why a mask could not be lifted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum LiftError {
+    /// The mask is empty.
+    #[error("the mask is empty")]
+    EmptyMask,
+    /// The mask and the depth image differ in size.
+    #[error("the mask is {0}x{1}, the depth image {2}x{3}")]
+    SizeMismatch(u32, u32, u32, u32),
+    /// Too few valid depths (or inliers) for an estimate.
+    #[error("{found} points, at least {needed} needed")]
+    TooFewPoints {
+        /// Points found.
+        found: usize,
+        /// Points needed.
+        needed: usize,
+    },
+}
+
+/// Reusable buffers of [`lift`]; keep one per thread to avoid allocation.
+#[derive(Debug, Default)]
+pub struct LiftScratch {
+    gx: Vec<u16>,
+    gy: Vec<u16>,
+    zs: Vec<f32>,
+    tmp: Vec<f32>,
+    pts: Vec<[f32; 3]>,
+    grid: Vec<i32>,
+    md: Vec<f32>,
+    proj: [Vec<f32>; 3],
+}
+
+/// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
+/// camera at `camera_pose` (optical frame in the world).
+pub fn lift(
+    depth: &U16Image,
+    rays: &RayTable,
+    camera_pose: &Isometry3<f64>,
+    mask: &Mask,
+    score: f64,
+    p: &LiftParams,
+    s: &mut LiftScratch,
+) -> Result<Lifted, LiftError> {
+    if (mask.width(), mask.height()) != (depth.width, depth.height) {
+        return Err(LiftError::SizeMismatch(mask.width(), mask.height(), depth.width, depth.height));
+    }
+    if rays.rx.len() != depth.width as usize || rays.ry.len() != depth.height as usize {
+        return Err(LiftError::SizeMismatch(rays.rx.len() as u32, rays.ry.len() as u32, depth.width, depth.height));
+    }
+    let eroded = mask.eroded(p.erode_px);
+    let area = eroded.area();
+    let (m, area) = if area >= p.min_points.max(1) { (&eroded, area) } else { (mask, mask.area()) };
+    if area == 0 {
+        return Err(LiftError::EmptyMask);
+    }
+    let (u0, v0, bw, bh, bits) = m.raw();
+    let mut stride = 1usize;
+    while area / (stride * stride) > p.max_points.max(1) {
+        stride += 1;
+    }
+    let (gw, gh) = ((bw as usize).div_ceil(stride), (bh as usize).div_ceil(stride));
+    let width = depth.width as usize;
+    let (zmin, zmax) = (p.min_depth_m as f32, p.max_depth_m as f32);
+
+    // 2. masked pixels with valid depth
+    s.gx.clear();
+    s.gy.clear();
+    s.zs.clear();
+    let mut looked = 0usize;
+    for gy in 0..gh {
+        let lv = gy * stride;
+        let row = &bits[lv * bw as usize..][..bw as usize];
+        let drow = &depth.data[(v0 as usize + lv) * width + u0 as usize..][..bw as usize];
+        for gx in 0..gw {
+            let lu = gx * stride;
+            if row[lu] == 0 {
+                continue;
+            }
+            looked += 1;
+            let d = drow[lu];
+            if d == 0 {
+                continue;
+            }
+            let z = f32::from(d) * 0.001;
+            if z < zmin || z > zmax {
+                continue;
+            }
+            s.gx.push(gx as u16);
+            s.gy.push(gy as u16);
+            s.zs.push(z);
+        }
+    }
+    let n_valid = s.zs.len();
+    let needed = p.min_points.max(4);
+    if n_valid < needed {
+        return Err(LiftError::TooFewPoints { found: n_valid, needed });
+    }
+    let valid_fraction = n_valid as f64 / looked.max(1) as f64;
+
+    // 3. median-depth gate (MAD-scaled)
+    s.tmp.clear();
+    s.tmp.extend_from_slice(&s.zs);
+    let med = select(&mut s.tmp, n_valid / 2);
+    for (t, z) in s.tmp.iter_mut().zip(&s.zs) {
+        *t = (z - med).abs();
+    }
+    let mad = select(&mut s.tmp, n_valid / 2);
+    let fx = rays.intrinsics().fx;
+    let sigma_med = p.depth_sigma(f64::from(med), fx);
+    let gate = (p.median_gate_min_m.max(p.median_gate_mad_k * 1.4826 * f64::from(mad)) + 3.0 * sigma_med) as f32;
+
+    // 4. back-projection into the organised lattice
+    s.grid.clear();
+    s.grid.resize(gw * gh, -1);
+    s.pts.clear();
+    let mut lattice: Vec<(u16, u16)> = Vec::with_capacity(n_valid);
+    for i in 0..n_valid {
+        let z = s.zs[i];
+        if (z - med).abs() > gate {
+            continue;
+        }
+        let (gx, gy) = (usize::from(s.gx[i]), usize::from(s.gy[i]));
+        let u = u0 as usize + gx * stride;
+        let v = v0 as usize + gy * stride;
+        s.grid[gy * gw + gx] = s.pts.len() as i32;
+        s.pts.push([rays.rx[u] * z, rays.ry[v] * z, z]);
+        lattice.push((s.gx[i], s.gy[i]));
+    }
+
+    // 5. statistical outlier removal over lattice neighbours
+    let k = p.sor_k.clamp(1, 8);
+    s.md.clear();
+    let (mut sum, mut sum2, mut cnt) = (0f64, 0f64, 0usize);
+    for (i, &(gx, gy)) in lattice.iter().enumerate() {
+        let (gx, gy) = (i64::from(gx), i64::from(gy));
+        let pi = s.pts[i];
+        let mut best = [f32::INFINITY; 8];
+        let mut found = 0usize;
+        for dy in -1i64..=1 {
+            let ny = gy + dy;
+            if ny < 0 || ny >= gh as i64 {
+                continue;
+            }
+            for dx in -1i64..=1 {
+                let nx = gx + dx;
+                if (dx == 0 && dy == 0) || nx < 0 || nx >= gw as i64 {
+                    continue;
+                }
+                let j = s.grid[ny as usize * gw + nx as usize];
+                if j < 0 {
+                    continue;
+                }
+                let q = s.pts[j as usize];
+                let d2 = (pi[0] - q[0]).powi(2) + (pi[1] - q[1]).powi(2) + (pi[2] - q[2]).powi(2);
+                // insertion into the sorted k smallest
+                let mut pos = found.min(k);
+                while pos > 0 && best[pos - 1] > d2 {
+                    if pos < k {
+                        best[pos] = best[pos - 1];
+                    }
+                    pos -= 1;
+                }
+                if pos < k {
+                    best[pos] = d2;
+                }
+                found += 1;
+            }
+        }
+        let used = found.min(k);
+        let m =
+            if used == 0 { f32::INFINITY } else { best[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32 };
+        if m.is_finite() {
+            sum += f64::from(m);
+            sum2 += f64::from(m) * f64::from(m);
+            cnt += 1;
+        }
+        s.md.push(m);
+    }
+    let mean = sum / cnt.max(1) as f64;
+    let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
+    let thr = (mean + p.sor_std_ratio * std) as f32;
+
+    // 6. weighted mean and covariance in the camera frame (inliers only)
+    let (mut w_sum, mut m1, mut m2) = (0f64, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
+    let origin = Vector3::new(0.0, 0.0, f64::from(med));
+    let mut inliers = 0usize;
+    let med2 = f64::from(med) * f64::from(med);
+    for (i, pt) in s.pts.iter().enumerate() {
+        if s.md[i] > thr {
+            continue;
+        }
+        inliers += 1;
+        let z = f64::from(pt[2]);
+        let w = med2 * med2 / (z * z * z * z).max(1e-12);
+        let d = Vector3::new(f64::from(pt[0]), f64::from(pt[1]), z) - origin;
+        w_sum += w;
+        m1 += w * d;
+        m2 += w * d * d.transpose();
+    }
+    if inliers < needed {
+        return Err(LiftError::TooFewPoints { found: inliers, needed });
+    }
+    let mean_c = m1 / w_sum;
+    let cov_c = m2 / w_sum - mean_c * mean_c.transpose();
+    let mean_c = mean_c + origin;
+    let r = camera_pose.rotation.to_rotation_matrix();
+    let rm = *r.matrix();
+    let mean_w = camera_pose * nalgebra::Point3::from(mean_c);
+    let mean_w = mean_w.coords;
+    let cov_w = rm * cov_c * rm.transpose();
+
+    // 7. axes
+    let axes = if p.gravity_aligned { gravity_axes(&cov_w, p.isotropy_ratio) } else { pca_axes(&cov_w) };
+
+    // 8. percentile extents along the axes: proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w)
+    let t = camera_pose.translation.vector;
+    for (kax, proj) in s.proj.iter_mut().enumerate() {
+        let a = axes.column(kax).into_owned();
+        let b = rm.transpose() * a;
+        let c = a.dot(&(t - mean_w));
+        let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
+        proj.clear();
+        proj.extend(
+            s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
+        );
+    }
+    let pc = p.extent_percentile.clamp(0.0, 0.49);
+    let i_lo = (pc * (inliers - 1) as f64).floor() as usize;
+    let i_hi = ((1.0 - pc) * (inliers - 1) as f64).ceil() as usize;
+    let mut lo = Vector3::zeros();
+    let mut hi = Vector3::zeros();
+    for kax in 0..3 {
+        let proj = &mut s.proj[kax];
+        lo[kax] = f64::from(select(proj, i_lo));
+        hi[kax] = f64::from(select(proj, i_hi.min(inliers - 1)));
+    }
+    let mid = (lo + hi) * 0.5;
+    let centroid = mean_w + axes * mid;
+    let half = (hi - lo) * 0.5;
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
+    let obb = Obb::new(centroid, half, rotation);
+    let aabb = obb.aabb();
+
+    // 9. principal axis and normal from the full covariance
+    let pca = pca_axes(&cov_w);
+    let eig = sorted_eigenvalues(&cov_w);
+    let principal_axis = pca.column(0).into_owned();
+    let normal = (eig[2] < p.flat_ratio * eig[1]).then(|| {
+        let n = pca.column(2).into_owned();
+        let to_cam = t - centroid;
+        if n.dot(&to_cam) < 0.0 { -n } else { n }
+    });
+
+    // 10. confidence and measurement covariance
+    let support = (inliers as f64 / p.support_points_full.max(1) as f64).min(1.0);
+    let confidence = (score.clamp(0.0, 1.0) * valid_fraction * support).clamp(0.0, 1.0);
+    let zf = f64::from(med);
+    let sigma_z = p.sigma_floor_m + p.depth_sigma(zf, fx);
+    let sigma_lat = p.sigma_floor_m + zf / fx;
+    let cov_meas = rm
+        * Matrix3::from_diagonal(&Vector3::new(sigma_lat.powi(2), sigma_lat.powi(2), sigma_z.powi(2)))
+        * rm.transpose();
+
+    Ok(Lifted {
+        centroid,
+        aabb,
+        obb,
+        principal_axis,
+        normal,
+        confidence,
+        score,
+        valid_fraction,
+        support_points: inliers,
+        outliers_removed: n_valid - inliers,
+        median_depth_m: zf,
+        covariance: cov_meas,
+    })
+}
+
+/// The `k`-th smallest value (reorders `v`).
+fn select(v: &mut [f32], k: usize) -> f32 {
+    let k = k.min(v.len().saturating_sub(1));
+    let (_, x, _) = v.select_nth_unstable_by(k, f32::total_cmp);
+    *x
+}
+
+/// Gravity-aligned axes: yaw from the xy covariance, z up.
+fn gravity_axes(cov: &Matrix3<f64>, isotropy_ratio: f64) -> Matrix3<f64> {
+    let (cxx, cyy, cxy) = (cov[(0, 0)], cov[(1, 1)], cov[(0, 1)]);
+    let spread = ((cxx - cyy).powi(2) + 4.0 * cxy * cxy).sqrt();
+    let anisotropy = spread / (cxx + cyy).max(1e-18);
+    // θ ∈ (−π/2, π/2]: the major axis with x ≥ 0
+    let theta = if anisotropy < isotropy_ratio { 0.0 } else { 0.5 * (2.0 * cxy).atan2(cxx - cyy) };
+    let (s, c) = theta.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+/// Eigenvalues, largest first.
+fn sorted_eigenvalues(cov: &Matrix3<f64>) -> [f64; 3] {
+    let e = SymmetricEigen::new(*cov);
+    let mut v = [e.eigenvalues[0], e.eigenvalues[1], e.eigenvalues[2]];
+    v.sort_by(|a, b| b.total_cmp(a));
+    v
+}
+
+/// PCA axes as columns, major first, right-handed, each of the first two
+/// with its largest component positive.
+fn pca_axes(cov: &Matrix3<f64>) -> Matrix3<f64> {
+    let e = SymmetricEigen::new(*cov);
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| e.eigenvalues[b].total_cmp(&e.eigenvalues[a]));
+    let fix = |v: Vector3<f64>| {
+        let i = v.iamax();
+        if v[i] < 0.0 { -v } else { v }
+    };
+    let a0 = fix(e.eigenvectors.column(idx[0]).into_owned());
+    let a1 = fix(e.eigenvectors.column(idx[1]).into_owned());
+    let a2 = a0.cross(&a1);
+    let a2 = if a2.norm() > 1e-12 { a2.normalize() } else { Vector3::z() };
+    Matrix3::from_columns(&[a0, a1, a2])
+}
