@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use cybo_runtime::args::{self, Invocation};
-use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
+use cybo_runtime::{init_tracing, shutdown};
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
@@ -14,10 +14,13 @@ async fn main() -> anyhow::Result<()> {
         }
         Invocation::Run(args) => args,
     };
-    let config = Config::load(args.config.as_deref(), &process_env())?;
+    let env: std::collections::BTreeMap<String, String> = std::env::vars().collect();
+    let (config, settings) = cybo_planner::settings::load(args.config.as_deref(), &env)?;
     init_tracing(&config.log)?;
+    let planner = cybo_planner::Planner::with_settings(&config, &settings, &env)?;
+    tracing::info!(backend = planner.backend(), "planner backend");
     let addr = args.listen.unwrap_or(config.planner.listen);
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
-    cybo_planner::run(config, listener, shutdown::signal()).await?;
+    cybo_planner::run_with(config, planner, listener, shutdown::signal()).await?;
     Ok(())
 }

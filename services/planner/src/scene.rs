@@ -1,0 +1,291 @@
+//! The scene summary the planner expands instructions with, and the small
+//! vocabulary of the rule planner (categories, synonyms, classes).
+
+use cybo_model::validate::is_groundable_name;
+use cybo_proto::v1 as pb;
+
+/// One entity known so far.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Entity {
+    /// Its reference (`cup_1`).
+    pub r#ref: String,
+    /// Its category (`cup`).
+    pub category: String,
+    /// Its language descriptors (`"red cup"`).
+    pub phrases: Vec<String>,
+    /// The ref of what it rests on.
+    pub support: Option<String>,
+    /// An open container (tray, basket, bin).
+    pub container: bool,
+}
+
+impl Entity {
+    /// The phrase to put in a plan: the first phrase, else the category.
+    pub fn phrase(&self) -> String {
+        self.phrases.first().cloned().unwrap_or_else(|| self.category.replace('_', " "))
+    }
+
+    /// Whether the robot can pick it up (not furniture, a person or a hand).
+    pub fn is_movable(&self) -> bool {
+        !is_furniture(&self.category) && !is_person(&self.category) && !is_fixture(&self.category)
+    }
+
+    /// Whether the entity is already held by a hand.
+    pub fn held(&self) -> bool {
+        self.support.as_deref().is_some_and(|s| cybo_model::predicate::HAND_REFS.contains(&s))
+    }
+
+    /// Every word of the category and the phrases, lower case.
+    fn words(&self) -> Vec<String> {
+        let mut w: Vec<String> = self.category.split('_').map(str::to_owned).collect();
+        for p in &self.phrases {
+            w.extend(
+                p.to_lowercase().split(|c: char| !c.is_alphanumeric()).filter(|s| !s.is_empty()).map(str::to_owned),
+            );
+        }
+        w
+    }
+
+    /// Whether the entity answers to the noun `head` (category, synonym or
+    /// a phrase word, singular or plural).
+    pub fn answers_to(&self, head: &str) -> bool {
+        let head = singular(head);
+        let cat = canonical(&head);
+        canonical(&self.category) == cat || self.words().iter().any(|w| singular(w) == head || canonical(w) == cat)
+    }
+
+    /// Whether the entity's phrases mention `attr` (a colour or size word).
+    pub fn has_attribute(&self, attr: &str) -> bool {
+        self.words().iter().any(|w| w == attr)
+    }
+}
+
+/// The scene summary: entities in the order the request lists them.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Scene {
+    pub entities: Vec<Entity>,
+}
+
+impl From<&pb::SceneSummary> for Scene {
+    fn from(s: &pb::SceneSummary) -> Self {
+        let entities = s
+            .entities
+            .iter()
+            .filter(|e| !e.r#ref.trim().is_empty() || !e.category.trim().is_empty())
+            .map(|e| Entity {
+                r#ref: e.r#ref.trim().to_owned(),
+                category: normalise_category(&e.category),
+                phrases: e.phrases.iter().map(|p| p.trim().to_lowercase()).filter(|p| !p.is_empty()).collect(),
+                support: e.support.as_ref().map(|s| s.trim().to_owned()).filter(|s| !s.is_empty()),
+                container: e.container,
+            })
+            .collect();
+        Scene { entities }
+    }
+}
+
+impl Scene {
+    /// The entity with this ref.
+    pub fn get(&self, r: &str) -> Option<&Entity> {
+        self.entities.iter().find(|e| e.r#ref == r)
+    }
+
+    /// Entities answering to `head`, filtered by `attributes` when that
+    /// leaves any.
+    pub fn find(&self, head: &str, attributes: &[String]) -> Vec<&Entity> {
+        let all: Vec<&Entity> = self.entities.iter().filter(|e| e.answers_to(head)).collect();
+        if attributes.is_empty() {
+            return all;
+        }
+        let with: Vec<&Entity> =
+            all.iter().copied().filter(|e| attributes.iter().all(|a| e.has_attribute(a))).collect();
+        if with.is_empty() { all } else { with }
+    }
+
+    /// The first person.
+    pub fn person(&self) -> Option<&Entity> {
+        self.entities.iter().find(|e| is_person(&e.category))
+    }
+
+    /// Containers, in scene order.
+    pub fn containers(&self) -> Vec<&Entity> {
+        self.entities.iter().filter(|e| e.container).collect()
+    }
+
+    /// Movable, non-container objects resting on `support`, in scene order.
+    pub fn clutter_on(&self, support: &str) -> Vec<&Entity> {
+        self.entities
+            .iter()
+            .filter(|e| e.support.as_deref() == Some(support) && e.is_movable() && !e.container)
+            .collect()
+    }
+}
+
+/// Whether `r` can be written in a plan as a groundable name.
+pub fn usable_ref(r: &str) -> bool {
+    is_groundable_name(r)
+}
+
+/// `Paper Cup` → `paper_cup`.
+pub fn normalise_category(c: &str) -> String {
+    let s: String = c.trim().to_lowercase().chars().map(|ch| if ch.is_ascii_lowercase() { ch } else { '_' }).collect();
+    let parts: Vec<&str> = s.split('_').filter(|p| !p.is_empty()).collect();
+    parts.join("_")
+}
+
+/// Furniture: supports and places, never picked.
+pub const FURNITURE: &[&str] = &[
+    "table",
+    "desk",
+    "counter",
+    "shelf",
+    "cabinet",
+    "floor",
+    "chair",
+    "sofa",
+    "couch",
+    "bench",
+    "nightstand",
+    "sink",
+    "bed",
+    "dresser",
+    "countertop",
+    "island",
+];
+
+/// Things that stand on furniture but are not tidied away.
+pub const FIXTURES: &[&str] =
+    &["lamp", "monitor", "screen", "computer", "laptop", "keyboard", "printer", "tv", "television", "plant", "clock"];
+
+/// Whether `c` is a fixture (never picked by tidy or sort).
+pub fn is_fixture(c: &str) -> bool {
+    c.split('_').any(|w| FIXTURES.contains(&canonical(w).as_str()))
+}
+
+/// Words for people.
+pub const PEOPLE: &[&str] = &["person", "man", "woman", "human", "guest", "customer", "user", "people"];
+
+/// Words that name a container.
+pub const CONTAINER_WORDS: &[&str] =
+    &["tray", "basket", "bin", "box", "bowl", "container", "crate", "bucket", "drawer", "tub", "organizer", "holder"];
+
+/// Drinks, in order of preference when any drink will do.
+pub const DRINKS: &[&str] =
+    &["bottle", "can", "juice", "water", "soda", "coke", "cola", "milk", "coffee", "tea", "beer", "drink", "beverage"];
+
+/// Whether `c` is furniture.
+pub fn is_furniture(c: &str) -> bool {
+    let c = canonical(c);
+    FURNITURE.contains(&c.as_str())
+}
+
+/// Whether `c` names a person.
+pub fn is_person(c: &str) -> bool {
+    PEOPLE.contains(&canonical(c).as_str())
+}
+
+/// Whether `c` names a container.
+pub fn is_container_word(c: &str) -> bool {
+    CONTAINER_WORDS.contains(&canonical(c).as_str())
+}
+
+/// Whether `c` is a drink.
+pub fn is_drink(c: &str) -> bool {
+    let c = canonical(c);
+    DRINKS.contains(&c.as_str())
+}
+
+/// Crude singular of an English noun (`boxes` → `box`, `cups` → `cup`).
+pub fn singular(w: &str) -> String {
+    let w = w.trim();
+    for (suffix, repl) in [("ies", "y"), ("ches", "ch"), ("shes", "sh"), ("xes", "x"), ("sses", "ss")] {
+        if let Some(stem) = w.strip_suffix(suffix)
+            && stem.len() >= 2
+        {
+            return format!("{stem}{repl}");
+        }
+    }
+    if let Some(stem) = w.strip_suffix('s')
+        && stem.len() >= 3
+        && !stem.ends_with('s')
+        && !stem.ends_with('u')
+    {
+        return stem.to_owned();
+    }
+    w.to_owned()
+}
+
+/// The category a noun stands for (synonyms folded): `mug` → `cup`,
+/// `beverage` → `drink`, `countertop` → `counter`.
+pub fn canonical(w: &str) -> String {
+    let s = singular(&w.to_lowercase());
+    let c = match s.as_str() {
+        "mug" | "glass" | "teacup" => "cup",
+        "beverage" => "drink",
+        "countertop" => "counter",
+        "couch" => "sofa",
+        "human" | "man" | "woman" | "guest" | "customer" | "user" | "people" => "person",
+        "cube" => "block",
+        "trash" | "wastebasket" => "bin",
+        other => other,
+    };
+    c.to_owned()
+}
+
+/// Classes for sorting by category: a container phrase that names a class
+/// takes every member.
+pub const CLASSES: &[(&str, &[&str])] = &[
+    ("fruit", &["apple", "banana", "orange", "lemon", "pear", "peach", "grape", "strawberry", "lime", "plum"]),
+    ("drink", &["bottle", "can", "juice", "soda", "water", "milk", "cola", "coke", "beer"]),
+    ("toy", &["block", "ball", "toy", "car", "duck", "doll", "teddy", "dinosaur"]),
+    ("stationery", &["pen", "pencil", "marker", "eraser", "stapler", "notebook", "book", "scissors", "ruler"]),
+    ("tableware", &["cup", "plate", "bowl", "spoon", "fork", "knife", "dish", "mug"]),
+    ("snack", &["cookie", "chip", "cracker", "candy", "biscuit", "chocolate"]),
+    ("vegetable", &["carrot", "tomato", "potato", "onion", "pepper", "cucumber", "broccoli"]),
+];
+
+/// The class of a category, if any (`apple` → `fruit`).
+pub fn class_of(category: &str) -> Option<&'static str> {
+    let c = canonical(category);
+    CLASSES.iter().find(|(_, members)| members.contains(&c.as_str())).map(|(name, _)| *name)
+}
+
+/// Words of colour, size and state the rule planner keeps as attributes.
+pub const ATTRIBUTES: &[&str] = &[
+    "red", "blue", "green", "yellow", "white", "black", "pink", "purple", "brown", "grey", "gray", "small", "big",
+    "large", "little", "tall", "short", "empty", "full", "plastic", "glass", "metal", "wooden", "paper", "left",
+    "right",
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn singulars_and_synonyms() {
+        for (w, s) in
+            [("boxes", "box"), ("cups", "cup"), ("bottles", "bottle"), ("glass", "glass"), ("berries", "berry")]
+        {
+            assert_eq!(singular(w), s, "{w}");
+        }
+        assert_eq!(canonical("Mugs"), "cup");
+        assert_eq!(class_of("apples"), Some("fruit"));
+        assert_eq!(normalise_category(" Paper Cup "), "paper_cup");
+    }
+
+    #[test]
+    fn entities_answer_to_phrases() {
+        let e = Entity {
+            r#ref: "cup_1".into(),
+            category: "cup".into(),
+            phrases: vec!["red coffee mug".into()],
+            support: Some("desk_1".into()),
+            container: false,
+        };
+        assert!(e.answers_to("mug"));
+        assert!(e.answers_to("coffee"));
+        assert!(e.answers_to("cups"));
+        assert!(!e.answers_to("bottle"));
+        assert!(e.has_attribute("red"));
+    }
+}

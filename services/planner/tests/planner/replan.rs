@@ -1,0 +1,145 @@
+//! Rule-based recovery: corrective subtasks before the failing one,
+//! completed subtasks and refs unchanged, deterministic.
+
+use cybo_model::{Action, Plan, PredicateKey, SubtaskType};
+use cybo_planner::{Scene, rules};
+use cybo_proto::v1 as pb;
+
+use crate::golden::scene;
+
+fn failing(key: PredicateKey, path: &str) -> pb::FailingPredicate {
+    pb::FailingPredicate {
+        path: path.to_owned(),
+        predicate: Some(pb::Predicate { key: key.as_str().to_owned(), ..Default::default() }),
+        args: vec![],
+        measure: None,
+        margin: None,
+    }
+}
+
+fn feedback(plan: &Plan, id: u32, status: pb::SubtaskStatus, keys: &[PredicateKey], retries: u32) -> pb::Feedback {
+    pb::Feedback {
+        subtask: plan.subtask(id).map(pb::Subtask::from),
+        status: status as i32,
+        failing: keys.iter().map(|k| failing(*k, "success_conditions[0]")).collect(),
+        diagnostics: vec![],
+        uncertain: false,
+        stamp: None,
+        retries,
+    }
+}
+
+fn id_of(plan: &Plan, action: Action, nth: usize) -> anyhow::Result<u32> {
+    plan.subtasks
+        .iter()
+        .filter(|s| s.manipulation.action == Some(action))
+        .nth(nth)
+        .map(|s| s.subtask_id)
+        .ok_or_else(|| anyhow::anyhow!("no {action:?} #{nth}"))
+}
+
+fn assert_kept(old: &Plan, new: &Plan, completed: &[u32]) {
+    for id in completed {
+        assert_eq!(old.subtask(*id), new.subtask(*id), "completed subtask {id} unchanged");
+    }
+    let pos_old: Vec<u32> = old.subtasks.iter().map(|s| s.subtask_id).collect();
+    let pos_new: Vec<u32> = new.subtasks.iter().map(|s| s.subtask_id).collect();
+    for id in &pos_old {
+        assert!(pos_new.contains(id), "subtask {id} kept");
+    }
+    cybo_model::validate_plan(new).unwrap_or_else(|e| panic!("replanned plan invalid: {e}"));
+}
+
+#[test]
+fn failed_place_with_budget_spent_uses_another_container() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("tabletop_sorting")?);
+    let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
+    let place = id_of(&plan, Action::Place, 0)?;
+    let old_dest = plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
+    let completed: Vec<u32> =
+        plan.subtasks.iter().take_while(|st| st.subtask_id != place).map(|st| st.subtask_id).collect();
+    let fb = feedback(&plan, place, pb::SubtaskStatus::Failed, &[PredicateKey::Inside], 2);
+    let r = rules::replan::replan(&plan, &fb, &completed, &s)?;
+    assert_kept(&plan, &r.plan, &completed);
+    let new_place = r.plan.subtask(place).ok_or_else(|| anyhow::anyhow!("place kept"))?;
+    let new_dest = new_place.destination.clone().and_then(|d| d.r#ref);
+    assert_ne!(new_dest, old_dest, "{}", r.rationale);
+    assert!(r.rationale.contains("instead"), "{}", r.rationale);
+    // Re-ground, re-pick, then the place.
+    let i = r.plan.subtasks.iter().position(|st| st.subtask_id == place).unwrap_or(0);
+    let max_old = plan.subtasks.iter().map(|st| st.subtask_id).max().unwrap_or(0);
+    assert!(
+        r.plan.subtasks[..i].iter().any(|st| st.manipulation.action == Some(Action::Pick) && st.subtask_id > max_old)
+    );
+    // Deterministic.
+    assert_eq!(rules::replan::replan(&plan, &fb, &completed, &s)?, r);
+    Ok(())
+}
+
+#[test]
+fn failed_place_within_budget_keeps_the_container() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("tabletop_sorting")?);
+    let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
+    let place = id_of(&plan, Action::Place, 0)?;
+    let fb = feedback(&plan, place, pb::SubtaskStatus::Failed, &[PredicateKey::Inside], 0);
+    let r = rules::replan::replan(&plan, &fb, &[], &s)?;
+    assert_eq!(
+        r.plan.subtask(place).and_then(|p| p.destination.clone()),
+        plan.subtask(place).and_then(|p| p.destination.clone())
+    );
+    assert!(r.plan.subtask(place).is_some_and(|p| p.timeout_sec > 30.0), "adapted timeout");
+    Ok(())
+}
+
+#[test]
+fn object_lost_while_carrying_is_picked_again() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("deliver_basket")?);
+    let plan = rules::compile("deliver the basket to the table", &s, "")?;
+    let carry = plan
+        .subtasks
+        .iter()
+        .find(|st| st.kind == SubtaskType::Locomotion && st.locomotion.gait == Some(cybo_model::Gait::Carry))
+        .map(|st| st.subtask_id)
+        .ok_or_else(|| anyhow::anyhow!("no carry"))?;
+    let fb = feedback(&plan, carry, pb::SubtaskStatus::Blocked, &[PredicateKey::Holding], 0);
+    let r = rules::replan::replan(&plan, &fb, &[1, 2], &s)?;
+    assert_kept(&plan, &r.plan, &[1, 2]);
+    let kinds: Vec<SubtaskType> = r.plan.subtasks.iter().map(|st| st.kind).collect();
+    assert_eq!(
+        kinds[2..6],
+        [SubtaskType::Perception, SubtaskType::Locomotion, SubtaskType::Manipulation, SubtaskType::Locomotion]
+    );
+    assert_eq!(r.plan.subtasks[4].target.r#ref.as_deref(), Some("basket_1"), "refs unchanged");
+    Ok(())
+}
+
+#[test]
+fn unseen_target_is_regrounded() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("kitchen")?);
+    let plan = rules::compile("put the blue cup into the tray", &s, "")?;
+    let pick = id_of(&plan, Action::Pick, 0)?;
+    let fb = feedback(&plan, pick, pb::SubtaskStatus::Blocked, &[PredicateKey::Visible], 0);
+    let r = rules::replan::replan(&plan, &fb, &[1], &s)?;
+    let i = r.plan.subtasks.iter().position(|st| st.subtask_id == pick).unwrap_or(0);
+    let before = &r.plan.subtasks[i - 1];
+    assert_eq!(before.kind, SubtaskType::Perception);
+    assert!(before.name.starts_with("reground_"), "{}", before.name);
+    assert!(before.target.relations.is_empty(), "bare phrase");
+    Ok(())
+}
+
+#[test]
+fn bad_feedback_is_an_error() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("kitchen")?);
+    let plan = rules::compile("fetch the bottle", &s, "")?;
+    let mut fb = feedback(&plan, 1, pb::SubtaskStatus::Failed, &[], 0);
+    if let Some(st) = fb.subtask.as_mut() {
+        st.subtask_id = 99;
+    }
+    assert!(matches!(rules::replan::replan(&plan, &fb, &[], &s), Err(rules::RulesError::Replan(_))));
+    let fb = feedback(&plan, 1, pb::SubtaskStatus::Failed, &[], 0);
+    assert!(matches!(rules::replan::replan(&plan, &fb, &[1], &s), Err(rules::RulesError::Replan(_))));
+    let done = feedback(&plan, 1, pb::SubtaskStatus::Done, &[], 0);
+    assert!(matches!(rules::replan::replan(&plan, &done, &[], &s), Err(rules::RulesError::Replan(_))));
+    Ok(())
+}
