@@ -6,6 +6,7 @@
 //! - [`validate`]: plan validation with error paths and exit codes.
 
 pub mod cli;
+pub mod run;
 pub mod services;
 pub mod up;
 pub mod validate;

@@ -1,0 +1,238 @@
+//! `cybo run "INSTRUCTION"`: the main job. Starts the six services in this
+//! process (each a real gRPC server on an ephemeral loopback port) unless
+//! `--remote` points at running ones, runs the task on the simulated body,
+//! prints live progress and checks the outcome against the simulator's
+//! ground truth.
+
+use std::fmt::Write as _;
+use std::net::SocketAddr;
+use std::sync::atomic::AtomicBool;
+
+use cybo_agent::episode::{self, Clients, Endpoints, EpisodeOptions, EpisodeReport};
+use cybo_proto::v1 as pb;
+use cybo_runtime::Config;
+
+use crate::services::ServiceKind;
+
+/// Words that carry no meaning for picking a scene.
+const STOPWORDS: &[&str] = &[
+    "a", "an", "the", "me", "my", "i", "im", "i'm", "up", "help", "please", "to", "in", "on", "into", "and", "then",
+    "of", "it", "can", "you", "could", "would", "some", "for", "by", "am",
+];
+
+fn tokens(s: &str) -> Vec<String> {
+    s.split(|c: char| !c.is_alphanumeric() && c != '\'')
+        .map(|t| t.trim_matches('\'').to_lowercase())
+        .filter(|t| !t.is_empty() && !STOPWORDS.contains(&t.as_str()))
+        .map(|t| t.strip_suffix('s').filter(|s| s.len() > 3).map(str::to_owned).unwrap_or(t))
+        .collect()
+}
+
+/// Picks the built-in scene that fits an instruction best: the most
+/// content words shared with the scene's name and default instruction.
+/// `None` when no scene shares a word.
+pub fn pick_scene(instruction: &str, scenes: &[(String, String)]) -> Option<String> {
+    let want = tokens(instruction);
+    let mut best: Option<(usize, usize, &str)> = None;
+    for (name, default_instruction) in scenes {
+        let mut have = tokens(&name.replace('-', " "));
+        have.extend(tokens(default_instruction));
+        let score = want.iter().filter(|w| have.contains(w)).count();
+        // Ties go to the scene with fewer extra words (the closer fit).
+        let extra = have.len();
+        let better = match best {
+            None => score > 0,
+            Some((s, e, _)) => score > s || (score == s && extra < e),
+        };
+        if better && score > 0 {
+            best = Some((score, extra, name));
+        }
+    }
+    best.map(|(_, _, n)| n.to_owned())
+}
+
+/// The built-in scenes with their default instructions.
+pub fn builtin_scenes() -> Vec<(String, String)> {
+    cybo_sim::builtin_scene_names()
+        .into_iter()
+        .filter_map(|n| cybo_sim::builtin_scene(n).ok().map(|s| (n.to_owned(), s.scene.instruction.clone())))
+        .collect()
+}
+
+/// Endpoints from a running `cybo up`'s addresses.
+pub fn endpoints(addr: impl Fn(ServiceKind) -> Option<SocketAddr>) -> Option<Endpoints> {
+    Some(Endpoints {
+        planner: addr(ServiceKind::Planner)?.to_string(),
+        grounding: addr(ServiceKind::Grounding)?.to_string(),
+        supervisor: addr(ServiceKind::Supervisor)?.to_string(),
+        execution: addr(ServiceKind::Execution)?.to_string(),
+        bridge: addr(ServiceKind::Bridge)?.to_string(),
+    })
+}
+
+/// A config whose six servers listen on ephemeral loopback ports.
+pub fn ephemeral(mut config: Config) -> Config {
+    let any = SocketAddr::from(([127, 0, 0, 1], 0));
+    config.agent.listen = any;
+    config.planner.listen = any;
+    config.grounding.listen = any;
+    config.supervisor.listen = any;
+    config.execution.listen = any;
+    config.bridge.listen = any;
+    config
+}
+
+/// Prints the live progress of a task.
+#[derive(Debug, Default)]
+pub struct Printer {
+    pub quiet: bool,
+}
+
+impl Printer {
+    pub fn line(&self, ev: &pb::TaskEvent) -> Option<String> {
+        let kind = pb::TaskEventKind::try_from(ev.kind).unwrap_or(pb::TaskEventKind::Unspecified);
+        let t = ev.stamp.map(|s| s.nanos as f64 * 1e-9).unwrap_or(0.0);
+        match kind {
+            pb::TaskEventKind::Plan => {
+                let rev = ev.plan.as_ref()?;
+                Some(format!("[{t:7.1}s] plan r{}: {}\n{}", rev.revision, rev.reason, plan_table(rev.plan.as_ref()?)))
+            }
+            pb::TaskEventKind::Subtask | pb::TaskEventKind::Verdict | pb::TaskEventKind::Recovery => {
+                Some(format!("[{t:7.1}s] {}", ev.message))
+            }
+            pb::TaskEventKind::State | pb::TaskEventKind::Log => Some(format!("[{t:7.1}s] {}", ev.message)),
+            pb::TaskEventKind::Unspecified => None,
+        }
+    }
+}
+
+fn predicate_text(p: &pb::Predicate) -> String {
+    let args: Vec<String> = p.args.iter().map(|a| a.r#ref.clone()).collect();
+    let value = match p.value.as_ref().and_then(|v| v.kind.as_ref()) {
+        Some(pb::predicate_value::Kind::BoolValue(b)) => b.to_string(),
+        Some(pb::predicate_value::Kind::NumberValue(n)) => format!("{n}"),
+        Some(pb::predicate_value::Kind::StringValue(s)) => format!("{s:?}"),
+        None => "?".to_owned(),
+    };
+    let op = match pb::Op::try_from(p.op).unwrap_or(pb::Op::Unspecified) {
+        pb::Op::Eq => "==",
+        pb::Op::Ne => "!=",
+        pb::Op::Lt => "<",
+        pb::Op::Le => "<=",
+        pb::Op::Gt => ">",
+        pb::Op::Ge => ">=",
+        pb::Op::Unspecified => "?",
+    };
+    format!("{}({}) {op} {value} x{}", p.key, args.join(", "), p.stable_frames)
+}
+
+/// The plan as an indented list: one subtask a line, with its conditions.
+pub fn plan_table(plan: &pb::Plan) -> String {
+    let mut out = String::new();
+    for st in &plan.subtasks {
+        let kind = pb::SubtaskType::try_from(st.r#type).map(|t| t.as_str_name()).unwrap_or("?");
+        let target = st.target.as_ref();
+        let phrase = target.map(|t| t.phrase.as_str()).unwrap_or("");
+        let r = target.and_then(|t| t.r#ref.as_deref()).unwrap_or("-");
+        let dest = st.destination.as_ref().map(|d| format!(" -> {}", d.phrase)).unwrap_or_default();
+        let _ = writeln!(
+            out,
+            "    {:>2}. {:<13} {:<24} {phrase} ({r}){dest}",
+            st.subtask_id,
+            kind.trim_start_matches("SUBTASK_TYPE_"),
+            st.name
+        );
+        for p in &st.preconditions {
+            let _ = writeln!(out, "          pre:  {}", predicate_text(p));
+        }
+        for p in &st.success_conditions {
+            let _ = writeln!(out, "          done: {}", predicate_text(p));
+        }
+    }
+    out
+}
+
+/// The outcome block printed at the end.
+pub fn outcome_text(report: &EpisodeReport, wall_sec: f64) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "agent: {}", report.outcome);
+    match &report.ground_truth {
+        Some(gt) => {
+            let ok = gt.goal.iter().filter(|c| c.satisfied).count();
+            let verdict = if gt.goal_satisfied { "SUCCESS" } else { "FAILURE" };
+            let _ = writeln!(out, "ground truth: {verdict} ({ok}/{} goal conditions)", gt.goal.len());
+            for c in &gt.goal {
+                let _ = writeln!(out, "  [{}] {}", if c.satisfied { "x" } else { " " }, c.condition);
+            }
+            if report.premature_done() {
+                let _ = writeln!(out, "note: the agent declared success but the ground truth disagrees");
+            }
+        }
+        None => {
+            let _ = writeln!(out, "ground truth: not available on this body");
+        }
+    }
+    let _ = writeln!(
+        out,
+        "observation time {:.1} s, {} ticks, {} retries, {} replans, {} recoveries; wall {:.1} s",
+        report.task_sec, report.ticks, report.retries, report.replans, report.recoveries, wall_sec
+    );
+    out
+}
+
+/// Runs one task on services at `endpoints`, printing progress unless quiet.
+pub async fn run_task(
+    endpoints: &Endpoints,
+    task_id: &str,
+    instruction: &str,
+    opts: &EpisodeOptions,
+    printer: &Printer,
+) -> Result<EpisodeReport, episode::EpisodeError> {
+    let mut clients = Clients::connect(endpoints).await?;
+    let cancel = AtomicBool::new(false);
+    let quiet = printer.quiet;
+    let mut sink = |ev: pb::TaskEvent| {
+        if !quiet && let Some(line) = printer.line(&ev) {
+            println!("{line}");
+        }
+    };
+    episode::run_episode(&mut clients, task_id, instruction, opts, &mut sink, &cancel).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenes() -> Vec<(String, String)> {
+        [
+            ("fetch-bottle", "Fetch the bottle from the table"),
+            ("deliver-basket", "Deliver the basket to the table"),
+            ("grasp-bottle", "Grasp the bottle"),
+            ("place-basket", "Place the basket on the table"),
+            ("place-coffee", "Place the coffee on the table"),
+            ("tidy-desk", "Help me tidy up the desk"),
+            ("tabletop-sorting", "Sort the objects into the containers by category"),
+            ("bring-me-a-drink", "I'm in a bad mood, bring me a drink"),
+        ]
+        .into_iter()
+        .map(|(a, b)| (a.to_owned(), b.to_owned()))
+        .collect()
+    }
+
+    #[test]
+    fn picks_the_scene_that_fits() {
+        let s = scenes();
+        for (instruction, want) in [
+            ("Help me tidy up the desk", "tidy-desk"),
+            ("please tidy the desk", "tidy-desk"),
+            ("I'm thirsty, bring me a drink", "bring-me-a-drink"),
+            ("sort the objects by category", "tabletop-sorting"),
+            ("grasp the bottle", "grasp-bottle"),
+            ("place the coffee on the table", "place-coffee"),
+            ("deliver the basket to the table", "deliver-basket"),
+        ] {
+            assert_eq!(pick_scene(instruction, &s).as_deref(), Some(want), "{instruction}");
+        }
+        assert_eq!(pick_scene("juggle three flaming torches", &s), None);
+    }
+}
