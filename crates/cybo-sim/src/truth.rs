@@ -15,7 +15,7 @@
 //! | `GRIPPER_OPEN` | hand | closure | closure ≤ 0.1 |
 //! | `REACHABLE` | object | distance from the nearer shoulder (m) | ≤ [`REACH_RADIUS`] |
 //! | `UPRIGHT` | object | tilt of its z axis (rad) | ≤ [`UPRIGHT_MAX_TILT`]; spheres always |
-//! | `CLEARED` | support, category | objects of those categories on it (count) | 0 |
+//! | `CLEARED` | support, category | objects of those categories on it and not inside a container standing there (count) | 0 |
 //! | `PERSON_NEAR` | person | base-to-person distance (m) | ≤ [`PERSON_NEAR_DISTANCE`] |
 //! | `HANDED_OVER` | object, person | 1 taken / 0 | the person holds it |
 //! | `BALANCED` | — | 1 | always (the simulated base cannot fall) |
@@ -129,6 +129,14 @@ impl Sim {
             return cybo_geom::Obb::new(center.coords, hh, e.pose.rotation).aabb();
         }
         self.entity_aabb(i)
+    }
+
+    /// Whether entity `i` is inside some container (open-top definition).
+    fn in_any_container(&self, i: usize) -> bool {
+        let a = self.entity_aabb(i);
+        (0..self.entities.len()).any(|c| {
+            c != i && matches!(self.entities[c].info.kind, EntityKind::Container { .. }) && inside(&a, &self.entity_aabb(c), INSIDE_EPS)
+        })
     }
 
     fn held_by_robot(&self, i: usize) -> bool {
@@ -272,6 +280,7 @@ impl Sim {
                                 )
                                 && cats.iter().any(|c| *c == self.entities[i].info.category)
                                 && self.supported(i, si).holds
+                                && !self.in_any_container(i)
                         })
                         .count();
                     let v = tv(count == 0, count as f64);

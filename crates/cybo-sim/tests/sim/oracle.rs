@@ -198,7 +198,32 @@ impl Oracle {
         Err("turn did not converge".into())
     }
 
+    /// Back away from whatever the base is close to (stand spots sit inside
+    /// the planner's margin).
+    fn back_off(&mut self) -> Result<(), String> {
+        for _ in 0..80 {
+            let (p, _) = self.base();
+            if !self.blocked(p, 0.07) {
+                break;
+            }
+            self.step(Some(BaseCommand { vx: -0.25, vy: 0.0, wz: 0.0, gait_id: 2 }))?;
+        }
+        Ok(())
+    }
+
     fn walk_to(&mut self, goal: Vector2<f64>, yaw: f64) -> Result<(), String> {
+        let mut last = String::new();
+        for _ in 0..3 {
+            self.back_off()?;
+            match self.walk_once(goal, yaw) {
+                Ok(()) => return Ok(()),
+                Err(e) => last = e,
+            }
+        }
+        Err(last)
+    }
+
+    fn walk_once(&mut self, goal: Vector2<f64>, yaw: f64) -> Result<(), String> {
         let carrying = self.sim.robot_state().hands.iter().any(|h| h.holding.is_some());
         let (start, _) = self.base();
         let path = self.plan(start, goal)?;
@@ -287,8 +312,21 @@ impl Oracle {
         self.chains[hand].fk(&[0.0; 10]).rotation
     }
 
-    /// Solve IK for the grasp point at `target` (world) and move there.
+    /// Move the grasp point to `target` (world) along a straight line, in
+    /// 3 cm IK waypoints (a joint-space move could sweep a held object
+    /// through the table).
     fn reach(&mut self, hand: usize, target: Vector3<f64>) -> Result<f64, String> {
+        let from = self.hand_pos(hand);
+        let n = ((target - from).norm() / 0.03).ceil().max(1.0) as usize;
+        let mut err = 0.0;
+        for i in 1..=n {
+            err = self.reach_point(hand, from + (target - from) * (i as f64 / n as f64))?;
+        }
+        Ok(err)
+    }
+
+    /// Solve IK for the grasp point at `target` (world) and move there.
+    fn reach_point(&mut self, hand: usize, target: Vector3<f64>) -> Result<f64, String> {
         let chain = self.chains[hand].clone();
         let pelvis = self.sim.base_pose();
         let t_local = pelvis.inverse() * Point3::from(target);
@@ -611,7 +649,9 @@ macro_rules! oracle_tests {
         $(
             #[test]
             fn $fn() {
-                for seed in [0, 1, 2] {
+                // CYBO_ORACLE_SEEDS=N widens the sweep (default 3 seeds).
+                let n = std::env::var("CYBO_ORACLE_SEEDS").ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(3);
+                for seed in 0..n {
                     solve_scene($name, seed);
                 }
             }
