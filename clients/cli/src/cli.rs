@@ -29,6 +29,47 @@ pub enum Command {
     Validate(ValidateArgs),
     /// Print the plan's JSON Schema.
     Schema(SchemaArgs),
+    /// Run a task on the simulated body and check it against ground truth (the main job).
+    ///
+    /// Starts the six services in this process (ephemeral loopback ports) unless --remote.
+    /// Exit codes: 0 the ground truth says the task succeeded, 3 it did not, 1 an error.
+    Run(RunArgs),
+}
+
+/// `cybo run`.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// What the person says, e.g. "Help me tidy up the desk".
+    #[arg(value_name = "INSTRUCTION")]
+    pub instruction: String,
+    /// Scene: a built-in name (fetch-bottle, deliver-basket, grasp-bottle, place-basket,
+    /// place-coffee, tidy-desk, tabletop-sorting, bring-me-a-drink). Default: the one that
+    /// fits the instruction.
+    #[arg(long, value_name = "SCENE")]
+    pub scene: Option<String>,
+    /// Seed of the scene layout and of every noise source.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Ablation: a subtask ends when execution reports its primitive complete (no stable
+    /// frames, no recovery).
+    #[arg(long)]
+    pub no_supervisor: bool,
+    /// Ablation: override every predicate's stable_frames.
+    #[arg(long, value_name = "N")]
+    pub stable_frames: Option<u32>,
+    /// Ablation: do not replan; a subtask out of retries ends the task.
+    #[arg(long)]
+    pub no_replan: bool,
+    /// Use the services at the configured `<service>.listen` addresses (e.g. a running
+    /// `cybo up`) instead of starting them in this process.
+    #[arg(long)]
+    pub remote: bool,
+    /// Print only the outcome.
+    #[arg(long, short)]
+    pub quiet: bool,
+    #[command(flatten)]
+    /// The configuration.
+    pub config: ConfigArgs,
 }
 
 /// Options shared by commands that read the configuration.

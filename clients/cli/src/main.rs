@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use cybo_cli::cli::{Cli, Command, ConfigArgs, SchemaArgs, ServeArgs, UpArgs, ValidateArgs};
+use cybo_cli::cli::{Cli, Command, ConfigArgs, RunArgs, SchemaArgs, ServeArgs, UpArgs, ValidateArgs};
 use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
 use std::process::ExitCode;
 
@@ -13,6 +13,14 @@ fn main() -> ExitCode {
         Command::Schema(args) => schema(&args),
         Command::Up(args) => report(run_async(up(args))),
         Command::Serve(args) => report(run_async(serve(args))),
+        Command::Run(args) => match run_async(run(args)) {
+            Ok(true) => ExitCode::SUCCESS,
+            Ok(false) => ExitCode::from(3),
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }
 
@@ -26,7 +34,7 @@ fn report(result: anyhow::Result<()>) -> ExitCode {
     }
 }
 
-fn run_async<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> anyhow::Result<()> {
+fn run_async<T, F: std::future::Future<Output = anyhow::Result<T>>>(f: F) -> anyhow::Result<T> {
     let runtime =
         tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the tokio runtime")?;
     let result = runtime.block_on(f);
@@ -87,4 +95,43 @@ fn schema(args: &SchemaArgs) -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+async fn run(args: RunArgs) -> anyhow::Result<bool> {
+    use cybo_cli::run as r;
+    let config = load(&args.config)?;
+    let scenes = r::builtin_scenes();
+    let scene = match &args.scene {
+        Some(s) => s.clone(),
+        None => r::pick_scene(&args.instruction, &scenes).with_context(|| {
+            let names: Vec<&str> = scenes.iter().map(|(n, _)| n.as_str()).collect();
+            format!("no built-in scene fits {:?}; pick one with --scene ({})", args.instruction, names.join(", "))
+        })?,
+    };
+    let opts = cybo_agent::episode::EpisodeOptions {
+        no_supervisor: args.no_supervisor,
+        stable_frames: args.stable_frames,
+        no_replan: args.no_replan,
+        scene: Some(scene.clone()),
+        seed: args.seed,
+        ..Default::default()
+    };
+    let printer = r::Printer { quiet: args.quiet };
+    let started = std::time::Instant::now();
+    let task_id = format!("run-{scene}-{}", args.seed);
+    println!("task {task_id}: {:?} on scene {scene} (seed {})", args.instruction, args.seed);
+    let (report, up) = if args.remote {
+        let endpoints = r::endpoints(|s| Some(s.listen(&config))).context("incomplete endpoints")?;
+        (r::run_task(&endpoints, &task_id, &args.instruction, &opts, &printer).await, None)
+    } else {
+        let up = cybo_cli::up::start(&r::ephemeral(config.clone())).await?;
+        let endpoints = r::endpoints(|s| up.addr(s)).context("a service did not start")?;
+        (r::run_task(&endpoints, &task_id, &args.instruction, &opts, &printer).await, Some(up))
+    };
+    if let Some(up) = up {
+        up.shutdown().await?;
+    }
+    let report = report?;
+    print!("{}", r::outcome_text(&report, started.elapsed().as_secs_f64()));
+    Ok(report.success())
 }

@@ -13,8 +13,9 @@
 //! filter = "info"                # tracing-subscriber EnvFilter syntax
 //! format = "plain"               # or "json"
 //!
-//! [agent]
+//! [agent]                        # more settings: see `AgentConfig`
 //! listen = "127.0.0.1:50051"
+//! http_listen = "127.0.0.1:8051"
 //! [planner]
 //! listen = "127.0.0.1:50052"
 //! [grounding]
@@ -158,11 +159,110 @@ macro_rules! listen_only_config {
     };
 }
 
-listen_only_config!(
-    /// The agent service (its closed loop and HTTP API arrive with issue 8).
-    AgentConfig,
-    50051
-);
+/// Scope of an API token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TokenScope {
+    /// Get, list and watch tasks.
+    Read,
+    /// Submit and cancel tasks (implies `read`).
+    Command,
+}
+
+/// One bearer token of the Agent API.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ApiToken {
+    /// Who holds it (logged instead of the secret).
+    #[serde(default)]
+    pub name: String,
+    /// The secret, sent as `Authorization: Bearer <token>`.
+    pub token: String,
+    /// What it may do.
+    pub scopes: Vec<TokenScope>,
+}
+
+impl std::fmt::Debug for ApiToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ApiToken").field("name", &self.name).field("token", &"<redacted>").field("scopes", &self.scopes).finish()
+    }
+}
+
+/// The agent service: its gRPC and HTTP/JSON listeners, the API's tokens and
+/// limits, the task store and the five services its loop drives.
+///
+/// ```toml
+/// [agent]
+/// listen = "127.0.0.1:50051"          # gRPC AgentService
+/// http_listen = "127.0.0.1:8051"      # HTTP/JSON API (axum, SSE)
+/// store = ".cybo/agent.sqlite3"       # SQLite task store (WAL); ":memory:" keeps nothing
+/// episodes_dir = ".cybo/episodes"     # one JSONL episode record per task; "" writes none
+/// default_robot = "g1"
+/// max_body_bytes = 65536              # HTTP request bodies
+/// max_instruction_chars = 2000
+/// planner = "127.0.0.1:50052"         # upstream endpoints (`cybo up` fills them)
+/// grounding = "127.0.0.1:50053"
+/// supervisor = "127.0.0.1:50054"
+/// execution = "127.0.0.1:50055"
+/// bridge = "127.0.0.1:50056"
+/// [[agent.tokens]]                    # none: open API, allowed on loopback only
+/// name = "ops"
+/// token = "change-me"
+/// scopes = ["read", "command"]
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentConfig {
+    /// Address the gRPC server listens on.
+    pub listen: SocketAddr,
+    /// Address the HTTP/JSON API listens on.
+    pub http_listen: SocketAddr,
+    /// Path of the SQLite task store; `:memory:` for a store that ends with the process.
+    pub store: String,
+    /// Folder of the JSONL episode records (one file per task); empty: none.
+    pub episodes_dir: String,
+    /// The robot a task runs on when the request names none.
+    pub default_robot: String,
+    /// Largest HTTP request body, bytes.
+    pub max_body_bytes: usize,
+    /// Longest instruction, characters.
+    pub max_instruction_chars: usize,
+    /// Tasks per page of `ListTasks` when the request asks for none (at most 100).
+    pub default_page_size: u32,
+    /// Planner endpoint (`host:port` or a URI).
+    pub planner: String,
+    /// Grounding endpoint.
+    pub grounding: String,
+    /// Supervisor endpoint.
+    pub supervisor: String,
+    /// Execution endpoint.
+    pub execution: String,
+    /// Bridge endpoint.
+    pub bridge: String,
+    /// Bearer tokens; empty: no authentication (loopback listeners only).
+    pub tokens: Vec<ApiToken>,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self {
+            listen: loopback(50051),
+            http_listen: loopback(8051),
+            store: ".cybo/agent.sqlite3".to_owned(),
+            episodes_dir: ".cybo/episodes".to_owned(),
+            default_robot: "g1".to_owned(),
+            max_body_bytes: 64 * 1024,
+            max_instruction_chars: 2_000,
+            default_page_size: 20,
+            planner: loopback(50052).to_string(),
+            grounding: loopback(50053).to_string(),
+            supervisor: loopback(50054).to_string(),
+            execution: loopback(50055).to_string(),
+            bridge: loopback(50056).to_string(),
+            tokens: Vec::new(),
+        }
+    }
+}
 listen_only_config!(
     /// The planner service (its backends arrive with issue 6).
     PlannerConfig,
@@ -213,11 +313,18 @@ pub struct BridgeConfig {
     pub listen: SocketAddr,
     /// `sim` (default) or `g1`.
     pub backend: BridgeBackend,
+    /// `sim`: step the body in wall-clock time with the latest command
+    /// instead of lockstep (time advancing only in `Step`).
+    pub realtime: bool,
+    /// `sim` real time: loop rate, Hz.
+    pub rate_hz: u32,
+    /// Real time: a command older than this is replaced by "stand still", ms.
+    pub watchdog_ms: u64,
 }
 
 impl Default for BridgeConfig {
     fn default() -> Self {
-        Self { listen: loopback(50056), backend: BridgeBackend::Sim }
+        Self { listen: loopback(50056), backend: BridgeBackend::Sim, realtime: false, rate_hz: 50, watchdog_ms: 200 }
     }
 }
 
@@ -471,6 +578,25 @@ mod tests {
         let missing = Config::load(Some(&dir.join("absent.toml")), &env(&[]));
         assert!(matches!(missing, Err(ConfigError::Read { .. })));
         std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+
+    #[test]
+    fn agent_section_with_tokens_and_overrides() -> Result<(), ConfigError> {
+        let text = "[agent]\nhttp_listen = \"127.0.0.1:0\"\nstore = \"t.sqlite3\"\n\
+                    [[agent.tokens]]\nname = \"ops\"\ntoken = \"s3cret\"\nscopes = [\"read\", \"command\"]\n";
+        let c = Config::from_sources("<t>", text, &env(&[("CYBO_AGENT__PLANNER", "planner:50052")]))?;
+        assert_eq!(c.agent.http_listen.port(), 0);
+        assert_eq!(c.agent.store, "t.sqlite3");
+        assert_eq!(c.agent.planner, "planner:50052");
+        assert_eq!(c.agent.tokens.len(), 1);
+        assert_eq!(c.agent.tokens[0].scopes, vec![TokenScope::Read, TokenScope::Command]);
+        assert!(!format!("{:?}", c.agent.tokens[0]).contains("s3cret"), "Debug redacts the secret");
+        let err = Config::from_sources("<t>", "[[agent.tokens]]\ntoken = \"x\"\nscopes = [\"admin\"]\n", &env(&[]))
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("admin"), "{err}");
         Ok(())
     }
 }

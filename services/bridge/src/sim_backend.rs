@@ -1,0 +1,584 @@
+//! The `sim` backend: the bridge's wrapper around `cybo-sim`.
+//!
+//! Lockstep by default: time advances only in `Step`, by exactly `dt`, so an
+//! episode runs as fast as the CPU allows and replays bit for bit from its
+//! seed. In real-time mode a background loop steps the body at
+//! `rate_hz` of wall time with the latest command; a command older than
+//! `watchdog_ms` is replaced by "stand still" (base stopped, arms held).
+//!
+//! Safety lives here and cannot be bypassed: every number of a command is
+//! checked (NaN, out of range → `INVALID_ARGUMENT` naming the field), joint
+//! targets are clamped to the URDF limits and tracked with velocity limits by
+//! the body, base velocities are clamped to the gait's limits, and an
+//! e-stop latches zero motion until the next `Reset`.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use cybo_proto::v1 as pb;
+use cybo_sim::{BaseCommand, BodyCommand, JointTarget, Sim, SimEvent};
+use nalgebra::Isometry3;
+
+/// Largest |vx|, |vy| accepted, m/s (beyond any gait's limit: a command this
+/// large is a bug upstream, not a request to run).
+pub const MAX_LINEAR_SPEED: f64 = 3.0;
+/// Largest |wz| accepted, rad/s.
+pub const MAX_YAW_RATE: f64 = 4.0;
+/// Largest `dt` of one lockstep `Step`, s.
+pub const MAX_STEP_SEC: f64 = 1.0;
+
+/// Why a sim request was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SimBackendError {
+    /// No scene loaded yet.
+    #[error("no scene is loaded: call Reset(scene, seed) first")]
+    NotReset,
+    /// A request field is invalid.
+    #[error("{field}: {message}")]
+    Invalid { field: String, message: String },
+    /// The scene could not be loaded.
+    #[error("scene: {0}")]
+    Scene(cybo_sim::SimError),
+    /// The simulator refused a command.
+    #[error("{0}")]
+    Sim(cybo_sim::SimError),
+}
+
+fn invalid(field: impl Into<String>, message: impl Into<String>) -> SimBackendError {
+    SimBackendError::Invalid { field: field.into(), message: message.into() }
+}
+
+/// Settings of the `sim` backend.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimSettings {
+    /// Step the body in wall-clock time instead of lockstep.
+    pub realtime: bool,
+    /// Real-time loop rate, Hz.
+    pub rate_hz: f64,
+    /// Real-time command watchdog.
+    pub watchdog: Duration,
+}
+
+impl Default for SimSettings {
+    fn default() -> Self {
+        SimSettings { realtime: false, rate_hz: 50.0, watchdog: Duration::from_millis(200) }
+    }
+}
+
+#[derive(Debug)]
+struct State {
+    sim: Option<Sim>,
+    scene: String,
+    /// Real time: the latest command and when it arrived.
+    latest: Option<(BodyCommand, Instant)>,
+}
+
+/// The simulated body behind the bridge.
+#[derive(Debug, Clone)]
+pub struct SimBackend {
+    state: Arc<Mutex<State>>,
+    settings: SimSettings,
+}
+
+impl SimBackend {
+    pub fn new(settings: SimSettings) -> Self {
+        SimBackend { state: Arc::new(Mutex::new(State { sim: None, scene: String::new(), latest: None })), settings }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic while holding the lock leaves a consistent-enough sim;
+        // keep serving rather than poisoning every later request.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// `Reset(scene, seed)`: a built-in scene name, or a scene file's TOML.
+    pub fn reset(&self, req: &pb::ResetBodyRequest) -> Result<pb::ResetBodyResponse, SimBackendError> {
+        let scene = req.scene.trim();
+        if scene.is_empty() {
+            return Err(invalid("scene", "must name a built-in scene or hold a scene file's TOML"));
+        }
+        let spec = if scene.contains('\n') || scene.starts_with('[') {
+            cybo_sim::SceneSpec::from_toml(scene, "<request>").map_err(SimBackendError::Scene)?
+        } else {
+            cybo_sim::builtin_scene(scene).map_err(SimBackendError::Scene)?
+        };
+        let sim = Sim::new(&spec, req.seed).map_err(SimBackendError::Scene)?;
+        let resp = pb::ResetBodyResponse {
+            scene: spec.scene.name.clone(),
+            instruction: sim.instruction().to_owned(),
+            stamp: Some(stamp(sim.time())),
+        };
+        let mut st = self.lock();
+        st.scene = spec.scene.name.clone();
+        st.sim = Some(sim);
+        st.latest = None;
+        tracing::info!(scene = %st.scene, seed = req.seed, "sim reset");
+        Ok(resp)
+    }
+
+    /// `Observe`: the current RGB-D frame (unless `state_only`) and robot state.
+    pub fn observe(&self, req: &pb::ObserveRequest) -> Result<pb::Observation, SimBackendError> {
+        let mut st = self.lock();
+        let sim = st.sim.as_mut().ok_or(SimBackendError::NotReset)?;
+        if req.state_only {
+            let robot = sim.robot_state();
+            let t = sim.time();
+            return Ok(pb::Observation { stamp: Some(stamp(t)), frame: None, robot: Some(robot_to_pb(&robot, t)) });
+        }
+        let obs = sim.observe();
+        Ok(observation_to_pb(&obs))
+    }
+
+    /// `Step(command, dt)`. Lockstep: advance by `dt` following the
+    /// command's trajectory points. Real time: store the command for the
+    /// background loop.
+    pub fn step(&self, req: &pb::StepBodyRequest) -> Result<pb::StepBodyResponse, SimBackendError> {
+        let command = req.command.as_ref().ok_or_else(|| invalid("command", "must be set"))?;
+        let segments = command_from_pb(command)?;
+        let mut st = self.lock();
+        if self.settings.realtime {
+            let last = segments.into_iter().last().map(|(_, c)| c).unwrap_or_default();
+            st.latest = Some((last, Instant::now()));
+            let sim = st.sim.as_ref().ok_or(SimBackendError::NotReset)?;
+            return Ok(pb::StepBodyResponse { stamp: Some(stamp(sim.time())), events: vec![] });
+        }
+        if !(req.dt.is_finite() && req.dt > 0.0 && req.dt <= MAX_STEP_SEC) {
+            return Err(invalid("dt", format!("must be within (0, {MAX_STEP_SEC}] s, got {}", req.dt)));
+        }
+        let sim = st.sim.as_mut().ok_or(SimBackendError::NotReset)?;
+        let mut events = Vec::new();
+        let mut t = 0.0;
+        let n = segments.len();
+        for (i, (until, cmd)) in segments.into_iter().enumerate() {
+            // Each trajectory point holds until the next one's time; the last
+            // one holds to the end of the tick.
+            let end = if i + 1 == n { req.dt } else { until.clamp(t, req.dt) };
+            let h = end - t;
+            if h <= 1e-9 {
+                continue;
+            }
+            sim.step(&cmd, h).map_err(SimBackendError::Sim)?;
+            events.extend(sim.events().iter().map(event_to_pb));
+            t = end;
+        }
+        if t < req.dt - 1e-9 {
+            sim.step(&BodyCommand::stand(), req.dt - t).map_err(SimBackendError::Sim)?;
+            events.extend(sim.events().iter().map(event_to_pb));
+        }
+        if sim.is_estopped() {
+            events.push(pb::BodyEvent {
+                kind: pb::BodyEventKind::Estop as i32,
+                detail: "e-stop latched: motion ignored until Reset".to_owned(),
+            });
+        }
+        Ok(pb::StepBodyResponse { stamp: Some(stamp(sim.time())), events })
+    }
+
+    /// `EStop`: zero motion, hold until the next `Reset`.
+    pub fn estop(&self, reason: &str) -> Result<(), SimBackendError> {
+        let mut st = self.lock();
+        let sim = st.sim.as_mut().ok_or(SimBackendError::NotReset)?;
+        sim.estop();
+        tracing::warn!(reason, "e-stop");
+        Ok(())
+    }
+
+    /// Brings the body to rest (shutdown): an e-stop when a scene is loaded.
+    pub fn safe_stop(&self) {
+        let mut st = self.lock();
+        if let Some(sim) = st.sim.as_mut() {
+            sim.estop();
+        }
+    }
+
+    /// `GroundTruth`: true state and the scene goal.
+    pub fn ground_truth(&self) -> Result<pb::GroundTruthResponse, SimBackendError> {
+        let st = self.lock();
+        let sim = st.sim.as_ref().ok_or(SimBackendError::NotReset)?;
+        let goal = sim.goal_status();
+        let objects = sim
+            .ground_truth()
+            .into_iter()
+            .map(|e| pb::TrueObject {
+                id: e.id.clone(),
+                category: e.category.clone(),
+                pose: Some(pose_to_pb(&e.pose)),
+                aabb: Some(pb::Aabb { min: Some(vec3(&e.aabb.min)), max: Some(vec3(&e.aabb.max)) }),
+                held_by: match e.holder {
+                    Some(cybo_sim::Holder::Hand(0)) => "left_hand".to_owned(),
+                    Some(cybo_sim::Holder::Hand(_)) => "right_hand".to_owned(),
+                    Some(cybo_sim::Holder::Person(_)) => "person".to_owned(),
+                    None => String::new(),
+                },
+            })
+            .collect();
+        Ok(pb::GroundTruthResponse {
+            stamp: Some(stamp(sim.time())),
+            objects,
+            goal_satisfied: goal.done(),
+            goal: goal
+                .conditions
+                .iter()
+                .map(|c| pb::ConditionTruth { condition: condition_text(c), satisfied: c.satisfied })
+                .collect(),
+        })
+    }
+
+    /// The real-time loop: steps the body at `rate_hz` with the latest
+    /// command until `stop` is set; a stale command (older than the
+    /// watchdog) becomes "stand still".
+    pub async fn realtime_loop(self, stop: Arc<std::sync::atomic::AtomicBool>) {
+        let period = Duration::from_secs_f64(1.0 / self.settings.rate_hz.max(1.0));
+        let mut tick = tokio::time::interval(period);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut tripped = false;
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            tick.tick().await;
+            let mut st = self.lock();
+            let cmd = match &st.latest {
+                Some((c, at)) if at.elapsed() <= self.settings.watchdog => {
+                    tripped = false;
+                    c.clone()
+                }
+                Some(_) => {
+                    if !tripped {
+                        tracing::warn!(
+                            watchdog_ms = self.settings.watchdog.as_millis() as u64,
+                            "command watchdog: standing still"
+                        );
+                        tripped = true;
+                    }
+                    BodyCommand::stand()
+                }
+                None => BodyCommand::stand(),
+            };
+            if let Some(sim) = st.sim.as_mut()
+                && let Err(e) = sim.step(&cmd, period.as_secs_f64())
+            {
+                tracing::error!(error = %e, "real-time step refused");
+            }
+        }
+    }
+}
+
+fn stamp(t: f64) -> pb::Stamp {
+    pb::Stamp { nanos: (t * 1e9).round() as i64 }
+}
+
+fn vec3(v: &nalgebra::Vector3<f64>) -> pb::Vec3 {
+    pb::Vec3 { x: v.x, y: v.y, z: v.z }
+}
+
+fn pose_to_pb(p: &Isometry3<f64>) -> pb::Pose {
+    let q = p.rotation.quaternion();
+    pb::Pose {
+        position: Some(vec3(&p.translation.vector)),
+        orientation: Some(pb::Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+    }
+}
+
+fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
+    let args: Vec<String> = c.args.iter().map(|(role, ids)| format!("{role}={}", ids.join("|"))).collect();
+    format!("{}({})", c.key, args.join(", "))
+}
+
+fn u16_bytes(v: &[u16]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(v.len() * 2);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out
+}
+
+fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
+    let joints = cybo_g1::JOINT_NAMES
+        .iter()
+        .enumerate()
+        .map(|(i, name)| pb::JointState { name: (*name).to_owned(), position: r.q[i], velocity: r.dq[i], effort: 0.0 })
+        .collect();
+    let hands = r
+        .hands
+        .iter()
+        .enumerate()
+        .map(|(i, h)| pb::HandState {
+            side: if i == 0 { pb::HandSide::Left } else { pb::HandSide::Right } as i32,
+            pose: Some(pose_to_pb(&h.pose)),
+            closure: h.closure,
+            has_object: h.holding.is_some(),
+        })
+        .collect();
+    let q = r.base_pose.rotation.quaternion();
+    pb::RobotState {
+        stamp: Some(stamp(t)),
+        joints,
+        base_pose: Some(pose_to_pb(&r.base_pose)),
+        base_velocity: Some(pb::Twist2 { vx: r.base_velocity[0], vy: r.base_velocity[1], wz: r.base_velocity[2] }),
+        hands,
+        imu: Some(pb::ImuState {
+            orientation: Some(pb::Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+            gyroscope: Some(pb::Vec3 { x: 0.0, y: 0.0, z: r.base_velocity[2] }),
+            accelerometer: Some(pb::Vec3 { x: 0.0, y: 0.0, z: 9.81 }),
+        }),
+        head_pitch: r.camera_pitch,
+    }
+}
+
+/// The simulator's observation as the wire observation.
+pub fn observation_to_pb(obs: &cybo_sim::Observation) -> pb::Observation {
+    let f = &obs.frame;
+    let i = &obs.camera.intrinsics;
+    let image = |encoding: pb::ImageEncoding, data: Vec<u8>| pb::Image {
+        width: f.width,
+        height: f.height,
+        encoding: encoding as i32,
+        data,
+    };
+    let frame = pb::RgbdFrame {
+        stamp: Some(stamp(obs.stamp)),
+        intrinsics: Some(pb::CameraIntrinsics {
+            width: i.width,
+            height: i.height,
+            fx: i.fx,
+            fy: i.fy,
+            cx: i.cx,
+            cy: i.cy,
+        }),
+        camera_pose: Some(pose_to_pb(&obs.camera.pose)),
+        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb.clone())),
+        depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(&f.depth))),
+        instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(&f.ids))),
+        labels: obs
+            .labels
+            .iter()
+            .map(|l| pb::InstanceLabel {
+                id: u32::from(l.instance),
+                category: l.category.clone(),
+                phrases: l.phrases.clone(),
+            })
+            .collect(),
+    };
+    pb::Observation {
+        stamp: Some(stamp(obs.stamp)),
+        frame: Some(frame),
+        robot: Some(robot_to_pb(&obs.robot, obs.stamp)),
+    }
+}
+
+fn event_to_pb(e: &SimEvent) -> pb::BodyEvent {
+    let hand = |h: &usize| if *h == 0 { "left_hand" } else { "right_hand" };
+    let (kind, detail) = match e {
+        SimEvent::Grasped { hand: h, object } => (pb::BodyEventKind::Grasped, format!("{} grasped {object}", hand(h))),
+        SimEvent::GraspFailed { hand: h, object } => (
+            pb::BodyEventKind::GraspFailed,
+            match object {
+                Some(o) => format!("{} failed to grasp {o}", hand(h)),
+                None => format!("{} closed on nothing", hand(h)),
+            },
+        ),
+        SimEvent::Released { hand: h, object } => {
+            (pb::BodyEventKind::Released, format!("{} released {object}", hand(h)))
+        }
+        SimEvent::HandedOver { object, person } => (pb::BodyEventKind::HandedOver, format!("{person} took {object}")),
+        SimEvent::Collision { with } => (pb::BodyEventKind::Collision, format!("base stopped by {with}")),
+    };
+    pb::BodyEvent { kind: kind as i32, detail }
+}
+
+fn finite(field: &str, v: f64) -> Result<f64, SimBackendError> {
+    if v.is_finite() { Ok(v) } else { Err(invalid(field, format!("must be a finite number, got {v}"))) }
+}
+
+/// Converts a wire command into the body's commands, one per trajectory
+/// point: `(time the point holds until, command)`. Every number is checked;
+/// errors name the field (`command.base.velocity.vx`,
+/// `command.joints.points[1].positions[3]`, ...).
+pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Vec<(f64, BodyCommand)>, SimBackendError> {
+    let mut base_cmd = BodyCommand::default();
+    if let Some(b) = &c.base {
+        let v = b.velocity.unwrap_or_default();
+        let vx = finite("command.base.velocity.vx", v.vx)?;
+        let vy = finite("command.base.velocity.vy", v.vy)?;
+        let wz = finite("command.base.velocity.wz", v.wz)?;
+        for (name, x, max) in [("vx", vx, MAX_LINEAR_SPEED), ("vy", vy, MAX_LINEAR_SPEED), ("wz", wz, MAX_YAW_RATE)] {
+            if x.abs() > max {
+                return Err(invalid(format!("command.base.velocity.{name}"), format!("|{x}| exceeds {max}")));
+            }
+        }
+        let gait_id = u8::try_from(b.gait_id)
+            .ok()
+            .filter(|g| cybo_sim::gait_limits(*g).is_some())
+            .ok_or_else(|| invalid("command.base.gait_id", format!("{} is not a gait id (0..=11)", b.gait_id)))?;
+        base_cmd.base = Some(BaseCommand { vx, vy, wz, gait_id });
+    }
+    for (i, h) in c.hands.iter().enumerate() {
+        let slot = match pb::HandSide::try_from(h.side) {
+            Ok(pb::HandSide::Left) => 0,
+            Ok(pb::HandSide::Right) => 1,
+            _ => return Err(invalid(format!("command.hands[{i}].side"), "must be LEFT or RIGHT")),
+        };
+        let closure = finite(&format!("command.hands[{i}].closure"), h.closure)?;
+        if !(0.0..=1.0).contains(&closure) {
+            return Err(invalid(format!("command.hands[{i}].closure"), format!("must be within 0..1, got {closure}")));
+        }
+        base_cmd.hand_closure[slot] = Some(closure);
+    }
+    if let Some(p) = c.head_pitch {
+        base_cmd.camera_pitch = Some(finite("command.head_pitch", p)?);
+    }
+    let Some(traj) = &c.joints else {
+        return Ok(vec![(0.0, base_cmd)]);
+    };
+    let mut indices = Vec::with_capacity(traj.joint_names.len());
+    for (i, name) in traj.joint_names.iter().enumerate() {
+        let idx = cybo_g1::index(name)
+            .ok_or_else(|| invalid(format!("command.joints.joint_names[{i}]"), format!("unknown joint {name:?}")))?;
+        if indices.contains(&idx) {
+            return Err(invalid(format!("command.joints.joint_names[{i}]"), format!("joint {name:?} given twice")));
+        }
+        indices.push(idx);
+    }
+    if traj.points.is_empty() {
+        return Err(invalid("command.joints.points", "a trajectory needs at least one point"));
+    }
+    let mut out = Vec::with_capacity(traj.points.len());
+    let mut prev_t = -1.0;
+    for (k, p) in traj.points.iter().enumerate() {
+        let t = finite(&format!("command.joints.points[{k}].time_from_start"), p.time_from_start)?;
+        if t < 0.0 || t <= prev_t {
+            return Err(invalid(
+                format!("command.joints.points[{k}].time_from_start"),
+                "must be non-negative and increasing",
+            ));
+        }
+        prev_t = t;
+        if p.positions.len() != indices.len() {
+            return Err(invalid(
+                format!("command.joints.points[{k}].positions"),
+                format!("has {} values for {} joints", p.positions.len(), indices.len()),
+            ));
+        }
+        let mut cmd = base_cmd.clone();
+        cmd.joint_targets = indices
+            .iter()
+            .zip(&p.positions)
+            .enumerate()
+            .map(|(j, (&index, &position))| {
+                finite(&format!("command.joints.points[{k}].positions[{j}]"), position)
+                    .map(|position| JointTarget { index, position })
+            })
+            .collect::<Result<_, _>>()?;
+        out.push((t, cmd));
+    }
+    // Point k holds from its time until point k+1's time.
+    let times: Vec<f64> = out.iter().map(|(t, _)| *t).skip(1).collect();
+    for (slot, next) in out.iter_mut().zip(times.iter().chain(std::iter::once(&f64::INFINITY))) {
+        slot.0 = *next;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn traj(names: &[&str], points: &[(f64, Vec<f64>)]) -> pb::BodyCommand {
+        pb::BodyCommand {
+            joints: Some(pb::JointTrajectory {
+                joint_names: names.iter().map(|s| (*s).to_owned()).collect(),
+                points: points
+                    .iter()
+                    .map(|(t, p)| pb::JointTrajectoryPoint {
+                        time_from_start: *t,
+                        positions: p.clone(),
+                        velocities: vec![],
+                    })
+                    .collect(),
+                kp: vec![],
+                kd: vec![],
+            }),
+            ..Default::default()
+        }
+    }
+
+    fn field(e: SimBackendError) -> String {
+        match e {
+            SimBackendError::Invalid { field, .. } => field,
+            other => format!("{other}"),
+        }
+    }
+
+    #[test]
+    fn bad_numbers_name_their_field() {
+        let mut c = pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx: f64::NAN, vy: 0.0, wz: 0.0 }), gait_id: 0 }),
+            ..Default::default()
+        };
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.base.velocity.vx"));
+        c.base = Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx: 0.1, vy: 9.0, wz: 0.0 }), gait_id: 0 });
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.base.velocity.vy"));
+        c.base = Some(pb::BaseCommand { velocity: None, gait_id: 12 });
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.base.gait_id"));
+        let c = traj(&["right_elbow_joint", "nope"], &[(0.0, vec![0.1, 0.2])]);
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.joints.joint_names[1]"));
+        let c = traj(&["right_elbow_joint"], &[(0.0, vec![0.1]), (0.05, vec![f64::INFINITY])]);
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.joints.points[1].positions[0]"));
+        let c = traj(&["right_elbow_joint"], &[(0.05, vec![0.1]), (0.05, vec![0.2])]);
+        assert_eq!(
+            command_from_pb(&c).map_err(field).err().as_deref(),
+            Some("command.joints.points[1].time_from_start")
+        );
+        let c = pb::BodyCommand { hands: vec![pb::HandCommand { side: 2, closure: 1.5 }], ..Default::default() };
+        assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.hands[0].closure"));
+    }
+
+    #[test]
+    fn trajectory_points_hold_until_the_next() {
+        let c = traj(&["right_elbow_joint"], &[(0.0, vec![0.1]), (0.05, vec![0.2])]);
+        let segs = command_from_pb(&c).map_err(field).unwrap_or_default();
+        assert_eq!(segs.len(), 2);
+        assert!((segs[0].0 - 0.05).abs() < 1e-12);
+        assert!(segs[1].0.is_infinite());
+        assert_eq!(segs[1].1.joint_targets[0].position, 0.2);
+    }
+
+    #[test]
+    fn lockstep_reset_observe_step_ground_truth() {
+        let b = SimBackend::new(SimSettings::default());
+        assert!(matches!(b.observe(&pb::ObserveRequest::default()), Err(SimBackendError::NotReset)));
+        let r = b.reset(&pb::ResetBodyRequest { scene: "grasp-bottle".into(), seed: 3 }).map_err(|e| e.to_string());
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => panic!("reset: {e}"),
+        };
+        assert!(!r.instruction.is_empty());
+        let obs = b.observe(&pb::ObserveRequest::default()).map_err(|e| e.to_string());
+        let obs = match obs {
+            Ok(o) => o,
+            Err(e) => panic!("observe: {e}"),
+        };
+        let frame = obs.frame.unwrap_or_default();
+        let i = frame.intrinsics.unwrap_or_default();
+        let depth = frame.depth.unwrap_or_default();
+        assert_eq!(depth.data.len() as u32, i.width * i.height * 2);
+        assert_eq!(obs.robot.unwrap_or_default().joints.len(), 29);
+        let cmd = pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx: 0.2, vy: 0.0, wz: 0.0 }), gait_id: 0 }),
+            ..Default::default()
+        };
+        let s = b.step(&pb::StepBodyRequest { command: Some(cmd), dt: 0.1 }).map_err(|e| e.to_string());
+        let s = match s {
+            Ok(s) => s,
+            Err(e) => panic!("step: {e}"),
+        };
+        assert_eq!(s.stamp.map(|s| s.nanos), Some(100_000_000));
+        let gt = b.ground_truth().map_err(|e| e.to_string());
+        let gt = match gt {
+            Ok(g) => g,
+            Err(e) => panic!("ground truth: {e}"),
+        };
+        assert!(!gt.goal.is_empty());
+        assert!(!gt.goal_satisfied, "the goal holds at the start");
+        let bad = b.step(&pb::StepBodyRequest { command: Some(pb::BodyCommand::default()), dt: 0.0 });
+        assert_eq!(bad.map_err(field).err().as_deref(), Some("dt"));
+    }
+}
