@@ -129,6 +129,15 @@ impl Clients {
     }
 }
 
+/// The detection vocabulary of the survey before planning: supports,
+/// containers, people and common household objects. The survey prompts the
+/// segmenter with each phrase (as an open-vocabulary detector would be
+/// prompted) and tells the planner what it found.
+pub const SURVEY_VOCABULARY: &[&str] = &[
+    "table", "desk", "counter", "shelf", "coffee table", "tray", "basket", "bin", "box", "cup", "mug", "bottle",
+    "can", "book", "apple", "orange", "banana", "bowl", "plate", "coffee", "vase", "plant pot", "person",
+];
+
 /// Settings of one episode, including the paper's ablations.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeOptions {
@@ -170,10 +179,7 @@ impl Default for EpisodeOptions {
             max_task_sec: 900.0,
             reground_after_uncertain: 10,
             reobserve_ticks: 3,
-            survey_phrases: ["table", "desk", "counter", "shelf", "container", "person", "object"]
-                .into_iter()
-                .map(str::to_owned)
-                .collect(),
+            survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
         }
     }
 }
@@ -398,6 +404,7 @@ impl Episode<'_> {
             .map(|p| pb::EntityQuery {
                 phrase: p.clone(),
                 role: pb::EntityRole::Predicate as i32,
+                all_instances: true,
                 ..Default::default()
             })
             .collect();
