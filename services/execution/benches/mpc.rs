@@ -7,16 +7,21 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use cybo_execution::kinematics::{ArmKinematics, SerialChain, Side};
-use cybo_execution::mpc::{BodyPoint, HalfSpace, MpcConfig, MpcTarget, UpperBodyMpc};
+use cybo_execution::g1::G1Arm;
+use cybo_execution::kinematics::{ArmKinematics, Side};
+use cybo_execution::mpc::{BodyPoint, HalfSpace, MpcConfig, MpcStatus, MpcTarget, UpperBodyMpc};
 use nalgebra::Vector3;
 use std::io::Write;
 use std::time::Instant;
 
 const TICKS: usize = 1000;
 
+thread_local! {
+    static ITERS: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 fn arm() -> Box<dyn ArmKinematics> {
-    Box::new(SerialChain::g1_like(Side::Right, false))
+    Box::new(G1Arm::new(Side::Right, false))
 }
 
 /// A slowly moving target in front of the right shoulder, above the table.
@@ -62,22 +67,34 @@ struct Loop {
 impl Loop {
     fn new() -> Self {
         let arm = arm();
-        let mpc = UpperBodyMpc::new(arm.as_ref(), MpcConfig::default()).unwrap();
+        let mut cfg = MpcConfig::default();
+        if let Some(t) = std::env::var("CYBO_MPC_TOL").ok().and_then(|v| v.parse().ok()) {
+            cfg.tolerance = t;
+        }
+        let mpc = UpperBodyMpc::new(arm.as_ref(), cfg).unwrap();
         let q = arm.rest_posture();
         let u = vec![0.0; arm.dof()];
         Self { arm, mpc, q, u, k: 0, hs: halfspaces() }
     }
-    fn tick(&mut self) -> (f64, f64) {
+    fn tick(&mut self) -> (f64, f64, bool) {
         let t0 = Instant::now();
-        let sol = self
-            .mpc
-            .solve(self.arm.as_ref(), &self.q, &self.u, &target(self.k), &self.hs)
-            .unwrap();
+        let sol = self.mpc.solve(self.arm.as_ref(), &self.q, &self.u, &target(self.k), &self.hs).unwrap();
         let wall = t0.elapsed().as_secs_f64();
         self.q.clone_from(&sol.positions[0]);
         self.u.clone_from(&sol.velocities[0]);
         self.k += 1;
-        (sol.solve_time, wall)
+        ITERS.with(|v| v.borrow_mut().push(sol.iterations as f64));
+        let solved = matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved);
+        if !solved && std::env::var_os("CYBO_MPC_VERBOSE").is_some() {
+            eprintln!(
+                "tick {} status {:?} iterations {} time {:.0} µs",
+                self.k,
+                sol.status,
+                sol.iterations,
+                sol.solve_time * 1e6
+            );
+        }
+        (sol.solve_time, wall, solved)
     }
 }
 
@@ -90,7 +107,7 @@ fn closed_loop_stats() {
     let mut errors = Vec::with_capacity(TICKS);
     let mut not_solved = 0;
     for k in 0..TICKS {
-        let (s, w) = l.tick();
+        let (s, w, solved) = l.tick();
         solve.push(s);
         wall.push(w);
         let err = (l.arm.fk(&l.q).translation.vector - target(k).position).norm();
@@ -102,7 +119,13 @@ fn closed_loop_stats() {
                 let (pc, pr, ac, ar) = l.mpc.pattern();
                 let header = format!(
                     "{{\"n\":{nx},\"m\":{m},\"m_eq\":{meq},\"ticks\":{TICKS},\"tolerance\":{},\"p_colptr\":{:?},\"p_rowval\":{:?},\"a_colptr\":{:?},\"a_rowval\":{:?},\"dof\":{},\"horizon\":{}}}\n",
-                    l.mpc.config().tolerance, pc, pr, ac, ar, l.arm.dof(), l.mpc.config().horizon
+                    l.mpc.config().tolerance,
+                    pc,
+                    pr,
+                    ac,
+                    ar,
+                    l.arm.dof(),
+                    l.mpc.config().horizon
                 );
                 f.write_all(header.as_bytes()).unwrap();
             }
@@ -111,7 +134,7 @@ fn closed_loop_stats() {
                 f.write_all(&v.to_le_bytes()).unwrap();
             }
         }
-        if !matches!(l.mpc.last_raw_solution(), Some(_)) {
+        if !solved {
             not_solved += 1;
         }
     }
@@ -121,9 +144,16 @@ fn closed_loop_stats() {
     let med_w = quantile(&mut wall.clone(), 0.5);
     let p99_w = quantile(&mut wall.clone(), 0.99);
     let med_e = quantile(&mut errors.clone(), 0.5);
+    let mut iters = ITERS.with(|v| v.borrow().clone());
+    let med_it = quantile(&mut iters, 0.5);
+    let max_it = quantile(&mut iters, 1.0);
     println!(
-        "mpc closed loop, {TICKS} ticks, 7 DoF, N=20: clarabel solve median {:.1} µs, p99 {:.1} µs; whole tick median {:.1} µs, p99 {:.1} µs; median tracking error {:.2} mm; unsolved {not_solved}",
-        med_s * 1e6, p99_s * 1e6, med_w * 1e6, p99_w * 1e6, med_e * 1e3
+        "mpc closed loop, {TICKS} ticks, 7 DoF, N=20: clarabel solve median {:.1} µs, p99 {:.1} µs; whole tick median {:.1} µs, p99 {:.1} µs; median tracking error {:.2} mm; iterations median {med_it} max {max_it}; unsolved {not_solved}",
+        med_s * 1e6,
+        p99_s * 1e6,
+        med_w * 1e6,
+        p99_w * 1e6,
+        med_e * 1e3
     );
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/cybo-bench");
     std::fs::create_dir_all(&dir).unwrap();

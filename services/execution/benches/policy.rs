@@ -29,7 +29,10 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 }
 
 fn bench(c: &mut Criterion) {
-    let pt = std::fs::read(root().join("../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt")).unwrap();
+    let pt = std::fs::read(
+        root().join("../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt"),
+    )
+    .unwrap();
     let onnx = std::fs::read(root().join("data/g1_motion_policy.onnx")).unwrap();
     let mut native = NativePolicy::from_torchscript_zip(&pt).unwrap();
     let mut tract = TractPolicy::from_onnx_bytes(&onnx).unwrap();
@@ -49,7 +52,10 @@ fn bench(c: &mut Criterion) {
     let (tm, tp) = (quantile(&mut tt.clone(), 0.5), quantile(&mut tt, 0.99));
     println!(
         "policy step over {n} steps: native median {:.2} µs p99 {:.2} µs; tract-onnx median {:.2} µs p99 {:.2} µs",
-        nm * 1e6, np * 1e6, tm * 1e6, tp * 1e6
+        nm * 1e6,
+        np * 1e6,
+        tm * 1e6,
+        tp * 1e6
     );
     let dir = root().join("../../target/cybo-bench");
     std::fs::create_dir_all(&dir).unwrap();

@@ -45,10 +45,7 @@ pub enum ExecError {
 impl ExecError {
     /// Shorthand for [`ExecError::InvalidArgument`].
     pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::InvalidArgument {
-            field: field.into(),
-            reason: reason.into(),
-        }
+        Self::InvalidArgument { field: field.into(), reason: reason.into() }
     }
 
     /// The class of this error, for the status-code mapping.
@@ -74,21 +71,14 @@ pub type Result<T, E = ExecError> = std::result::Result<T, E>;
 
 /// Rejects a non-finite value, naming `field`.
 pub(crate) fn finite(field: &str, v: f64) -> Result<f64> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ExecError::invalid(field, format!("must be finite, got {v}")))
-    }
+    if v.is_finite() { Ok(v) } else { Err(ExecError::invalid(field, format!("must be finite, got {v}"))) }
 }
 
 /// Rejects a slice holding a non-finite value, naming `field[i]`.
 pub(crate) fn all_finite(field: &str, vs: &[f64]) -> Result<()> {
     match vs.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(ExecError::invalid(
-            format!("{field}[{i}]"),
-            format!("must be finite, got {}", vs[i]),
-        )),
+        Some(i) => Err(ExecError::invalid(format!("{field}[{i}]"), format!("must be finite, got {}", vs[i]))),
     }
 }
 

@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 pub const GAIT_COUNT: usize = 12;
 
 /// The seven locomotion primitives exposed to the planner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum Primitive {
     /// Forward walk, gait ids 0 and 1.
@@ -109,10 +109,7 @@ impl GaitId {
         if (0..GAIT_COUNT as i64).contains(&raw) {
             Ok(GaitId(raw as u8))
         } else {
-            Err(ExecError::invalid(
-                field,
-                format!("unknown gait id {raw}, expected 0..={}", GAIT_COUNT - 1),
-            ))
+            Err(ExecError::invalid(field, format!("unknown gait id {raw}, expected 0..={}", GAIT_COUNT - 1)))
         }
     }
 
@@ -237,11 +234,7 @@ pub struct CommandProfile {
 impl CommandProfile {
     /// `cmd` clipped to the speed ranges.
     pub fn clamp(&self, cmd: BaseVelocity) -> BaseVelocity {
-        BaseVelocity {
-            vx: self.vx.clamp(cmd.vx),
-            vy: self.vy.clamp(cmd.vy),
-            wz: self.wz.clamp(cmd.wz),
-        }
+        BaseVelocity { vx: self.vx.clamp(cmd.vx), vy: self.vy.clamp(cmd.vy), wz: self.wz.clamp(cmd.wz) }
     }
 
     /// `cmd` clipped to the speed ranges and then rate-limited from `prev`

@@ -131,23 +131,9 @@ impl SerialChain {
         rest: Vec<f64>,
     ) -> Self {
         let bounds = joints.iter().map(|j| j.bounds).collect();
-        let reach = joints
-            .iter()
-            .skip(shoulder_joint + 1)
-            .map(|j| j.origin.translation.vector.norm())
-            .sum::<f64>()
+        let reach = joints.iter().skip(shoulder_joint + 1).map(|j| j.origin.translation.vector.norm()).sum::<f64>()
             + tool.translation.vector.norm();
-        Self {
-            side,
-            joints,
-            tool,
-            elbow_joint,
-            indices,
-            bounds,
-            rest,
-            shoulder_joint,
-            reach,
-        }
+        Self { side, joints, tool, elbow_joint, indices, bounds, rest, shoulder_joint, reach }
     }
 
     /// A planar arm in the pelvis x–z plane: joints about −y (positive angle
@@ -156,19 +142,12 @@ impl SerialChain {
         let mut joints = Vec::new();
         let mut prev = 0.0;
         for (k, &l) in links.iter().enumerate() {
-            let origin = if k == 0 {
-                iso(base, [1.0, 0.0, 0.0, 0.0])
-            } else {
-                iso([prev, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
-            };
+            let origin =
+                if k == 0 { iso(base, [1.0, 0.0, 0.0, 0.0]) } else { iso([prev, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]) };
             joints.push(RevoluteJoint {
                 origin,
                 axis: Unit::new_normalize(Vector3::new(0.0, -1.0, 0.0)),
-                bounds: JointBounds {
-                    lower: -2.5,
-                    upper: 2.5,
-                    velocity,
-                },
+                bounds: JointBounds { lower: -2.5, upper: 2.5, velocity },
             });
             prev = l;
         }
@@ -188,11 +167,7 @@ impl SerialChain {
     /// and 22 rad/s (wrist pitch, yaw).
     pub fn g1_like(side: Side, include_waist: bool) -> Self {
         let s = side.sign();
-        let b = |lower: f64, upper: f64, velocity: f64| JointBounds {
-            lower,
-            upper,
-            velocity,
-        };
+        let b = |lower: f64, upper: f64, velocity: f64| JointBounds { lower, upper, velocity };
         let (roll_lo, roll_hi) = match side {
             Side::Left => (-1.5882, 2.2515),
             Side::Right => (-2.2515, 1.5882),
@@ -202,10 +177,8 @@ impl SerialChain {
         let mut indices = Vec::new();
         // torso offset above the waist yaw joint (waist roll, pitch at zero)
         let torso = [-0.0039635, 0.0, 0.035 + 0.019];
-        let shoulder_pitch_origin = iso(
-            [0.0039563, s * 0.10022, 0.23778],
-            [0.990264, s * 0.139201, 1.38722e-05, -s * 9.86868e-05],
-        );
+        let shoulder_pitch_origin =
+            iso([0.0039563, s * 0.10022, 0.23778], [0.990264, s * 0.139201, 1.38722e-05, -s * 9.86868e-05]);
         if include_waist {
             joints.push(RevoluteJoint {
                 origin: Isometry3::identity(),
@@ -229,7 +202,11 @@ impl SerialChain {
         indices.extend(base..base + 7);
         let rest_arm = [0.0, 0.15 * s, 0.0, 0.3, 0.0, 0.0, 0.0];
         let more = [
-            (iso([0.0, s * 0.038, -0.013831], [0.990268, -s * 0.139172, 0.0, 0.0]), ax(1.0, 0.0, 0.0), b(roll_lo, roll_hi, 37.0)),
+            (
+                iso([0.0, s * 0.038, -0.013831], [0.990268, -s * 0.139172, 0.0, 0.0]),
+                ax(1.0, 0.0, 0.0),
+                b(roll_lo, roll_hi, 37.0),
+            ),
             (iso([0.0, s * 0.00624, -0.1032], [1.0, 0.0, 0.0, 0.0]), ax(0.0, 0.0, 1.0), b(-2.618, 2.618, 37.0)),
             (iso([0.015783, 0.0, -0.080518], [1.0, 0.0, 0.0, 0.0]), ax(0.0, 1.0, 0.0), b(-1.0472, 2.0944, 37.0)),
             (iso([0.1, s * 0.00188791, -0.01], [1.0, 0.0, 0.0, 0.0]), ax(1.0, 0.0, 0.0), b(-1.97222, 1.97222, 37.0)),

@@ -5,11 +5,16 @@
 //! Pure and synchronous; the gRPC `ExecutionService` wraps [`coordinator::Executor`].
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod coordinator;
 pub mod error;
+pub mod g1;
 pub mod gait;
 pub mod kinematics;
 pub mod mpc;
+pub mod nav;
 pub mod onnx;
 pub mod policy;
+pub mod primitives;
+pub mod types;
 
 pub use error::{ErrorKind, ExecError, Result};

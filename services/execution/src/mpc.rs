@@ -166,7 +166,7 @@ pub struct MpcSolution {
     pub velocities: Vec<Vec<f64>>,
     /// What happened.
     pub status: MpcStatus,
-    /// Solver time as Clarabel measured it, s.
+    /// Wall time of the solver call (update + solve), s.
     pub solve_time: f64,
     /// Interior-point iterations.
     pub iterations: u32,
@@ -413,9 +413,7 @@ impl UpperBodyMpc {
         self.cfg.time_limit = seconds;
         let settings = self.settings()?;
         if let Some(solver) = self.solver.as_mut() {
-            solver
-                .update_settings(settings)
-                .map_err(|e| ExecError::Solver(e.to_string()))?;
+            solver.update_settings(settings).map_err(|e| ExecError::Solver(e.to_string()))?;
         }
         Ok(())
     }
@@ -437,12 +435,7 @@ impl UpperBodyMpc {
 
     /// The values of the QP solved last.
     pub fn last_qp(&self) -> QpValues {
-        QpValues {
-            p: self.p_vals.clone(),
-            q: self.q_vec.clone(),
-            a: self.a_vals.clone(),
-            b: self.b_vec.clone(),
-        }
+        QpValues { p: self.p_vals.clone(), q: self.q_vec.clone(), a: self.a_vals.clone(), b: self.b_vec.clone() }
     }
 
     /// Clarabel's raw primal solution of the last solve (QP variable order).
@@ -625,8 +618,7 @@ impl UpperBodyMpc {
                         let (pt, jp) = match h.point {
                             BodyPoint::Hand => (p0, hand_j.clone()),
                             BodyPoint::Elbow => {
-                                let c = elbow_cache
-                                    .get_or_insert_with(|| (arm.elbow(q0), arm.elbow_jacobian(q0)));
+                                let c = elbow_cache.get_or_insert_with(|| (arm.elbow(q0), arm.elbow_jacobian(q0)));
                                 (c.0, c.1.clone())
                             }
                         };
@@ -650,7 +642,8 @@ impl UpperBodyMpc {
         }
         let position_error = pe.norm();
 
-        // ---- solve
+        // ---- solve (wall time of the solver call only, for telemetry)
+        let clock = std::time::Instant::now();
         let status;
         let (solve_time, iterations);
         match self.solver.as_mut() {
@@ -668,33 +661,22 @@ impl UpperBodyMpc {
                 p.nzval.copy_from_slice(&self.p_vals);
                 let mut a = self.a_csc.clone();
                 a.nzval.copy_from_slice(&self.a_vals);
-                let cones = [
-                    SupportedConeT::ZeroConeT(self.m_eq),
-                    SupportedConeT::NonnegativeConeT(self.m - self.m_eq),
-                ];
-                let mut solver =
-                    DefaultSolver::new(&p, &self.q_vec, &a, &self.b_vec, &cones, self.settings()?)
-                        .map_err(|e| ExecError::Solver(e.to_string()))?;
+                let cones =
+                    [SupportedConeT::ZeroConeT(self.m_eq), SupportedConeT::NonnegativeConeT(self.m - self.m_eq)];
+                let mut solver = DefaultSolver::new(&p, &self.q_vec, &a, &self.b_vec, &cones, self.settings()?)
+                    .map_err(|e| ExecError::Solver(e.to_string()))?;
                 solver.solve();
                 self.solver = Some(solver);
             }
         }
-        let solver = self
-            .solver
-            .as_ref()
-            .ok_or_else(|| ExecError::Solver("solver missing after setup".into()))?;
-        solve_time = solver.info.solve_time;
+        let solver = self.solver.as_ref().ok_or_else(|| ExecError::Solver("solver missing after setup".into()))?;
+        solve_time = clock.elapsed().as_secs_f64();
         iterations = solver.info.iterations;
         let st = solver.solution.status;
         let x = &solver.solution.x;
-        let ok = matches!(st, SolverStatus::Solved | SolverStatus::AlmostSolved)
-            && x.iter().all(|v| v.is_finite());
+        let ok = matches!(st, SolverStatus::Solved | SolverStatus::AlmostSolved) && x.iter().all(|v| v.is_finite());
         let (positions, velocities) = if ok {
-            status = if st == SolverStatus::Solved {
-                MpcStatus::Solved
-            } else {
-                MpcStatus::AlmostSolved
-            };
+            status = if st == SolverStatus::Solved { MpcStatus::Solved } else { MpcStatus::AlmostSolved };
             // integrate the clipped velocities and clip positions: exact box feasibility
             let mut pos = Vec::with_capacity(nn);
             let mut vel = Vec::with_capacity(nn);
@@ -714,22 +696,11 @@ impl UpperBodyMpc {
             }
             (pos, vel)
         } else {
-            status = if st == SolverStatus::MaxTime {
-                MpcStatus::KeptPreviousMaxTime
-            } else {
-                MpcStatus::KeptPrevious
-            };
+            status = if st == SolverStatus::MaxTime { MpcStatus::KeptPreviousMaxTime } else { MpcStatus::KeptPrevious };
             self.shifted_previous(q0)
         };
         self.previous = Some((positions.clone(), velocities.clone()));
-        Ok(MpcSolution {
-            positions,
-            velocities,
-            status,
-            solve_time,
-            iterations,
-            position_error,
-        })
+        Ok(MpcSolution { positions, velocities, status, solve_time, iterations, position_error })
     }
 
     /// The previous plan advanced by one stage (hold at the end), or a hold.
@@ -785,13 +756,7 @@ pub struct DlsIk {
 
 impl Default for DlsIk {
     fn default() -> Self {
-        Self {
-            damping: 0.05,
-            gain: 2.0,
-            null_gain: 0.5,
-            max_joint_speed: 1.5,
-            joint_margin: 0.02,
-        }
+        Self { damping: 0.05, gain: 2.0, null_gain: 0.5, max_joint_speed: 1.5, joint_margin: 0.02 }
     }
 }
 
@@ -824,10 +789,7 @@ impl DlsIk {
         let j = DMatrix::from_fn(rows.len(), n, |r, c| jac[(rows[r], c)]);
         let e = DVector::from_vec(err) * self.gain;
         let jjt = &j * j.transpose() + DMatrix::identity(rows.len(), rows.len()) * self.damping.powi(2);
-        let inv = jjt
-            .cholesky()
-            .ok_or_else(|| ExecError::Solver("damped JJᵀ not positive definite".into()))?
-            .inverse();
+        let inv = jjt.cholesky().ok_or_else(|| ExecError::Solver("damped JJᵀ not positive definite".into()))?.inverse();
         let pinv = j.transpose() * inv;
         let qv = DVector::from_row_slice(q);
         let rest = DVector::from_vec(arm.rest_posture());
@@ -875,6 +837,11 @@ mod tests {
     use super::*;
     use crate::kinematics::{SerialChain, Side};
 
+    /// Debug builds of Clarabel are slow: give the solver room.
+    fn cfg() -> MpcConfig {
+        MpcConfig { time_limit: 1.0, ..MpcConfig::default() }
+    }
+
     fn closed_loop(
         arm: &dyn ArmKinematics,
         mpc: &mut UpperBodyMpc,
@@ -898,12 +865,9 @@ mod tests {
     #[test]
     fn planar_arm_reaches_a_target() {
         let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
-        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig::default()).unwrap();
+        let mut mpc = UpperBodyMpc::new(&arm, cfg()).unwrap();
         let mut q = vec![0.3, -0.6, 0.0];
-        let target = MpcTarget {
-            position: Vector3::new(0.4, 0.0, 0.85),
-            orientation: None,
-        };
+        let target = MpcTarget { position: Vector3::new(0.4, 0.0, 0.85), orientation: None };
         let err = closed_loop(&arm, &mut mpc, &mut q, &target, &[], 60);
         assert!(err < 5e-3, "error {err}");
     }
@@ -911,17 +875,14 @@ mod tests {
     #[test]
     fn g1_arm_reaches_with_table_and_elbow_constraints() {
         let arm = SerialChain::g1_like(Side::Right, false);
-        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { time_limit: 1.0, ..MpcConfig::default() }).unwrap();
+        let mut mpc = UpperBodyMpc::new(&arm, cfg()).unwrap();
         let mut q = arm.rest_posture();
         let table = -0.05; // table top 5 cm below the pelvis origin
         let hs = [
             HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: table + 0.02 },
             HalfSpace { point: BodyPoint::Elbow, normal: [0.0, 0.0, 1.0], offset: table + 0.05 },
         ];
-        let target = MpcTarget {
-            position: Vector3::new(0.32, -0.2, table + 0.03),
-            orientation: None,
-        };
+        let target = MpcTarget { position: Vector3::new(0.32, -0.2, table + 0.03), orientation: None };
         for c in UpperBodyMpc::clearances(&arm, &q, &hs) {
             assert!(c > 0.0, "rest posture clears the table: {c}");
         }
@@ -941,7 +902,7 @@ mod tests {
     #[test]
     fn bad_input_names_the_field() {
         let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25], 2.0);
-        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig::default()).unwrap();
+        let mut mpc = UpperBodyMpc::new(&arm, cfg()).unwrap();
         let t = MpcTarget { position: Vector3::new(0.3, 0.0, 1.0), orientation: None };
         let err = mpc.solve(&arm, &[0.0, f64::NAN], &[0.0, 0.0], &t, &[]).unwrap_err();
         assert_eq!(err.field(), Some("arm.q[1]"));
@@ -955,8 +916,7 @@ mod tests {
     #[test]
     fn time_limit_keeps_the_previous_trajectory() {
         let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
-        let cfg = MpcConfig::default();
-        let mut mpc = UpperBodyMpc::new(&arm, cfg.clone()).unwrap();
+        let mut mpc = UpperBodyMpc::new(&arm, cfg()).unwrap();
         let t = MpcTarget { position: Vector3::new(0.4, 0.0, 0.85), orientation: None };
         let q = vec![0.3, -0.6, 0.0];
         let first = mpc.solve(&arm, &q, &[0.0; 3], &t, &[]).unwrap();

@@ -21,8 +21,7 @@
 use crate::error::{ExecError, Result};
 use crate::gait::GaitId;
 use crate::policy::{
-    ACTIONS, Conditioning, FUSED_IN, GATES, HIDDEN, LegPolicy, LstmState, MLP_HIDDEN, OBS_DIM,
-    PolicyWeights,
+    ACTIONS, Conditioning, FUSED_IN, GATES, HIDDEN, LegPolicy, LstmState, MLP_HIDDEN, OBS_DIM, PolicyWeights,
 };
 use prost::Message;
 use tract_onnx::pb;
@@ -56,10 +55,7 @@ fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
                 shape: Some(pb::TensorShapeProto {
                     dim: dims
                         .iter()
-                        .map(|d| Dimension {
-                            value: Some(Value::DimValue(*d)),
-                            ..Default::default()
-                        })
+                        .map(|d| Dimension { value: Some(Value::DimValue(*d)), ..Default::default() })
                         .collect(),
                 }),
             })),
@@ -81,21 +77,11 @@ fn node(op: &str, inputs: &[&str], outputs: &[&str], attrs: Vec<pb::AttributePro
 }
 
 fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.to_owned(),
-        r#type: ATTR_INT,
-        i: v,
-        ..Default::default()
-    }
+    pb::AttributeProto { name: name.to_owned(), r#type: ATTR_INT, i: v, ..Default::default() }
 }
 
 fn attr_float(name: &str, v: f32) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.to_owned(),
-        r#type: ATTR_FLOAT,
-        f: v,
-        ..Default::default()
-    }
+    pb::AttributeProto { name: name.to_owned(), r#type: ATTR_FLOAT, f: v, ..Default::default() }
 }
 
 /// Writes the ONNX model (bytes of a `ModelProto`) of the policy.
@@ -103,12 +89,7 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
     let nodes = vec![
         node("Concat", &["obs", "h_in"], &["x"], vec![attr_int("axis", 1)]),
         node("Gemm", &["x", "W_gate", "b_gate"], &["gates"], vec![attr_int("transB", 1)]),
-        node(
-            "Split",
-            &["gates"],
-            &["gate_i", "gate_f", "gate_g", "gate_o"],
-            vec![attr_int("axis", 1)],
-        ),
+        node("Split", &["gates"], &["gate_i", "gate_f", "gate_g", "gate_o"], vec![attr_int("axis", 1)]),
         node("Sigmoid", &["gate_i"], &["i"], vec![]),
         node("Sigmoid", &["gate_f"], &["f"], vec![]),
         node("Tanh", &["gate_g"], &["g"], vec![]),
@@ -143,16 +124,12 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
             value_info("h_out", &[1, HIDDEN as i64]),
             value_info("c_out", &[1, HIDDEN as i64]),
         ],
-        doc_string: "unitree_rl_gym G1 walking policy (BSD-3), LSTM(47->64) unrolled, MLP 64->32->ELU->12"
-            .into(),
+        doc_string: "unitree_rl_gym G1 walking policy (BSD-3), LSTM(47->64) unrolled, MLP 64->32->ELU->12".into(),
         ..Default::default()
     };
     let model = pb::ModelProto {
         ir_version: 7,
-        opset_import: vec![pb::OperatorSetIdProto {
-            domain: String::new(),
-            version: 13,
-        }],
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 13 }],
         producer_name: "cybo-execution".into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         graph: Some(graph),
@@ -191,31 +168,18 @@ impl std::fmt::Debug for TractPolicy {
 impl TractPolicy {
     /// Loads and optimises an ONNX model from its bytes.
     pub fn from_onnx_bytes(bytes: &[u8]) -> Result<Self> {
-        let model = tract_onnx::onnx()
-            .model_for_read(&mut std::io::Cursor::new(bytes))
-            .map_err(onnx_err)?;
-        let names: Vec<String> = model
-            .input_outlets()
-            .map_err(onnx_err)?
-            .iter()
-            .map(|o| model.node(o.node).name.clone())
-            .collect();
+        let model = tract_onnx::onnx().model_for_read(&mut std::io::Cursor::new(bytes)).map_err(onnx_err)?;
+        let names: Vec<String> =
+            model.input_outlets().map_err(onnx_err)?.iter().map(|o| model.node(o.node).name.clone()).collect();
         let find = |n: &str| names.iter().position(|x| x == n);
-        let slot = |n: &str| {
-            find(n).ok_or_else(|| ExecError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")))
-        };
+        let slot =
+            |n: &str| find(n).ok_or_else(|| ExecError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")));
         let order = [slot("obs")?, slot("h_in")?, slot("c_in")?];
         let gait_slot = find(GAIT_INPUT);
         let typed = model.into_optimized().map_err(onnx_err)?;
         let plan = TypedSimplePlan::new(typed).map_err(onnx_err)?;
         let state = TypedSimpleState::new(&plan).map_err(onnx_err)?;
-        Ok(Self {
-            plan,
-            state,
-            rec: LstmState::zeros(),
-            order,
-            gait_slot,
-        })
+        Ok(Self { plan, state, rec: LstmState::zeros(), order, gait_slot })
     }
 
     /// The current recurrent state.
@@ -233,10 +197,8 @@ impl TractPolicy {
         let n = self.plan.model().inputs.len();
         let mut inputs: TVec<TValue> = tvec![TValue::from_const(Arc::new(Tensor::default())); n];
         inputs[self.order[0]] = Tensor::from_shape(&[1, OBS_DIM], obs).map_err(onnx_err)?.into_tvalue();
-        inputs[self.order[1]] =
-            Tensor::from_shape(&[1, HIDDEN], &self.rec.h).map_err(onnx_err)?.into_tvalue();
-        inputs[self.order[2]] =
-            Tensor::from_shape(&[1, HIDDEN], &self.rec.c).map_err(onnx_err)?.into_tvalue();
+        inputs[self.order[1]] = Tensor::from_shape(&[1, HIDDEN], &self.rec.h).map_err(onnx_err)?.into_tvalue();
+        inputs[self.order[2]] = Tensor::from_shape(&[1, HIDDEN], &self.rec.c).map_err(onnx_err)?.into_tvalue();
         if let Some(s) = self.gait_slot {
             let g = gait.map(|g| f32::from(g.get())).unwrap_or(0.0);
             inputs[s] = Tensor::from_shape(&[1, 1], &[g]).map_err(onnx_err)?.into_tvalue();
@@ -264,11 +226,7 @@ impl TractPolicy {
 
 impl LegPolicy for TractPolicy {
     fn conditioning(&self) -> Conditioning {
-        if self.gait_slot.is_some() {
-            Conditioning::GaitInput
-        } else {
-            Conditioning::CommandProfile
-        }
+        if self.gait_slot.is_some() { Conditioning::GaitInput } else { Conditioning::CommandProfile }
     }
     fn step(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
         self.forward(obs, gait)

@@ -42,13 +42,9 @@ pub const DOF_VEL_SCALE: f64 = 0.05;
 /// Command scale (vx, vy, yaw rate).
 pub const CMD_SCALE: [f64; 3] = [2.0, 2.0, 0.25];
 /// Default leg joint angles (left leg then right leg), rad.
-pub const DEFAULT_ANGLES: [f64; ACTIONS] = [
-    -0.1, 0.0, 0.0, 0.3, -0.2, 0.0, -0.1, 0.0, 0.0, 0.3, -0.2, 0.0,
-];
+pub const DEFAULT_ANGLES: [f64; ACTIONS] = [-0.1, 0.0, 0.0, 0.3, -0.2, 0.0, -0.1, 0.0, 0.0, 0.3, -0.2, 0.0];
 /// PD stiffness per leg joint, N·m/rad.
-pub const KP: [f64; ACTIONS] = [
-    100.0, 100.0, 100.0, 150.0, 40.0, 40.0, 100.0, 100.0, 100.0, 150.0, 40.0, 40.0,
-];
+pub const KP: [f64; ACTIONS] = [100.0, 100.0, 100.0, 150.0, 40.0, 40.0, 100.0, 100.0, 100.0, 150.0, 40.0, 40.0];
 /// PD damping per leg joint, N·m·s/rad.
 pub const KD: [f64; ACTIONS] = [2.0, 2.0, 2.0, 4.0, 2.0, 2.0, 2.0, 2.0, 2.0, 4.0, 2.0, 2.0];
 
@@ -95,25 +91,18 @@ impl PolicyWeights {
         // `data/N` entries under it whatever it is called.
         let mut prefix = None;
         for i in 0..zip.len() {
-            let entry = zip
-                .by_index(i)
-                .map_err(|e| ExecError::PolicyFormat(format!("entry {i}: {e}")))?;
+            let entry = zip.by_index(i).map_err(|e| ExecError::PolicyFormat(format!("entry {i}: {e}")))?;
             if let Some(p) = entry.name().strip_suffix("data.pkl") {
                 prefix = Some(p.to_owned());
                 break;
             }
         }
-        let prefix = prefix
-            .ok_or_else(|| ExecError::PolicyFormat("no data.pkl: not a TorchScript file".into()))?;
+        let prefix = prefix.ok_or_else(|| ExecError::PolicyFormat("no data.pkl: not a TorchScript file".into()))?;
         let mut tensor = |index: usize, len: usize| -> Result<Vec<f32>> {
             let name = format!("{prefix}data/{index}");
-            let mut entry = zip
-                .by_name(&name)
-                .map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            let mut entry = zip.by_name(&name).map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
             let mut raw = Vec::with_capacity(len * 4);
-            entry
-                .read_to_end(&mut raw)
-                .map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            entry.read_to_end(&mut raw).map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
             if raw.len() != len * 4 {
                 return Err(ExecError::PolicyFormat(format!(
                     "{name}: {} bytes, expected {} f32 values",
@@ -121,10 +110,7 @@ impl PolicyWeights {
                     len
                 )));
             }
-            let vals: Vec<f32> = raw
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
+            let vals: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
             if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
                 return Err(ExecError::PolicyFormat(format!("{name}[{i}] is not finite")));
             }
@@ -172,10 +158,7 @@ pub struct LstmState {
 impl LstmState {
     /// All zeros (what the exporter's `reset_memory` sets).
     pub fn zeros() -> Self {
-        Self {
-            h: [0.0; HIDDEN],
-            c: [0.0; HIDDEN],
-        }
+        Self { h: [0.0; HIDDEN], c: [0.0; HIDDEN] }
     }
 }
 
@@ -413,10 +396,7 @@ pub struct WalkingController<P: LegPolicy> {
 impl<P: LegPolicy> WalkingController<P> {
     /// Wraps a policy.
     pub fn new(policy: P) -> Self {
-        Self {
-            policy,
-            last_action: [0.0; ACTIONS],
-        }
+        Self { policy, last_action: [0.0; ACTIONS] }
     }
 
     /// The wrapped policy.
@@ -431,13 +411,7 @@ impl<P: LegPolicy> WalkingController<P> {
     }
 
     /// One 50 Hz step at observation time `t` (seconds).
-    pub fn step(
-        &mut self,
-        proprio: &LegProprio,
-        gait: GaitId,
-        command: BaseVelocity,
-        t: f64,
-    ) -> Result<LegTargets> {
+    pub fn step(&mut self, proprio: &LegProprio, gait: GaitId, command: BaseVelocity, t: f64) -> Result<LegTargets> {
         let (cmd, gait_in) = match self.policy.conditioning() {
             Conditioning::GaitInput => (command, Some(gait)),
             Conditioning::CommandProfile => (gait.profile().clamp(command), None),
@@ -452,12 +426,7 @@ impl<P: LegPolicy> WalkingController<P> {
         for j in 0..ACTIONS {
             q[j] = f64::from(action[j]) * ACTION_SCALE + DEFAULT_ANGLES[j];
         }
-        Ok(LegTargets {
-            q,
-            kp: KP,
-            kd: KD,
-            action,
-        })
+        Ok(LegTargets { q, kp: KP, kd: KD, action })
     }
 }
 
@@ -477,11 +446,7 @@ mod tests {
         let n = f64::sqrt(w * w + x * x + y * y + z * z);
         let (w, x, y, z) = (w / n, x / n, y / n, z / n);
         let g = projected_gravity([w, x, y, z]);
-        let closed = [
-            2.0 * (-z * x + w * y),
-            -2.0 * (z * y + w * x),
-            1.0 - 2.0 * (w * w + z * z),
-        ];
+        let closed = [2.0 * (-z * x + w * y), -2.0 * (z * y + w * x), 1.0 - 2.0 * (w * w + z * z)];
         for k in 0..3 {
             assert!((g[k] - closed[k]).abs() < 1e-12);
         }
@@ -514,9 +479,6 @@ mod tests {
 
     #[test]
     fn rejects_what_is_not_the_policy_file() {
-        assert!(matches!(
-            PolicyWeights::from_torchscript_zip(b"not a zip"),
-            Err(ExecError::PolicyFormat(_))
-        ));
+        assert!(matches!(PolicyWeights::from_torchscript_zip(b"not a zip"), Err(ExecError::PolicyFormat(_))));
     }
 }

@@ -5,8 +5,8 @@
 use cybo_execution::gait::{BaseVelocity, GaitId};
 use cybo_execution::onnx::{TractPolicy, export_policy_onnx};
 use cybo_execution::policy::{
-    ACTIONS, Conditioning, DEFAULT_ANGLES, LegPolicy, LegProprio, LstmState, NativePolicy, OBS_DIM,
-    PolicyWeights, WalkingController,
+    ACTIONS, Conditioning, DEFAULT_ANGLES, LegPolicy, LegProprio, LstmState, NativePolicy, OBS_DIM, PolicyWeights,
+    WalkingController,
 };
 use cybo_execution::{ExecError, Result};
 use std::path::PathBuf;
@@ -16,10 +16,8 @@ fn root() -> PathBuf {
 }
 
 pub(crate) fn motion_pt() -> Vec<u8> {
-    std::fs::read(root().join(
-        "../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt",
-    ))
-    .unwrap()
+    std::fs::read(root().join("../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt"))
+        .unwrap()
 }
 
 fn committed_onnx() -> Vec<u8> {
@@ -81,10 +79,7 @@ fn committed_onnx_file_is_the_export_of_motion_pt() {
     if std::env::var_os("CYBO_REGEN").is_some() {
         std::fs::write(&path, &bytes).unwrap();
     }
-    assert!(
-        committed_onnx() == bytes,
-        "data/g1_motion_policy.onnx is stale: rerun with CYBO_REGEN=1"
-    );
+    assert!(committed_onnx() == bytes, "data/g1_motion_policy.onnx is stale: rerun with CYBO_REGEN=1");
 }
 
 #[test]
@@ -134,12 +129,7 @@ impl LegPolicy for GaitAware {
 
 #[test]
 fn gait_input_policies_get_the_id_others_the_profile() {
-    let proprio = LegProprio {
-        gyro: [0.0; 3],
-        quat_wxyz: [1.0, 0.0, 0.0, 0.0],
-        q: DEFAULT_ANGLES,
-        dq: [0.0; ACTIONS],
-    };
+    let proprio = LegProprio { gyro: [0.0; 3], quat_wxyz: [1.0, 0.0, 0.0, 0.0], q: DEFAULT_ANGLES, dq: [0.0; ACTIONS] };
     let fast = BaseVelocity { vx: 1.0, vy: 0.0, wz: 0.0 };
     let carry = GaitId::parse("gait", 4).unwrap();
     let mut aware = WalkingController::new(GaitAware::default());

@@ -1,0 +1,960 @@
+//! The coordinator (issue 7 item 6): one subtask at a time, switching
+//! between the locomotion skill and the upper-body manipulation controller
+//! by subtask type and supervisor feedback.
+//!
+//! * LOCOMOTION: walk to the explicit goal, or to the stance in front of the
+//!   target (grid A* path, path follower, gait from the table; carry-and-walk
+//!   while holding).
+//! * MANIPULATION: if the target is out of reach from where the robot
+//!   stands (or the supervisor reports an unmet precondition), reposition
+//!   first; then run the primitive's phase machine on the chosen arm(s) with
+//!   the upper-body MPC (or the DLS fallback when `use_upper_body_mpc` is
+//!   false). A stage whose goal stops improving while still out of tolerance
+//!   triggers one reposition, then is reported unreachable.
+//! * The arm pauses (holds its measured posture) while a safety predicate
+//!   fails, and pauses with a recovery request when the measured hand
+//!   diverges from the commanded one for several ticks.
+//!
+//! [`Executor::begin`], [`Executor::step`] and [`Executor::halt`] are what
+//! the gRPC `Begin` / `Step` / `Halt` call. Each `step` returns body commands
+//! for the next tick: a base velocity with its gait id, stamped arm joint
+//! setpoints (the bridge interpolates them), hand closures, the primitive's
+//! phase and completion, and telemetry.
+
+use crate::error::{ExecError, Result};
+use crate::g1::G1Arm;
+use crate::gait::{BaseVelocity, GaitId, Primitive};
+use crate::kinematics::{ArmKinematics, Side};
+use crate::mpc::{BodyPoint, DlsIk, HalfSpace, MpcConfig, MpcStatus, MpcTarget, UpperBodyMpc};
+use crate::nav::{FollowerConfig, NavConfig, PathFollower, plan_path, stance_pose};
+use crate::primitives::{Goal, Phase, Scene, Stage, bimanual_offset, first_reach_point, stages};
+use crate::types::{
+    Action, ArmCommand, ArmRequest, BaseCommand, Feedback, HandCommand, Obstacle, RobotState, SetPoint, Subtask,
+    SubtaskKind, TargetHandle, Telemetry, VerdictStatus, Workspace,
+};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// Executor parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExecutorConfig {
+    /// Agent tick, s of observation time.
+    pub tick_dt: f64,
+    /// Arm setpoints sent per tick (at the MPC's `dt`); covering about two ticks.
+    pub setpoints_ahead: usize,
+    /// MPC parameters.
+    pub mpc: MpcConfig,
+    /// Fallback IK parameters.
+    pub ik: DlsIk,
+    /// Stance and path planning.
+    pub nav: NavConfig,
+    /// Path following.
+    pub follower: FollowerConfig,
+    /// Include the waist in the arm chains.
+    pub include_waist: bool,
+    /// Following error (decayed sum over ticks of commanded minus measured
+    /// hand position) that counts as a tracking fault, m.
+    pub tracking_fault: f64,
+    /// Per-tick decay of that sum (forgives a small steady lag).
+    pub tracking_decay: f64,
+    /// Consecutive faulty ticks before the arm pauses.
+    pub tracking_fault_ticks: u32,
+    /// Seconds without progress before a stage counts as stalled.
+    pub stall_time: f64,
+    /// Repositions allowed per subtask.
+    pub max_repositions: u32,
+    /// Fraction of the arm's reach used when judging reachability.
+    pub reach_fraction: f64,
+    /// Clearance of the hand above the support surface, m.
+    pub hand_clearance: f64,
+    /// Clearance of the elbow above the support surface, m.
+    pub elbow_clearance: f64,
+}
+
+impl Default for ExecutorConfig {
+    fn default() -> Self {
+        Self {
+            tick_dt: 0.1,
+            setpoints_ahead: 4,
+            mpc: MpcConfig::default(),
+            ik: DlsIk::default(),
+            nav: NavConfig::default(),
+            follower: FollowerConfig::default(),
+            include_waist: false,
+            tracking_fault: 0.05,
+            tracking_decay: 0.9,
+            tracking_fault_ticks: 2,
+            stall_time: 2.0,
+            max_repositions: 2,
+            reach_fraction: 0.85,
+            hand_clearance: 0.015,
+            elbow_clearance: 0.03,
+        }
+    }
+}
+
+/// Why execution is not simply running.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum Reason {
+    /// A safety predicate failed (arm held).
+    Safety,
+    /// The measured hand diverged from the commanded one (arm held).
+    TrackingError,
+    /// A goal is out of reach even after repositioning.
+    Unreachable,
+    /// No stance clear of furniture reaches the target.
+    NoStance,
+    /// No collision-free path to the stance.
+    NoPath,
+    /// The hand closed on nothing.
+    GraspMissed,
+    /// `timeout_sec` of observation time elapsed.
+    Timeout,
+    /// The supervisor reported failure.
+    SupervisorFailed,
+}
+
+/// Execution status of one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum ExecStatus {
+    /// Working.
+    Running,
+    /// The primitive completed (or the supervisor reported done).
+    Succeeded,
+    /// Motion held; resumes by itself when the cause clears.
+    Paused(Reason),
+    /// Motion held; the agent should run a recovery (re-observe, re-ground, replan).
+    NeedsRecovery(Reason),
+    /// Gave up.
+    Failed(Reason),
+}
+
+/// What one tick returns.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TickOutput {
+    /// Observation time of the state this answers, s.
+    pub stamp: f64,
+    /// Base command (zero velocity when standing).
+    pub base: BaseCommand,
+    /// Arm setpoints, one entry per commanded arm.
+    pub arms: Vec<ArmCommand>,
+    /// Hand closures.
+    pub hands: Vec<HandCommand>,
+    /// The primitive running (`None` for a LOCOMOTION subtask).
+    pub action: Option<Action>,
+    /// Its phase.
+    pub phase: Phase,
+    /// Whether the primitive (or the walk) is complete.
+    pub complete: bool,
+    /// Status.
+    pub status: ExecStatus,
+    /// Telemetry.
+    pub telemetry: Telemetry,
+}
+
+/// What `begin` decided.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BeginInfo {
+    /// Arms chosen.
+    pub arms: Vec<Side>,
+    /// Whether the robot walks first.
+    pub approach: bool,
+    /// The gait id the plan asked for, validated.
+    pub gait: Option<GaitId>,
+}
+
+/// Per-tick input.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInput<'a> {
+    /// Robot state.
+    pub state: &'a RobotState,
+    /// Workspace obstacles.
+    pub world: &'a Workspace,
+    /// Re-grounded target handle, if grounding produced one this tick.
+    pub target: Option<&'a TargetHandle>,
+    /// Re-grounded destination handle.
+    pub destination: Option<&'a TargetHandle>,
+    /// Supervisor feedback.
+    pub feedback: Feedback,
+}
+
+#[derive(Debug)]
+struct ArmRun {
+    side: Side,
+    u_prev: Vec<f64>,
+    commanded_hand: Option<Vector3<f64>>,
+    fault_ticks: u32,
+    lag: Vector3<f64>,
+    stage_origin: Option<Vector3<f64>>,
+}
+
+#[derive(Debug)]
+enum Mode {
+    Walk { follower: PathFollower, then_manipulate: bool },
+    Manipulate,
+    Finished(ExecStatus),
+}
+
+#[derive(Debug)]
+struct Active {
+    subtask: Subtask,
+    gait: Option<GaitId>,
+    target: Option<TargetHandle>,
+    destination: Option<TargetHandle>,
+    started: f64,
+    mode: Mode,
+    arms: Vec<ArmRun>,
+    stages: Vec<Stage>,
+    stage: usize,
+    stage_started: f64,
+    best_error: f64,
+    best_at: f64,
+    repositions: u32,
+    holding: bool,
+    closure: f64,
+}
+
+/// The execution core. Build once per robot; `begin` a subtask, `step` every tick.
+#[derive(Debug)]
+pub struct Executor {
+    cfg: ExecutorConfig,
+    arms: [Box<dyn ArmKinematics>; 2],
+    mpc: [UpperBodyMpc; 2],
+    active: Option<Active>,
+}
+
+fn side_index(s: Side) -> usize {
+    match s {
+        Side::Left => 0,
+        Side::Right => 1,
+    }
+}
+
+impl Executor {
+    /// An executor for the G1 (arm chains from `cybo-g1`).
+    pub fn new(cfg: ExecutorConfig) -> Result<Self> {
+        let w = cfg.include_waist;
+        Self::with_arms(cfg, Box::new(G1Arm::new(Side::Left, w)), Box::new(G1Arm::new(Side::Right, w)))
+    }
+
+    /// An executor for any pair of arm models (left, right).
+    pub fn with_arms(cfg: ExecutorConfig, left: Box<dyn ArmKinematics>, right: Box<dyn ArmKinematics>) -> Result<Self> {
+        if !(cfg.tick_dt.is_finite() && cfg.tick_dt > 0.0) {
+            return Err(ExecError::invalid("config.tick_dt", "must be positive"));
+        }
+        let mpc =
+            [UpperBodyMpc::new(left.as_ref(), cfg.mpc.clone())?, UpperBodyMpc::new(right.as_ref(), cfg.mpc.clone())?];
+        Ok(Self { cfg, arms: [left, right], mpc, active: None })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ExecutorConfig {
+        &self.cfg
+    }
+
+    /// The arm model of `side`.
+    pub fn arm(&self, side: Side) -> &dyn ArmKinematics {
+        self.arms[side_index(side)].as_ref()
+    }
+
+    /// Starts a subtask. A MANIPULATION subtask (and a LOCOMOTION one
+    /// without an explicit goal) needs a target handle; PLACE and HANDOVER
+    /// need a destination. Errors name the field.
+    pub fn begin(
+        &mut self,
+        subtask: &Subtask,
+        target: Option<&TargetHandle>,
+        destination: Option<&TargetHandle>,
+        world: &Workspace,
+        state: &RobotState,
+    ) -> Result<BeginInfo> {
+        let gait = subtask.validate()?;
+        state.validate()?;
+        validate_world(world)?;
+        if let Some(t) = target {
+            t.validate("target")?;
+        }
+        if let Some(d) = destination {
+            d.validate("destination")?;
+        }
+        let needs_target = subtask.kind == SubtaskKind::Manipulation || subtask.locomotion.goal.is_none();
+        if needs_target && target.is_none() {
+            return Err(ExecError::invalid("target", "this subtask needs a grounded target handle"));
+        }
+        let manip = subtask.manipulation;
+        if let Some(m) = manip {
+            if subtask.kind == SubtaskKind::Manipulation
+                && matches!(m.action, Action::Place | Action::Handover)
+                && destination.is_none()
+            {
+                return Err(ExecError::invalid("destination", format!("{:?} needs a grounded destination", m.action)));
+            }
+        }
+        for m in &mut self.mpc {
+            m.reset();
+        }
+        let holding_side = [Side::Left, Side::Right].into_iter().find(|s| state.hand(*s).holding == Some(true));
+        let mut active = Active {
+            subtask: subtask.clone(),
+            gait,
+            target: target.cloned(),
+            destination: destination.cloned(),
+            started: state.stamp,
+            mode: Mode::Manipulate,
+            arms: Vec::new(),
+            stages: Vec::new(),
+            stage: 0,
+            stage_started: state.stamp,
+            best_error: f64::INFINITY,
+            best_at: state.stamp,
+            repositions: 0,
+            holding: holding_side.is_some(),
+            closure: if holding_side.is_some() { 1.0 } else { 0.0 },
+        };
+        let mut info = BeginInfo { arms: Vec::new(), approach: false, gait };
+        match subtask.kind {
+            SubtaskKind::Locomotion => {
+                let goal = match subtask.locomotion.goal {
+                    Some(g) => g,
+                    None => {
+                        let t = target.ok_or_else(|| ExecError::invalid("target", "missing"))?;
+                        let side = holding_side.unwrap_or(Side::Right);
+                        let obstacles = obstacle_refs(world, &[t.ref_id.as_str()]);
+                        match stance_pose(
+                            [t.centroid[0], t.centroid[1]],
+                            side,
+                            state.pose2(),
+                            &obstacles,
+                            &self.cfg.nav,
+                        ) {
+                            Some(p) => p,
+                            None => {
+                                active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance));
+                                self.active = Some(active);
+                                return Ok(info);
+                            }
+                        }
+                    }
+                };
+                active.mode = self.walk_to(world, state, goal, false, &active);
+                info.approach = true;
+            }
+            SubtaskKind::Manipulation => {
+                let m = manip.ok_or_else(|| ExecError::invalid("subtask.manipulation", "missing"))?;
+                let t = target.ok_or_else(|| ExecError::invalid("target", "missing"))?;
+                let sides = self.choose_arms(m.arm, m.action, t, destination, world, state, holding_side);
+                active.arms = sides
+                    .iter()
+                    .map(|s| ArmRun {
+                        side: *s,
+                        u_prev: vec![0.0; self.arms[side_index(*s)].dof()],
+                        commanded_hand: None,
+                        fault_ticks: 0,
+                        lag: Vector3::zeros(),
+                        stage_origin: None,
+                    })
+                    .collect();
+                info.arms = sides.clone();
+                let scene_holding = active.holding;
+                let support = support_top(world, t);
+                let scene = Scene {
+                    target: t,
+                    destination,
+                    support_top: support,
+                    pelvis: Vector3::from(state.base_position),
+                    holding: scene_holding,
+                };
+                active.stages = stages(m.action, &scene).ok_or_else(|| ExecError::invalid("destination", "missing"))?;
+                // reposition first when the first goal is out of reach
+                let first = first_reach_point(m.action, &scene);
+                let reachable = sides.iter().all(|s| self.reachable(*s, state, &first));
+                if !reachable && !matches!(m.action, Action::Retract | Action::Release | Action::Lift) {
+                    match self.stance_for(&first, sides[0], world, state, t, destination) {
+                        Some(goal) => {
+                            active.mode = self.walk_to(world, state, goal, true, &active);
+                            active.repositions += 1;
+                            info.approach = true;
+                        }
+                        None => active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance)),
+                    }
+                }
+            }
+        }
+        self.active = Some(active);
+        Ok(info)
+    }
+
+    /// One tick.
+    pub fn step(&mut self, input: StepInput<'_>) -> Result<TickOutput> {
+        let state = input.state;
+        state.validate()?;
+        validate_world(input.world)?;
+        if let Some(t) = input.target {
+            t.validate("target")?;
+        }
+        if let Some(d) = input.destination {
+            d.validate("destination")?;
+        }
+        let mut active = self.active.take().ok_or_else(|| ExecError::FailedPrecondition("step before begin".into()))?;
+        if let Some(t) = input.target {
+            active.target = Some(t.clone());
+        }
+        if let Some(d) = input.destination {
+            active.destination = Some(d.clone());
+        }
+        let out = self.tick(&mut active, input);
+        self.active = Some(active);
+        out
+    }
+
+    /// Brings the body to rest: zero base velocity, arms held at their
+    /// measured posture, and forgets the subtask.
+    pub fn halt(&mut self, state: &RobotState) -> Result<TickOutput> {
+        state.validate()?;
+        let sides: Vec<Side> =
+            self.active.as_ref().map(|a| a.arms.iter().map(|r| r.side).collect()).unwrap_or_default();
+        let mut out = self.hold(state, &sides, Phase::Done, None, ExecStatus::Succeeded);
+        out.complete = true;
+        self.active = None;
+        Ok(out)
+    }
+
+    fn tick(&mut self, a: &mut Active, input: StepInput<'_>) -> Result<TickOutput> {
+        let state = input.state;
+        let fb = input.feedback;
+        let sides: Vec<Side> = a.arms.iter().map(|r| r.side).collect();
+        let action = a.subtask.manipulation.map(|m| m.action);
+        if let Mode::Finished(st) = a.mode {
+            let mut out = self.hold(state, &sides, Phase::Done, action, st);
+            out.complete = st == ExecStatus::Succeeded;
+            self.set_closure(&mut out, a);
+            return Ok(out);
+        }
+        if state.stamp - a.started > a.subtask.timeout_sec {
+            a.mode = Mode::Finished(ExecStatus::Failed(Reason::Timeout));
+            return Ok(self.hold(state, &sides, Phase::Done, action, ExecStatus::Failed(Reason::Timeout)));
+        }
+        match fb.status {
+            VerdictStatus::Done => {
+                a.mode = Mode::Finished(ExecStatus::Succeeded);
+                let mut out = self.hold(state, &sides, Phase::Done, action, ExecStatus::Succeeded);
+                out.complete = true;
+                self.set_closure(&mut out, a);
+                return Ok(out);
+            }
+            VerdictStatus::Failed => {
+                a.mode = Mode::Finished(ExecStatus::Failed(Reason::SupervisorFailed));
+                return Ok(self.hold(state, &sides, Phase::Done, action, ExecStatus::Failed(Reason::SupervisorFailed)));
+            }
+            _ => {}
+        }
+        if !fb.safety_ok {
+            let phase = self.current_phase(a);
+            let mut out = self.hold(state, &sides, phase, action, ExecStatus::Paused(Reason::Safety));
+            self.set_closure(&mut out, a);
+            for r in &mut a.arms {
+                r.commanded_hand = None;
+                r.lag = Vector3::zeros();
+                r.u_prev.iter_mut().for_each(|v| *v = 0.0);
+            }
+            return Ok(out);
+        }
+        if a.holding || [Side::Left, Side::Right].iter().any(|s| state.hand(*s).holding == Some(true)) {
+            a.holding = true;
+        }
+        // walking
+        if let Mode::Walk { follower, then_manipulate } = &mut a.mode {
+            for r in &mut a.arms {
+                r.commanded_hand = None;
+                r.lag = Vector3::zeros();
+                r.fault_ticks = 0;
+            }
+            let clip = a.subtask.locomotion.clip;
+            let cmd = follower.step(state.pose2(), a.holding, clip, self.cfg.tick_dt);
+            let then = *then_manipulate;
+            let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
+            out.base = BaseCommand { velocity: cmd.velocity, gait: cmd.gait };
+            out.telemetry.path_remaining = cmd.remaining;
+            self.set_closure(&mut out, a);
+            if cmd.arrived {
+                if then {
+                    a.mode = Mode::Manipulate;
+                    a.stage_started = state.stamp;
+                    a.best_error = f64::INFINITY;
+                    a.best_at = state.stamp;
+                } else {
+                    a.mode = Mode::Finished(ExecStatus::Succeeded);
+                    out.complete = true;
+                    out.status = ExecStatus::Succeeded;
+                    out.phase = Phase::Done;
+                }
+            }
+            return Ok(out);
+        }
+        // manipulation
+        if !fb.preconditions_met && a.repositions < self.cfg.max_repositions {
+            if let Some(goal) = self.reposition_goal(a, input) {
+                a.mode = self.walk_to(input.world, state, goal, true, a);
+                a.repositions += 1;
+                let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
+                self.set_closure(&mut out, a);
+                return Ok(out);
+            }
+        }
+        self.manipulate(a, input)
+    }
+
+    fn manipulate(&mut self, a: &mut Active, input: StepInput<'_>) -> Result<TickOutput> {
+        let state = input.state;
+        let action = a.subtask.manipulation.map(|m| m.action);
+        let use_mpc = a.subtask.manipulation.is_some_and(|m| m.use_upper_body_mpc);
+        let sides: Vec<Side> = a.arms.iter().map(|r| r.side).collect();
+        let Some(stage) = a.stages.get(a.stage).copied() else {
+            a.mode = Mode::Finished(ExecStatus::Succeeded);
+            let mut out = self.hold(state, &sides, Phase::Done, action, ExecStatus::Succeeded);
+            out.complete = true;
+            self.set_closure(&mut out, a);
+            return Ok(out);
+        };
+        a.closure = stage.closure;
+        let target = a.target.clone();
+        let pelvis = state.pelvis();
+        let left_axis = pelvis.rotation * Vector3::y();
+        let hs_world = self.halfspaces_world(a, input.world);
+        let mut out = self.hold(state, &sides, stage.phase, action, ExecStatus::Running);
+        out.arms.clear();
+        let mut worst_err: f64 = 0.0;
+        let mut all_done = true;
+        let mut solve_time = 0.0;
+        let mut mpc_status = None;
+        let mut fault = false;
+        let dt = self.cfg.mpc.dt;
+        for run in &mut a.arms {
+            let i = side_index(run.side);
+            let arm = self.arms[i].as_ref();
+            let q: Vec<f64> = arm.joint_indices().iter().map(|&j| state.q[j]).collect();
+            let hand_world = state.pelvis_to_world(&arm.fk(&q).translation.vector);
+            // following error against what we commanded for now
+            // following error: the decayed sum of (where we sent the hand − where it is)
+            if let Some(c) = run.commanded_hand {
+                run.lag = run.lag * self.cfg.tracking_decay + (c - hand_world);
+                if run.lag.norm() > self.cfg.tracking_fault {
+                    run.fault_ticks += 1;
+                } else {
+                    run.fault_ticks = 0;
+                }
+                out.telemetry.following_error = out.telemetry.following_error.max(run.lag.norm());
+            }
+            if run.fault_ticks >= self.cfg.tracking_fault_ticks {
+                fault = true;
+            }
+            let origin = *run.stage_origin.get_or_insert(hand_world);
+            let offset = match (a.subtask.manipulation.map(|m| m.arm), &target) {
+                (Some(ArmRequest::Both), Some(t)) => bimanual_offset(run.side, t, left_axis),
+                _ => Vector3::zeros(),
+            };
+            let goal_world: Option<Vector3<f64>>;
+            let mut tol = 0.02;
+            let mut rest = false;
+            match stage.goal {
+                Goal::HandTo { position, tolerance } => {
+                    goal_world = Some(position + offset);
+                    tol = tolerance;
+                }
+                Goal::Raise { dz, tolerance } => {
+                    goal_world = Some(origin + Vector3::z() * dz);
+                    tol = tolerance;
+                }
+                Goal::Rest => {
+                    goal_world = None;
+                    rest = true;
+                }
+                Goal::Hand { .. } | Goal::WaitTake => goal_world = None,
+            }
+            let (points, err) = if let Some(gw) = goal_world {
+                let goal_p = state.world_to_pelvis(&gw);
+                let hs: Vec<HalfSpace> = hs_world.iter().map(|h| h.to_pelvis(state)).collect();
+                let t = MpcTarget { position: goal_p, orientation: None };
+                let (positions, velocities) = if use_mpc {
+                    let sol = self.mpc[i].solve(arm, &q, &run.u_prev, &t, &hs)?;
+                    solve_time += sol.solve_time;
+                    mpc_status = Some(match (mpc_status, sol.status) {
+                        (Some(MpcStatus::Solved) | None, s) => s,
+                        (Some(prev), _) => prev,
+                    });
+                    (sol.positions, sol.velocities)
+                } else {
+                    let mut pos = Vec::new();
+                    let mut vel = Vec::new();
+                    let mut qq = q.clone();
+                    for _ in 0..self.cfg.setpoints_ahead.max(1) {
+                        let (n, v) = self.cfg.ik.step(arm, &qq, &t, &hs, dt)?;
+                        qq = n.clone();
+                        pos.push(n);
+                        vel.push(v);
+                    }
+                    (pos, vel)
+                };
+                let err = (hand_world - gw).norm();
+                (setpoints(state.stamp, dt, self.cfg.setpoints_ahead, &positions, &velocities), err)
+            } else if rest {
+                let r = arm.rest_posture();
+                let (positions, velocities) =
+                    joint_ramp(&q, &r, arm, self.cfg.mpc.max_joint_speed, dt, self.cfg.setpoints_ahead);
+                let err = q.iter().zip(&r).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                (setpoints(state.stamp, dt, self.cfg.setpoints_ahead, &positions, &velocities), err)
+            } else {
+                (vec![SetPoint { t: state.stamp, q: q.clone(), dq: vec![0.0; q.len()] }], 0.0)
+            };
+            run.u_prev = points.first().map(|p| p.dq.clone()).unwrap_or_else(|| vec![0.0; q.len()]);
+            // hand position we expect at the next tick
+            let next_t = state.stamp + self.cfg.tick_dt;
+            let next_q = points
+                .iter()
+                .min_by(|x, y| (x.t - next_t).abs().total_cmp(&(y.t - next_t).abs()))
+                .map(|p| p.q.clone())
+                .unwrap_or(q.clone());
+            run.commanded_hand = Some(state.pelvis_to_world(&arm.fk(&next_q).translation.vector));
+            worst_err = worst_err.max(err);
+            let done = match stage.goal {
+                Goal::HandTo { .. } | Goal::Raise { .. } => err <= tol,
+                Goal::Rest => err <= 0.05,
+                Goal::Hand { duration, closure } => {
+                    let reported = state.hand(run.side).closure;
+                    state.stamp - a.stage_started >= duration - 1e-9 && (reported - closure).abs() < 0.25
+                }
+                Goal::WaitTake => input.feedback.handed_over || state.hand(run.side).holding == Some(false),
+            };
+            all_done &= done;
+            out.arms.push(ArmCommand { side: run.side, joint_indices: arm.joint_indices().to_vec(), points });
+        }
+        out.telemetry.tracking_error = worst_err;
+        out.telemetry.solve_time = solve_time;
+        out.telemetry.mpc_status = mpc_status;
+        self.set_closure(&mut out, a);
+        if fault {
+            let mut held =
+                self.hold(state, &sides, stage.phase, action, ExecStatus::NeedsRecovery(Reason::TrackingError));
+            held.telemetry = out.telemetry;
+            self.set_closure(&mut held, a);
+            for r in &mut a.arms {
+                r.fault_ticks = 0;
+                r.lag = Vector3::zeros();
+                r.commanded_hand = None;
+            }
+            return Ok(held);
+        }
+        // progress bookkeeping for stall detection on hand goals
+        let moving_goal = matches!(stage.goal, Goal::HandTo { .. } | Goal::Raise { .. });
+        if worst_err < a.best_error - 0.002 {
+            a.best_error = worst_err;
+            a.best_at = state.stamp;
+        }
+        if all_done {
+            if stage.phase == Phase::Close {
+                let missed = a.arms.iter().any(|r| state.hand(r.side).holding == Some(false));
+                if missed {
+                    a.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::GraspMissed));
+                    out.status = ExecStatus::NeedsRecovery(Reason::GraspMissed);
+                    return Ok(out);
+                }
+                a.holding = true;
+            }
+            if stage.phase == Phase::Release {
+                a.holding = false;
+            }
+            a.stage += 1;
+            a.stage_started = state.stamp;
+            a.best_error = f64::INFINITY;
+            a.best_at = state.stamp;
+            for r in &mut a.arms {
+                r.stage_origin = None;
+            }
+            if a.stage >= a.stages.len() {
+                a.mode = Mode::Finished(ExecStatus::Succeeded);
+                out.complete = true;
+                out.status = ExecStatus::Succeeded;
+                out.phase = Phase::Done;
+            }
+        } else if moving_goal && state.stamp - a.best_at > self.cfg.stall_time {
+            // stalled out of tolerance: reposition once more, else unreachable
+            if a.repositions < self.cfg.max_repositions {
+                if let Some(goal) = self.reposition_goal(a, input) {
+                    a.mode = self.walk_to(input.world, state, goal, true, a);
+                    a.repositions += 1;
+                    a.best_error = f64::INFINITY;
+                    a.best_at = state.stamp;
+                    return Ok(out);
+                }
+            }
+            a.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::Unreachable));
+            out.status = ExecStatus::NeedsRecovery(Reason::Unreachable);
+        }
+        Ok(out)
+    }
+
+    fn current_phase(&self, a: &Active) -> Phase {
+        match &a.mode {
+            Mode::Walk { .. } => Phase::Approach,
+            Mode::Finished(_) => Phase::Done,
+            Mode::Manipulate => a.stages.get(a.stage).map(|s| s.phase).unwrap_or(Phase::Done),
+        }
+    }
+
+    fn set_closure(&self, out: &mut TickOutput, a: &Active) {
+        out.hands = a.arms.iter().map(|r| HandCommand { side: r.side, closure: a.closure }).collect();
+    }
+
+    /// Zero base velocity, arms held at their measured posture.
+    fn hold(
+        &self,
+        state: &RobotState,
+        sides: &[Side],
+        phase: Phase,
+        action: Option<Action>,
+        status: ExecStatus,
+    ) -> TickOutput {
+        let arms = sides
+            .iter()
+            .map(|s| {
+                let arm = self.arms[side_index(*s)].as_ref();
+                let q: Vec<f64> = arm.joint_indices().iter().map(|&j| state.q[j]).collect();
+                ArmCommand {
+                    side: *s,
+                    joint_indices: arm.joint_indices().to_vec(),
+                    points: vec![SetPoint { t: state.stamp, dq: vec![0.0; q.len()], q }],
+                }
+            })
+            .collect();
+        TickOutput {
+            stamp: state.stamp,
+            base: BaseCommand { velocity: BaseVelocity::default(), gait: Primitive::ForwardWalk.canonical() },
+            arms,
+            hands: Vec::new(),
+            action,
+            phase,
+            complete: false,
+            status,
+            telemetry: Telemetry { arms: sides.to_vec(), ..Telemetry::default() },
+        }
+    }
+
+    fn walk_to(
+        &self,
+        world: &Workspace,
+        state: &RobotState,
+        goal: crate::types::Pose2,
+        then_manipulate: bool,
+        a: &Active,
+    ) -> Mode {
+        let ignore: Vec<&str> = a.target.iter().map(|t| t.ref_id.as_str()).collect();
+        let obstacles = obstacle_refs(world, &ignore);
+        let start = state.pose2();
+        match plan_path([start.x, start.y], [goal.x, goal.y], &obstacles, &self.cfg.nav) {
+            Ok(path) => {
+                let forced = a.gait.map(|g| g.primitive());
+                Mode::Walk {
+                    follower: PathFollower::new(path, goal.yaw, self.cfg.follower.clone(), forced),
+                    then_manipulate,
+                }
+            }
+            Err(_) => Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoPath)),
+        }
+    }
+
+    fn reachable(&self, side: Side, state: &RobotState, p_world: &Vector3<f64>) -> bool {
+        let arm = self.arms[side_index(side)].as_ref();
+        let p = state.world_to_pelvis(p_world);
+        (p - arm.shoulder()).norm() <= arm.reach() * self.cfg.reach_fraction && p.x > 0.05
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn choose_arms(
+        &self,
+        request: ArmRequest,
+        action: Action,
+        t: &TargetHandle,
+        destination: Option<&TargetHandle>,
+        world: &Workspace,
+        state: &RobotState,
+        holding: Option<Side>,
+    ) -> Vec<Side> {
+        match request {
+            ArmRequest::Left => vec![Side::Left],
+            ArmRequest::Right => vec![Side::Right],
+            ArmRequest::Both => vec![Side::Left, Side::Right],
+            ArmRequest::Auto => {
+                if let Some(h) = holding {
+                    return vec![h];
+                }
+                let scene = Scene {
+                    target: t,
+                    destination,
+                    support_top: support_top(world, t),
+                    pelvis: Vector3::from(state.base_position),
+                    holding: false,
+                };
+                let p = state.world_to_pelvis(&first_reach_point(action, &scene));
+                let margin = |s: Side| {
+                    let arm = self.arms[side_index(s)].as_ref();
+                    arm.reach() - (p - arm.shoulder()).norm()
+                };
+                if margin(Side::Left) > margin(Side::Right) { vec![Side::Left] } else { vec![Side::Right] }
+            }
+        }
+    }
+
+    fn stance_for(
+        &self,
+        p: &Vector3<f64>,
+        side: Side,
+        world: &Workspace,
+        state: &RobotState,
+        target: &TargetHandle,
+        destination: Option<&TargetHandle>,
+    ) -> Option<crate::types::Pose2> {
+        let mut ignore = vec![target.ref_id.as_str()];
+        if let Some(d) = destination {
+            ignore.push(d.ref_id.as_str());
+        }
+        let obstacles = obstacle_refs(world, &ignore);
+        stance_pose([p.x, p.y], side, state.pose2(), &obstacles, &self.cfg.nav)
+    }
+
+    fn reposition_goal(&self, a: &Active, input: StepInput<'_>) -> Option<crate::types::Pose2> {
+        let t = a.target.as_ref()?;
+        let side = a.arms.first()?.side;
+        let goal = match a.stages.get(a.stage).map(|s| s.goal) {
+            Some(Goal::HandTo { position, .. }) => position,
+            _ => t.center(),
+        };
+        self.stance_for(&goal, side, input.world, input.state, t, a.destination.as_ref())
+    }
+
+    /// Half-spaces for the arms, world frame: hand and elbow above the
+    /// support under the target, and the hand clear of the nearest other object.
+    fn halfspaces_world(&self, a: &Active, world: &Workspace) -> Vec<WorldHalfSpace> {
+        let Some(t) = a.target.as_ref() else { return Vec::new() };
+        let mut out = Vec::new();
+        let top = support_top(world, t);
+        if top.is_finite() {
+            out.push(WorldHalfSpace {
+                point: BodyPoint::Hand,
+                normal: Vector3::z(),
+                offset: top + self.cfg.hand_clearance,
+            });
+            out.push(WorldHalfSpace {
+                point: BodyPoint::Elbow,
+                normal: Vector3::z(),
+                offset: top + self.cfg.elbow_clearance,
+            });
+        }
+        let skip: Vec<&str> = [Some(t.ref_id.as_str()), a.destination.as_ref().map(|d| d.ref_id.as_str())]
+            .into_iter()
+            .flatten()
+            .collect();
+        let c = t.center();
+        let mut near: Vec<(&Obstacle, f64)> = world
+            .obstacles
+            .iter()
+            .filter(|o| !skip.contains(&o.id.as_str()) && o.top() > top + 0.01 && o.bottom() < top + 0.3)
+            .map(|o| (o, (Vector3::from(o.center) - c).norm()))
+            .filter(|(_, d)| *d < 0.5)
+            .collect();
+        near.sort_by(|x, y| x.1.total_cmp(&y.1));
+        for (o, _) in near.into_iter().take(self.cfg.mpc.max_halfspaces.saturating_sub(out.len())) {
+            // the face plane that best separates the target from the obstacle
+            let best = o
+                .faces()
+                .into_iter()
+                .filter(|(n, _)| n.z.abs() < 0.5)
+                .max_by(|x, y| (x.0.dot(&c) - x.1).total_cmp(&(y.0.dot(&c) - y.1)));
+            if let Some((n, off)) = best {
+                if n.dot(&c) - off > 0.03 {
+                    out.push(WorldHalfSpace { point: BodyPoint::Hand, normal: n, offset: off + 0.02 });
+                }
+            }
+        }
+        out.truncate(self.cfg.mpc.max_halfspaces);
+        out
+    }
+}
+
+/// A half-space in the world frame.
+#[derive(Debug, Clone, Copy)]
+struct WorldHalfSpace {
+    point: BodyPoint,
+    normal: Vector3<f64>,
+    offset: f64,
+}
+
+impl WorldHalfSpace {
+    fn to_pelvis(self, state: &RobotState) -> HalfSpace {
+        let iso = state.pelvis();
+        let n = iso.rotation.inverse() * self.normal;
+        let d = self.offset - self.normal.dot(&iso.translation.vector);
+        HalfSpace { point: self.point, normal: [n.x, n.y, n.z], offset: d }
+    }
+}
+
+fn validate_world(world: &Workspace) -> Result<()> {
+    for (i, o) in world.obstacles.iter().enumerate() {
+        o.validate(&format!("workspace.obstacles[{i}]"))?;
+    }
+    Ok(())
+}
+
+fn obstacle_refs<'a>(world: &'a Workspace, ignore: &[&str]) -> Vec<&'a Obstacle> {
+    world.obstacles.iter().filter(|o| !ignore.contains(&o.id.as_str())).collect()
+}
+
+/// Top of the furniture under the target (the highest box top not above
+/// its bottom whose footprint holds its centroid), else the target's bottom.
+pub fn support_top(world: &Workspace, t: &TargetHandle) -> f64 {
+    world
+        .obstacles
+        .iter()
+        .filter(|o| o.id != t.ref_id)
+        .filter(|o| o.footprint_distance([t.centroid[0], t.centroid[1]]) <= 0.02 && o.top() <= t.bottom() + 0.05)
+        .map(|o| o.top())
+        .fold(None, |acc: Option<f64>, v| Some(acc.map_or(v, |a| a.max(v))))
+        .unwrap_or(t.bottom())
+}
+
+fn setpoints(t0: f64, dt: f64, count: usize, positions: &[Vec<f64>], velocities: &[Vec<f64>]) -> Vec<SetPoint> {
+    positions
+        .iter()
+        .zip(velocities)
+        .take(count.max(1))
+        .enumerate()
+        .map(|(k, (q, dq))| SetPoint { t: t0 + (k + 1) as f64 * dt, q: q.clone(), dq: dq.clone() })
+        .collect()
+}
+
+fn joint_ramp(
+    q: &[f64],
+    goal: &[f64],
+    arm: &dyn ArmKinematics,
+    cap: f64,
+    dt: f64,
+    n: usize,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let mut pos = Vec::new();
+    let mut vel = Vec::new();
+    let mut cur = q.to_vec();
+    for _ in 0..n.max(1) {
+        let mut v = vec![0.0; cur.len()];
+        for j in 0..cur.len() {
+            let lim = arm.bounds().get(j).map(|b| b.velocity.min(cap)).unwrap_or(cap);
+            let step = (goal[j] - cur[j]).clamp(-lim * dt, lim * dt);
+            v[j] = step / dt;
+            cur[j] += step;
+        }
+        pos.push(cur.clone());
+        vel.push(v);
+    }
+    (pos, vel)
+}

@@ -1,0 +1,135 @@
+//! [`ArmKinematics`] for the real G1 chain of the `cybo-g1` crate (from the URDF).
+
+use crate::kinematics::{ArmKinematics, JointBounds, Side};
+use cybo_g1::ArmChain;
+use nalgebra::{Isometry3, Matrix3xX, Matrix6xX, Vector3};
+
+/// One G1 arm (optionally with the waist yaw, roll and pitch in front) as the
+/// controllers see it.
+#[derive(Debug, Clone)]
+pub struct G1Arm {
+    chain: ArmChain,
+    side: Side,
+    bounds: Vec<JointBounds>,
+    rest: Vec<f64>,
+    elbow: usize,
+    shoulder_joint: usize,
+    reach: f64,
+}
+
+impl G1Arm {
+    /// The arm of `side`; with `include_waist` the chain has 10 joints
+    /// (waist yaw, roll, pitch first), otherwise 7.
+    pub fn new(side: Side, include_waist: bool) -> Self {
+        let g1_side = match side {
+            Side::Left => cybo_g1::Side::Left,
+            Side::Right => cybo_g1::Side::Right,
+        };
+        let chain = ArmChain::g1(g1_side, include_waist);
+        let bounds = chain
+            .limits()
+            .iter()
+            .map(|l| JointBounds { lower: l.lower, upper: l.upper, velocity: l.velocity })
+            .collect();
+        let w = if include_waist { 3 } else { 0 };
+        let mut rest = vec![0.0; w];
+        // upper arm down, forearm forward and slightly lowered
+        rest.extend_from_slice(&[0.0, 0.15 * side.sign(), 0.0, 0.3, 0.0, 0.0, 0.0]);
+        let frames = chain.joint_frames(&rest);
+        let tip = chain.fk(&rest).translation.vector;
+        let pts: Vec<Vector3<f64>> = frames[w..].iter().map(|f| f.translation.vector).collect();
+        let reach = pts.windows(2).map(|p| (p[1] - p[0]).norm()).sum::<f64>()
+            + pts.last().map(|p| (tip - p).norm()).unwrap_or(0.0);
+        Self { chain, side, bounds, rest, elbow: w + 3, shoulder_joint: w, reach }
+    }
+
+    /// The wrapped chain.
+    pub fn chain(&self) -> &ArmChain {
+        &self.chain
+    }
+}
+
+impl ArmKinematics for G1Arm {
+    fn side(&self) -> Side {
+        self.side
+    }
+    fn dof(&self) -> usize {
+        self.chain.dof()
+    }
+    fn joint_indices(&self) -> &[usize] {
+        self.chain.joint_indices()
+    }
+    fn bounds(&self) -> &[JointBounds] {
+        &self.bounds
+    }
+    fn fk(&self, q: &[f64]) -> Isometry3<f64> {
+        self.chain.fk(q)
+    }
+    fn jacobian(&self, q: &[f64]) -> Matrix6xX<f64> {
+        self.chain.jacobian(q)
+    }
+    fn elbow(&self, q: &[f64]) -> Vector3<f64> {
+        self.chain.joint_frames(q)[self.elbow].translation.vector
+    }
+    /// Exact: column `c` (for joints before the elbow) is `ω_c × (p_elbow − p_c)`,
+    /// with the joint's world axis `ω_c` read off the angular rows of the
+    /// grasp Jacobian (for a revolute joint that column is its axis).
+    fn elbow_jacobian(&self, q: &[f64]) -> Matrix3xX<f64> {
+        let frames = self.chain.joint_frames(q);
+        let jac = self.chain.jacobian(q);
+        let pe = frames[self.elbow].translation.vector;
+        let mut out = Matrix3xX::zeros(self.dof());
+        for c in 0..self.elbow {
+            let w = Vector3::new(jac[(3, c)], jac[(4, c)], jac[(5, c)]);
+            out.set_column(c, &w.cross(&(pe - frames[c].translation.vector)));
+        }
+        out
+    }
+    fn rest_posture(&self) -> Vec<f64> {
+        self.rest.clone()
+    }
+    fn shoulder(&self) -> Vector3<f64> {
+        self.chain.joint_frames(&self.rest)[self.shoulder_joint].translation.vector
+    }
+    fn reach(&self) -> f64 {
+        self.reach
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn elbow_jacobian_matches_finite_differences() {
+        for side in [Side::Left, Side::Right] {
+            for waist in [false, true] {
+                let arm = G1Arm::new(side, waist);
+                let q: Vec<f64> = (0..arm.dof()).map(|i| 0.2 * ((i as f64) * 1.3).cos()).collect();
+                let exact = arm.elbow_jacobian(&q);
+                let h = 1e-6;
+                for c in 0..arm.dof() {
+                    let mut a = q.clone();
+                    let mut b = q.clone();
+                    a[c] += h;
+                    b[c] -= h;
+                    let d = (arm.elbow(&a) - arm.elbow(&b)) / (2.0 * h);
+                    for r in 0..3 {
+                        assert!((exact[(r, c)] - d[r]).abs() < 1e-6, "{side:?} {waist} [{r},{c}]");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rest_posture_puts_the_hand_in_front() {
+        let arm = G1Arm::new(Side::Right, false);
+        let p = arm.fk(&arm.rest_posture()).translation.vector;
+        let s = arm.shoulder();
+        assert!(p.x > 0.15, "hand in front: {p:?}");
+        assert!(p.y < 0.0 && s.y < 0.0, "right side: {p:?} {s:?}");
+        assert!(arm.reach() > 0.3 && arm.reach() < 0.7, "reach {}", arm.reach());
+        assert!((p - s).norm() < arm.reach());
+    }
+}

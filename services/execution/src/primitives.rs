@@ -1,0 +1,273 @@
+//! Manipulation primitives as phase machines (issue 7 item 5).
+//!
+//! A primitive is a list of stages; each stage gives every active arm a goal
+//! (a grasp-frame position in the world, the rest posture, a hand closure,
+//! or a wait) and a completion test on the measured state. The coordinator
+//! turns the goal into joint setpoints with the MPC (or the DLS fallback)
+//! and advances the stage when the test passes.
+//!
+//! | action | stages |
+//! |---|---|
+//! | REACH | reach |
+//! | GRASP | open, pre-grasp (10 cm back, 5 cm up), approach, close |
+//! | LIFT | lift 12 cm |
+//! | PLACE | (grasp + lift when not holding), over the destination, lower to contact height, open, retreat |
+//! | RELEASE | open, retreat |
+//! | HANDOVER | (grasp + lift when not holding), present to the person's hand (the destination), wait for the take, open, retract |
+//! | RETRACT | rest posture |
+//!
+//! Simplifications: position-only grasps from the approach direction (the
+//! horizontal line from the pelvis to the object); the contact height of
+//! PLACE is the destination's top face plus the grasp point's height above
+//! the object's bottom, plus 1 cm of drop; a BOTH-arm primitive puts the two
+//! hands on either side of the object along the robot's lateral axis.
+
+use crate::kinematics::Side;
+use crate::types::{Action, TargetHandle};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// The phase a primitive is in (reported in telemetry).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum Phase {
+    /// Walking to the stance.
+    Approach,
+    /// Hand to the target.
+    Reach,
+    /// Opening the hand before a grasp.
+    Open,
+    /// Hand to the pre-grasp pose.
+    PreGrasp,
+    /// Hand onto the grasp point.
+    GraspApproach,
+    /// Closing the hand.
+    Close,
+    /// Raising the object.
+    Lift,
+    /// Hand over the destination.
+    OverDestination,
+    /// Lowering to contact height.
+    Lower,
+    /// Opening to release.
+    Release,
+    /// Backing off after a release.
+    Retreat,
+    /// Presenting the object to the person.
+    Present,
+    /// Waiting for the person to take the object.
+    WaitTake,
+    /// Back to the rest posture.
+    Retract,
+    /// Finished.
+    Done,
+}
+
+/// What an arm does in a stage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Goal {
+    /// Grasp frame to a world position within `tolerance` m.
+    HandTo {
+        /// World position.
+        position: Vector3<f64>,
+        /// m.
+        tolerance: f64,
+    },
+    /// Grasp frame `dz` above where it was when the stage began.
+    Raise {
+        /// m.
+        dz: f64,
+        /// m.
+        tolerance: f64,
+    },
+    /// Joint-space rest posture.
+    Rest,
+    /// Hold still and set the hand closure for `duration` s.
+    Hand {
+        /// 0 open … 1 closed.
+        closure: f64,
+        /// s.
+        duration: f64,
+    },
+    /// Hold still until the take is observed.
+    WaitTake,
+}
+
+/// One stage of a primitive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stage {
+    /// Reported phase.
+    pub phase: Phase,
+    /// The goal (per arm offsets are added by the coordinator for BOTH).
+    pub goal: Goal,
+    /// Hand closure to hold during the stage.
+    pub closure: f64,
+}
+
+/// Geometry a primitive is built from.
+#[derive(Debug, Clone)]
+pub struct Scene<'a> {
+    /// The object (or, for REACH, the point) handle.
+    pub target: &'a TargetHandle,
+    /// Destination for PLACE and the person's hand for HANDOVER.
+    pub destination: Option<&'a TargetHandle>,
+    /// Height of the surface the target rests on, m.
+    pub support_top: f64,
+    /// Pelvis position in the world (for the approach direction).
+    pub pelvis: Vector3<f64>,
+    /// Whether the arm already holds the object.
+    pub holding: bool,
+}
+
+/// Grasp point and approach direction of `scene.target`.
+pub fn grasp_point(scene: &Scene<'_>) -> (Vector3<f64>, Vector3<f64>) {
+    let c = scene.target.center();
+    let mut g = c;
+    g.z = g.z.max(scene.support_top + 0.03);
+    let mut a = c - scene.pelvis;
+    a.z = 0.0;
+    let a = if a.norm() > 1e-6 { a.normalize() } else { Vector3::x() };
+    (g, a)
+}
+
+/// The stages of `action`; `None` when a needed destination is missing.
+pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
+    let (g, a) = grasp_point(scene);
+    let up = Vector3::z();
+    let grasp = |v: &mut Vec<Stage>| {
+        v.push(Stage { phase: Phase::Open, goal: Goal::Hand { closure: 0.0, duration: 0.2 }, closure: 0.0 });
+        v.push(Stage {
+            phase: Phase::PreGrasp,
+            goal: Goal::HandTo { position: g - a * 0.10 + up * 0.05, tolerance: 0.03 },
+            closure: 0.0,
+        });
+        v.push(Stage {
+            phase: Phase::GraspApproach,
+            goal: Goal::HandTo { position: g, tolerance: 0.015 },
+            closure: 0.0,
+        });
+        v.push(Stage { phase: Phase::Close, goal: Goal::Hand { closure: 1.0, duration: 0.5 }, closure: 1.0 });
+    };
+    let lift = Stage { phase: Phase::Lift, goal: Goal::Raise { dz: 0.12, tolerance: 0.025 }, closure: 1.0 };
+    let mut v = Vec::new();
+    match action {
+        Action::Reach => {
+            v.push(Stage { phase: Phase::Reach, goal: Goal::HandTo { position: g, tolerance: 0.02 }, closure: 0.0 })
+        }
+        Action::Grasp => grasp(&mut v),
+        Action::Lift => v.push(lift),
+        Action::Place => {
+            let d = scene.destination?;
+            if !scene.holding {
+                grasp(&mut v);
+                v.push(lift);
+            }
+            let top = d.centroid[2] + 0.5 * d.extent[2];
+            let above_bottom = g.z - scene.target.bottom();
+            let contact = Vector3::new(d.centroid[0], d.centroid[1], top + above_bottom + 0.01);
+            v.push(Stage {
+                phase: Phase::OverDestination,
+                goal: Goal::HandTo { position: contact + up * 0.10, tolerance: 0.03 },
+                closure: 1.0,
+            });
+            v.push(Stage {
+                phase: Phase::Lower,
+                goal: Goal::HandTo { position: contact, tolerance: 0.02 },
+                closure: 1.0,
+            });
+            v.push(Stage { phase: Phase::Release, goal: Goal::Hand { closure: 0.0, duration: 0.4 }, closure: 0.0 });
+            v.push(Stage { phase: Phase::Retreat, goal: Goal::Raise { dz: 0.08, tolerance: 0.03 }, closure: 0.0 });
+        }
+        Action::Release => {
+            v.push(Stage { phase: Phase::Release, goal: Goal::Hand { closure: 0.0, duration: 0.4 }, closure: 0.0 });
+            v.push(Stage { phase: Phase::Retreat, goal: Goal::Raise { dz: 0.08, tolerance: 0.03 }, closure: 0.0 });
+        }
+        Action::Handover => {
+            let person = scene.destination?;
+            if !scene.holding {
+                grasp(&mut v);
+                v.push(lift);
+            }
+            let p = person.center();
+            let mut toward = scene.pelvis - p;
+            toward.z = 0.0;
+            let toward = if toward.norm() > 1e-6 { toward.normalize() } else { -Vector3::x() };
+            v.push(Stage {
+                phase: Phase::Present,
+                goal: Goal::HandTo { position: p + toward * 0.10, tolerance: 0.03 },
+                closure: 1.0,
+            });
+            v.push(Stage { phase: Phase::WaitTake, goal: Goal::WaitTake, closure: 1.0 });
+            v.push(Stage { phase: Phase::Release, goal: Goal::Hand { closure: 0.0, duration: 0.4 }, closure: 0.0 });
+            v.push(Stage { phase: Phase::Retract, goal: Goal::Rest, closure: 0.0 });
+        }
+        Action::Retract => v.push(Stage { phase: Phase::Retract, goal: Goal::Rest, closure: scene_closure(scene) }),
+    }
+    Some(v)
+}
+
+fn scene_closure(scene: &Scene<'_>) -> f64 {
+    if scene.holding { 1.0 } else { 0.0 }
+}
+
+/// Where an action's hand goes first (used to choose the arm and the stance).
+pub fn first_reach_point(action: Action, scene: &Scene<'_>) -> Vector3<f64> {
+    let (g, _) = grasp_point(scene);
+    match (action, scene.holding, scene.destination) {
+        (Action::Place | Action::Handover, true, Some(d)) => d.center(),
+        _ => g,
+    }
+}
+
+/// Per-arm lateral offset of a BOTH-arm goal: half the object's width toward
+/// each arm's side, along the robot's left axis `left`.
+pub fn bimanual_offset(side: Side, target: &TargetHandle, left: Vector3<f64>) -> Vector3<f64> {
+    let half = 0.5 * target.extent[0].max(target.extent[1]);
+    left * (side.sign() * half)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cup() -> TargetHandle {
+        TargetHandle {
+            ref_id: "obj_1".into(),
+            centroid: [1.0, 0.0, 0.80],
+            extent: [0.08, 0.08, 0.10],
+            yaw: 0.0,
+            confidence: 0.9,
+        }
+    }
+
+    #[test]
+    fn every_action_has_its_phases() {
+        let c = cup();
+        let bin = TargetHandle { ref_id: "bin".into(), centroid: [1.0, -0.3, 0.8], extent: [0.2, 0.2, 0.1], ..cup() };
+        let scene = Scene {
+            target: &c,
+            destination: Some(&bin),
+            support_top: 0.75,
+            pelvis: Vector3::new(0.6, 0.0, 0.79),
+            holding: false,
+        };
+        let phases = |a: Action| stages(a, &scene).unwrap().iter().map(|s| s.phase).collect::<Vec<_>>();
+        assert_eq!(phases(Action::Grasp), vec![Phase::Open, Phase::PreGrasp, Phase::GraspApproach, Phase::Close]);
+        assert_eq!(
+            phases(Action::Place)[4..],
+            [Phase::Lift, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat]
+        );
+        assert_eq!(phases(Action::Handover)[5..], [Phase::Present, Phase::WaitTake, Phase::Release, Phase::Retract]);
+        assert_eq!(phases(Action::Reach), vec![Phase::Reach]);
+        assert_eq!(phases(Action::Retract), vec![Phase::Retract]);
+        let no_dest = Scene { destination: None, ..scene.clone() };
+        assert!(stages(Action::Place, &no_dest).is_none());
+        // the pre-grasp is behind and above the grasp point
+        let s = stages(Action::Grasp, &scene).unwrap();
+        if let (Goal::HandTo { position: pre, .. }, Goal::HandTo { position: g, .. }) = (s[1].goal, s[2].goal) {
+            assert!(pre.x < g.x && pre.z > g.z);
+        } else {
+            panic!("hand goals expected");
+        }
+    }
+}

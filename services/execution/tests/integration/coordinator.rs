@@ -1,0 +1,327 @@
+//! Every primitive completes on the kinematic arm; the coordinator walks,
+//! repositions, pauses and reports.
+
+use crate::sim::{KinSim, standing};
+use cybo_execution::coordinator::{ExecStatus, Executor, ExecutorConfig, Reason, StepInput, TickOutput};
+use cybo_execution::gait::Primitive;
+use cybo_execution::kinematics::Side;
+use cybo_execution::primitives::Phase;
+use cybo_execution::types::{
+    Action, ArmRequest, Feedback, LocomotionSpec, ManipulationSpec, Obstacle, Pose2, Subtask, SubtaskKind, TargetHandle,
+};
+use std::collections::BTreeSet;
+
+fn cfg() -> ExecutorConfig {
+    let mut c = ExecutorConfig::default();
+    c.mpc.time_limit = 1.0; // debug builds of Clarabel are slow
+    c
+}
+
+fn table() -> Obstacle {
+    Obstacle { id: "table_1".into(), center: [1.5, 0.0, 0.375], half_extents: [0.35, 0.6, 0.375], yaw: 0.0 }
+}
+
+fn cup(x: f64, y: f64) -> TargetHandle {
+    TargetHandle {
+        ref_id: "obj_1".into(),
+        centroid: [x, y, 0.80],
+        extent: [0.07, 0.07, 0.10],
+        yaw: 0.0,
+        confidence: 0.9,
+    }
+}
+
+fn bin() -> TargetHandle {
+    TargetHandle {
+        ref_id: "bin_1".into(),
+        centroid: [1.25, -0.45, 0.80],
+        extent: [0.16, 0.16, 0.10],
+        yaw: 0.0,
+        confidence: 0.9,
+    }
+}
+
+fn manip(id: u32, action: Action, arm: ArmRequest, mpc: bool) -> Subtask {
+    Subtask {
+        subtask_id: id,
+        kind: SubtaskKind::Manipulation,
+        manipulation: Some(ManipulationSpec { arm, action, use_upper_body_mpc: mpc }),
+        locomotion: LocomotionSpec::default(),
+        timeout_sec: 60.0,
+    }
+}
+
+struct Run {
+    last: TickOutput,
+    phases: Vec<Phase>,
+    gaits: BTreeSet<Primitive>,
+}
+
+fn run(
+    ex: &mut Executor,
+    sim: &mut KinSim,
+    sub: &Subtask,
+    target: &str,
+    dest: Option<&str>,
+    fb: impl Fn(&KinSim) -> Feedback,
+    max_ticks: usize,
+) -> Run {
+    let t = sim.object(target).clone();
+    let d = dest.map(|d| sim.object(d).clone());
+    ex.begin(sub, Some(&t), d.as_ref(), &sim.world(), &sim.state).unwrap();
+    let mut phases = Vec::new();
+    let mut gaits = BTreeSet::new();
+    for _ in 0..max_ticks {
+        let world = sim.world();
+        let t = sim.object(target).clone();
+        let d = dest.map(|d| sim.object(d).clone());
+        let out = ex
+            .step(StepInput {
+                state: &sim.state,
+                world: &world,
+                target: Some(&t),
+                destination: d.as_ref(),
+                feedback: fb(sim),
+            })
+            .unwrap();
+        if phases.last() != Some(&out.phase) {
+            phases.push(out.phase);
+        }
+        if out.base.velocity.vx.abs() + out.base.velocity.vy.abs() + out.base.velocity.wz.abs() > 1e-9 {
+            gaits.insert(out.base.gait.primitive());
+        }
+        for a in &out.arms {
+            for p in &a.points {
+                assert!(p.q.iter().all(|v| v.is_finite()));
+            }
+        }
+        sim.apply(&out, 0.1);
+        if out.status != ExecStatus::Running {
+            return Run { last: out, phases, gaits };
+        }
+    }
+    panic!("no result after {max_ticks} ticks; phases {phases:?}");
+}
+
+fn nominal(_: &KinSim) -> Feedback {
+    Feedback::nominal()
+}
+
+#[test]
+fn pick_and_place_from_afar_with_the_mpc() {
+    let mut sim = KinSim::new(standing(0.0, 0.3, 0.0), vec![table()], vec![cup(1.24, 0.05), bin()]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let r =
+        run(&mut ex, &mut sim, &manip(1, Action::Place, ArmRequest::Auto, true), "obj_1", Some("bin_1"), nominal, 900);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "phases {:?}", r.phases);
+    assert!(r.last.complete);
+    for p in [
+        Phase::Approach,
+        Phase::PreGrasp,
+        Phase::GraspApproach,
+        Phase::Close,
+        Phase::Lift,
+        Phase::OverDestination,
+        Phase::Lower,
+        Phase::Release,
+        Phase::Retreat,
+    ] {
+        assert!(r.phases.contains(&p), "missing {p:?} in {:?}", r.phases);
+    }
+    assert!(r.gaits.contains(&Primitive::ForwardWalk), "{:?}", r.gaits);
+    let c = sim.object("obj_1").centroid;
+    let b = bin();
+    assert!((c[0] - b.centroid[0]).abs() < 0.08 && (c[1] - b.centroid[1]).abs() < 0.08, "cup at {c:?}");
+    assert!(sim.objects.iter().all(|o| o.attached.is_none()));
+}
+
+#[test]
+fn grasp_lift_release_retract_each_complete_with_the_ik_fallback() {
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    for (k, a) in [Action::Reach, Action::Grasp, Action::Lift, Action::Release, Action::Retract].into_iter().enumerate()
+    {
+        let r = run(&mut ex, &mut sim, &manip(k as u32, a, ArmRequest::Right, false), "obj_1", None, nominal, 400);
+        assert_eq!(r.last.status, ExecStatus::Succeeded, "{a:?}: {:?}", r.phases);
+        if a == Action::Lift {
+            assert!(sim.object("obj_1").centroid[2] > 0.88, "lifted: {:?}", sim.object("obj_1").centroid);
+        }
+    }
+    assert!(sim.objects[0].attached.is_none());
+}
+
+#[test]
+fn handover_waits_for_the_take_and_carries_while_walking() {
+    let person = TargetHandle {
+        ref_id: "hand_1".into(),
+        centroid: [0.3, -1.6, 1.0],
+        extent: [0.1, 0.1, 0.1],
+        yaw: 0.0,
+        confidence: 0.8,
+    };
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05), person]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let g = run(&mut ex, &mut sim, &manip(1, Action::Grasp, ArmRequest::Right, true), "obj_1", None, nominal, 400);
+    assert_eq!(g.last.status, ExecStatus::Succeeded);
+    // the person takes it once the hand has been presented for a second
+    let taken = |s: &KinSim| Feedback {
+        handed_over: (s.hand_world(Side::Right) - s.object("hand_1").center()).norm() < 0.2,
+        ..Feedback::nominal()
+    };
+    let r = run(
+        &mut ex,
+        &mut sim,
+        &manip(2, Action::Handover, ArmRequest::Auto, true),
+        "obj_1",
+        Some("hand_1"),
+        taken,
+        900,
+    );
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
+    assert!(r.phases.contains(&Phase::WaitTake) && r.phases.contains(&Phase::Retract), "{:?}", r.phases);
+    assert!(r.gaits.contains(&Primitive::CarryAndWalk), "carry gait while holding: {:?}", r.gaits);
+}
+
+#[test]
+fn bimanual_reach_uses_both_arms() {
+    let mut box_ = cup(1.24, 0.0);
+    box_.extent = [0.2, 0.3, 0.12];
+    let mut sim = KinSim::new(standing(0.92, 0.0, 0.0), vec![table()], vec![box_]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let r = run(&mut ex, &mut sim, &manip(1, Action::Reach, ArmRequest::Both, true), "obj_1", None, nominal, 300);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
+    assert_eq!(r.last.telemetry.arms, vec![Side::Left, Side::Right]);
+    let (l, rr) = (sim.hand_world(Side::Left), sim.hand_world(Side::Right));
+    assert!(l.y - rr.y > 0.2, "hands apart: {l:?} {rr:?}");
+}
+
+#[test]
+fn locomotion_subtask_walks_to_the_stance_around_the_table() {
+    let mut sim = KinSim::new(standing(3.0, 0.0, std::f64::consts::PI), vec![table()], vec![cup(1.3, 0.0)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let sub = Subtask {
+        subtask_id: 1,
+        kind: SubtaskKind::Locomotion,
+        manipulation: None,
+        locomotion: LocomotionSpec::default(),
+        timeout_sec: 120.0,
+    };
+    let t = sim.object("obj_1").clone();
+    ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
+    let tb = table();
+    for _ in 0..1500 {
+        let world = sim.world();
+        let out = ex
+            .step(StepInput {
+                state: &sim.state,
+                world: &world,
+                target: None,
+                destination: None,
+                feedback: Feedback::nominal(),
+            })
+            .unwrap();
+        sim.apply(&out, 0.1);
+        let p = sim.state.pose2();
+        assert!(tb.footprint_distance([p.x, p.y]) > 0.15, "{p:?}");
+        if out.status == ExecStatus::Succeeded {
+            let l = p.to_local([1.3, 0.0]);
+            assert!(l[0] > 0.25 && l[0] < 0.55, "target ahead: {l:?}");
+            return;
+        }
+        assert_eq!(out.status, ExecStatus::Running);
+    }
+    panic!("did not arrive: {:?}", sim.state.pose2());
+}
+
+#[test]
+fn safety_pauses_and_tracking_faults_request_recovery() {
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.15)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let sub = manip(1, Action::Reach, ArmRequest::Right, true);
+    let t = sim.object("obj_1").clone();
+    ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
+    let world = sim.world();
+    let unsafe_fb = Feedback { safety_ok: false, ..Feedback::nominal() };
+    let out = ex
+        .step(StepInput { state: &sim.state, world: &world, target: None, destination: None, feedback: unsafe_fb })
+        .unwrap();
+    assert_eq!(out.status, ExecStatus::Paused(Reason::Safety));
+    for a in &out.arms {
+        assert_eq!(a.points.len(), 1);
+        for (i, v) in a.joint_indices.iter().zip(&a.points[0].q) {
+            assert_eq!(*v, sim.state.q[*i], "held at the measured posture");
+        }
+    }
+    // the body stops following: after a few ticks the arm pauses for recovery
+    sim.freeze_arms = true;
+    let mut status = ExecStatus::Running;
+    for _ in 0..60 {
+        let out = ex
+            .step(StepInput {
+                state: &sim.state,
+                world: &world,
+                target: None,
+                destination: None,
+                feedback: Feedback::nominal(),
+            })
+            .unwrap();
+        sim.apply(&out, 0.1);
+        status = out.status;
+        if status != ExecStatus::Running {
+            break;
+        }
+    }
+    assert_eq!(status, ExecStatus::NeedsRecovery(Reason::TrackingError));
+}
+
+#[test]
+fn unreachable_targets_are_reported() {
+    // on a high shelf, and repositioning is not allowed
+    let shelf = Obstacle { id: "shelf_1".into(), center: [1.5, 0.0, 0.9], half_extents: [0.2, 0.5, 0.9], yaw: 0.0 };
+    let mut high = cup(1.32, 0.0);
+    high.centroid[2] = 1.85;
+    let mut sim = KinSim::new(standing(0.95, 0.0, 0.0), vec![shelf], vec![high]);
+    let mut c = cfg();
+    c.max_repositions = 0;
+    let mut ex = Executor::new(c).unwrap();
+    let r = run(&mut ex, &mut sim, &manip(1, Action::Reach, ArmRequest::Right, true), "obj_1", None, nominal, 300);
+    assert_eq!(r.last.status, ExecStatus::NeedsRecovery(Reason::Unreachable), "{:?}", r.phases);
+}
+
+#[test]
+fn bad_input_names_the_field() {
+    let sim = KinSim::new(standing(0.0, 0.0, 0.0), vec![table()], vec![cup(1.3, 0.0)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let sub = manip(1, Action::Grasp, ArmRequest::Auto, true);
+    let err = ex.begin(&sub, None, None, &sim.world(), &sim.state).unwrap_err();
+    assert_eq!(err.field(), Some("target"));
+    let t = sim.object("obj_1").clone();
+    let mut bad = sim.state.clone();
+    bad.q[17] = f64::NAN;
+    assert_eq!(ex.begin(&sub, Some(&t), None, &sim.world(), &bad).unwrap_err().field(), Some("robot_state.q[17]"));
+    let mut loco = Subtask { kind: SubtaskKind::Locomotion, manipulation: None, ..sub.clone() };
+    loco.locomotion.gait_id = Some(12);
+    assert_eq!(
+        ex.begin(&loco, Some(&t), None, &sim.world(), &sim.state).unwrap_err().field(),
+        Some("subtask.locomotion.gait_id")
+    );
+    loco.locomotion =
+        LocomotionSpec { goal: Some(Pose2 { x: f64::NAN, y: 0.0, yaw: 0.0 }), ..LocomotionSpec::default() };
+    assert_eq!(
+        ex.begin(&loco, None, None, &sim.world(), &sim.state).unwrap_err().field(),
+        Some("subtask.locomotion.goal[0]")
+    );
+    let place = manip(2, Action::Place, ArmRequest::Auto, true);
+    assert_eq!(ex.begin(&place, Some(&t), None, &sim.world(), &sim.state).unwrap_err().field(), Some("destination"));
+    let world = sim.world();
+    let err = ex
+        .step(StepInput {
+            state: &sim.state,
+            world: &world,
+            target: None,
+            destination: None,
+            feedback: Feedback::nominal(),
+        })
+        .unwrap_err();
+    assert!(matches!(err, cybo_execution::ExecError::FailedPrecondition(_)), "{err}");
+}
