@@ -372,6 +372,11 @@ impl Executor {
                 let first = first_reach_point(m.action, &scene);
                 let reachable = sides.iter().all(|s| self.reachable(*s, state, &first));
                 if !reachable && !matches!(m.action, Action::Retract | Action::Release | Action::Lift) {
+                    if self.cfg.max_repositions == 0 {
+                        active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::Unreachable));
+                        self.active = Some(active);
+                        return Ok(info);
+                    }
                     match self.stance_for(&first, sides[0], world, state, t, destination) {
                         Some(goal) => {
                             active.mode = self.walk_to(world, state, goal, true, &active);

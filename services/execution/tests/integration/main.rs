@@ -3,4 +3,5 @@
 
 mod coordinator;
 mod policy;
+mod props;
 mod sim;
