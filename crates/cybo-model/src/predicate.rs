@@ -238,6 +238,11 @@ pub struct KeySpec {
     pub default_threshold: f64,
     /// A safety/feasibility invariant, held throughout a subtask.
     pub invariant: bool,
+    /// Tolerance tied to depth noise: when the value is boolean, the
+    /// threshold widens toward holding by this many σ, where σ is the
+    /// combined 1-σ position uncertainty of the entity arguments
+    /// (√Σσᵢ², m). 0 for measures that are not metric distances from depth.
+    pub noise_sigmas: f64,
     pub doc: &'static str,
 }
 
@@ -259,28 +264,31 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Ge,
         default_threshold: 0.5,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the object is segmented with enough score, mask area and valid depth",
     },
     KeySpec {
         key: PredicateKey::SupportedBy,
         roles: &[OBJECT, role("support", RoleKind::Entity, true)],
         value: ValueKind::Bool,
-        measure: "|object.min_z - support.max_z| while >= 50% of the object's footprint overlaps the support's top and its centroid is above it (infinite otherwise)",
+        measure: "|object.min_z - support.max_z| while >= 50% of the object's footprint overlaps the support's top and its centroid is above it (infinite otherwise); the boolean tolerance is eps_z = 0.015 m + 2 sigma",
         unit: "m",
         default_op: Op::Le,
-        default_threshold: 0.02,
+        default_threshold: 0.015,
         invariant: false,
+        noise_sigmas: 2.0,
         doc: "BDDL ontop: the object rests on the support",
     },
     KeySpec {
         key: PredicateKey::Inside,
         roles: &[OBJECT, role("container", RoleKind::Entity, true)],
         value: ValueKind::Bool,
-        measure: "fraction of the object's box inside the container's box, with the centre inside and both horizontal axes surrounded",
+        measure: "fraction of the object's box inside the container's box raised to an open top (the container's walls extended upward), 0 unless the object's bottom is below the rim and not below the floor (eps 0.01 m + 2 sigma)",
         unit: "ratio in [0,1]",
         default_op: Op::Ge,
         default_threshold: 0.5,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "BDDL inside, for open-top containers",
     },
     KeySpec {
@@ -292,6 +300,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.0,
         invariant: false,
+        noise_sigmas: 2.0,
         doc: "BDDL nextto",
     },
     KeySpec {
@@ -303,6 +312,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.1,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "centroid distance compared with the value",
     },
     KeySpec {
@@ -314,6 +324,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Ge,
         default_threshold: 0.05,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "vertical clearance of the object over the reference",
     },
     KeySpec {
@@ -325,6 +336,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.05,
         invariant: false,
+        noise_sigmas: 2.0,
         doc: "the object is in the hand (any hand when none is given)",
     },
     KeySpec {
@@ -336,6 +348,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.2,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the hand is open",
     },
     KeySpec {
@@ -347,6 +360,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.55,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the object is within the arm's reach from the current stance",
     },
     KeySpec {
@@ -358,6 +372,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.26,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "principal axes aligned (default 15 degrees)",
     },
     KeySpec {
@@ -369,6 +384,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.35,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the object stands upright (default 20 degrees)",
     },
     KeySpec {
@@ -380,6 +396,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.0,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the support holds no more objects of the given categories",
     },
     KeySpec {
@@ -391,17 +408,19 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 1.0,
         invariant: false,
+        noise_sigmas: 0.0,
         doc: "the robot stands close enough to the person for a hand-over",
     },
     KeySpec {
         key: PredicateKey::HandedOver,
         roles: &[OBJECT, role("person", RoleKind::Entity, true)],
         value: ValueKind::Bool,
-        measure: "distance from the object's centroid to the person's hand while no robot hand holds it",
+        measure: "distance from the object's centroid to the person's box while no robot hand holds it (infinite while held)",
         unit: "m",
         default_op: Op::Le,
         default_threshold: 0.15,
         invariant: false,
+        noise_sigmas: 2.0,
         doc: "the person has taken the object",
     },
     KeySpec {
@@ -413,17 +432,19 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.35,
         invariant: true,
+        noise_sigmas: 0.0,
         doc: "safety invariant: the robot is not falling",
     },
     KeySpec {
         key: PredicateKey::NoCollision,
         roles: &[],
         value: ValueKind::Bool,
-        measure: "smallest clearance between the robot's hands and base and the workspace's obstacles",
+        measure: "smallest clearance between the robot's hands (4 cm spheres) and body (15 cm column around the base) and the obstacles: the objects the subtask does not name",
         unit: "m",
         default_op: Op::Ge,
         default_threshold: 0.0,
         invariant: true,
+        noise_sigmas: 0.0,
         doc: "safety invariant: no unintended contact",
     },
     KeySpec {
@@ -435,6 +456,7 @@ pub const REGISTRY: &[KeySpec] = &[
         default_op: Op::Le,
         default_threshold: 0.0,
         invariant: true,
+        noise_sigmas: 0.0,
         doc: "safety invariant: motion stays in the allowed workspace",
     },
 ];

@@ -12,7 +12,9 @@
 //! is not over the support at all) but never NaN; diagnostics are finite.
 //! (serde_json writes a non-finite number as `null`.)
 
+use std::borrow::Cow;
 use std::fmt;
+use std::sync::Arc;
 
 use cybo_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
@@ -68,10 +70,12 @@ pub struct PredicateResult {
     /// Path in the subtask, e.g. `success_conditions[0]`.
     pub path: String,
     pub kind: ConditionKind,
-    pub predicate: Predicate,
+    /// Shared with the subtask's history: results do not copy predicates.
+    #[serde(with = "arc_predicate")]
+    pub predicate: Arc<Predicate>,
     /// φ(k, a; W_t) in the key's unit; `None` when not evaluable.
     pub measure: Option<f64>,
-    pub unit: String,
+    pub unit: Cow<'static, str>,
     /// eval(p, t).
     pub holds: bool,
     /// sat(p, t).
@@ -91,7 +95,19 @@ pub struct PredicateResult {
 pub struct Diagnostic {
     pub name: String,
     pub value: f64,
-    pub unit: String,
+    pub unit: Cow<'static, str>,
+}
+
+mod arc_predicate {
+    use super::*;
+
+    pub(super) fn serialize<S: serde::Serializer>(p: &Arc<Predicate>, s: S) -> Result<S::Ok, S::Error> {
+        Serialize::serialize(&**p, s)
+    }
+
+    pub(super) fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Arc<Predicate>, D::Error> {
+        Predicate::deserialize(d).map(Arc::new)
+    }
 }
 
 /// The supervisor's verdict on one subtask at one observation time.
@@ -221,7 +237,7 @@ fn diagnostics_from_pb(list: Vec<pb::Diagnostic>, base: &str, c: &mut Errs) -> V
             if d.name.is_empty() {
                 c.push(format!("{path}.name"), "must not be empty");
             }
-            Diagnostic { value: c.finite(d.value, &format!("{path}.value")), name: d.name, unit: d.unit }
+            Diagnostic { value: c.finite(d.value, &format!("{path}.value")), name: d.name, unit: d.unit.into() }
         })
         .collect()
 }
@@ -252,9 +268,9 @@ fn result_from_pb(r: pb::PredicateResult, base: &str, c: &mut Errs) -> Option<Pr
     Some(PredicateResult {
         path: r.path,
         kind,
-        predicate: predicate?,
+        predicate: Arc::new(predicate?),
         measure,
-        unit: r.unit,
+        unit: r.unit.into(),
         holds: r.holds,
         satisfied: r.satisfied,
         stable_count: r.stable_count,
@@ -383,9 +399,9 @@ impl From<&PredicateResult> for pb::PredicateResult {
         pb::PredicateResult {
             path: r.path.clone(),
             kind: pb::ConditionKind::from(r.kind) as i32,
-            predicate: Some((&r.predicate).into()),
+            predicate: Some((&*r.predicate).into()),
             measure: r.measure,
-            unit: r.unit.clone(),
+            unit: r.unit.to_string(),
             holds: r.holds,
             satisfied: r.satisfied,
             stable_count: r.stable_count,
@@ -398,7 +414,7 @@ impl From<&PredicateResult> for pb::PredicateResult {
 
 impl From<&Diagnostic> for pb::Diagnostic {
     fn from(d: &Diagnostic) -> Self {
-        pb::Diagnostic { name: d.name.clone(), value: d.value, unit: d.unit.clone() }
+        pb::Diagnostic { name: d.name.clone(), value: d.value, unit: d.unit.to_string() }
     }
 }
 
@@ -492,9 +508,9 @@ mod tests {
                 PredicateResult {
                     path,
                     kind,
-                    predicate,
+                    predicate: Arc::new(predicate),
                     measure,
-                    unit,
+                    unit: unit.into(),
                     holds,
                     satisfied,
                     stable_count,
@@ -509,7 +525,7 @@ mod tests {
         ("[a-z_.]{1,12}", -100.0f64..100.0, "[a-z]{0,4}").prop_map(|(name, value, unit)| Diagnostic {
             name,
             value,
-            unit,
+            unit: unit.into(),
         })
     }
 

@@ -35,7 +35,7 @@ impl Stamp {
 
     /// Seconds from `earlier` to `self` (negative when `earlier` is later).
     pub fn secs_since(self, earlier: Stamp) -> f64 {
-        (self.nanos as i128 - earlier.nanos as i128) as f64 * 1e-9
+        (self.nanos as i128 - earlier.nanos as i128) as f64 / 1e9
     }
 }
 

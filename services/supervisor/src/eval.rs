@@ -1,0 +1,556 @@
+//! The pure, synchronous core of the supervisor (§III-C):
+//! `evaluate(history, subtask, workspace, robot) -> Verdict`.
+//!
+//! Per predicate p = ⟨k, a, op, v, n⟩ at observation time t:
+//! - φ(k, a; W_t) from [`crate::measure`], in the registry's unit;
+//! - eval(p, t) = 1(φ op v); a boolean `v` compares φ with the key's default
+//!   op and threshold (widened toward holding by `noise_sigmas`·σ of the
+//!   arguments, so tolerances follow depth noise) and then with `v`;
+//!   a φ that cannot be evaluated gives eval = 0 and marks p uncertain;
+//! - sat(p, t) = ∏ eval(p, u) over the last n frames, kept as the count of
+//!   consecutive frames it has held (sat ⇔ count ≥ n).
+//!
+//! Ready = ∧ sat over the preconditions, Done = ∧ sat over the success
+//! conditions (keys flagged `invariant` in the registry are invariants
+//! wherever they are listed and enter neither). Status, first rule that applies:
+//! 1. `failed` when an invariant has been violated (evaluated and false) for
+//!    its last n frames;
+//! 2. `done` when Ready (or Ready was reached earlier, see
+//!    [`EvalConfig::latch_ready`]) and Done and nothing is uncertain;
+//! 3. `failed` when more than `timeout_sec` of observation time (stamps,
+//!    never the wall clock) has passed since the subtask's first frame;
+//! 4. `blocked` when not Ready and some precondition does not hold now (the
+//!    failing ones are reported); preconditions that hold but not yet for n
+//!    frames are settling, not failing;
+//! 5. `in_progress` otherwise.
+//!
+//! Uncertainty: an entity argument whose confidence is below
+//! [`EvalConfig::min_confidence`], whose track is stale for more than
+//! [`EvalConfig::max_stale_frames`], which the grounding marked
+//! inconsistent, or whose centroid jumped faster than physics allows
+//! between two frames, makes its predicate uncertain; so does a φ that
+//! cannot be evaluated. While any counted predicate is uncertain the
+//! verdict is `uncertain`, asks to re-observe, and is never `done`.
+
+use cybo_model::{
+    ConditionKind, Diagnostic, EffectorState, ObjectState, Op, Pose, Predicate, PredicateKey, PredicateResult,
+    PredicateValue, RoleKind, Stamp, Subtask, SubtaskStatus, Vec3, Verdict, WorkspaceState,
+};
+use std::borrow::Cow;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::measure::{Scene, measure, v3};
+use crate::robot::RobotView;
+
+/// Settings of the evaluation. Every field has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalConfig {
+    /// An argument with a lower confidence q makes its predicate uncertain.
+    pub min_confidence: f64,
+    /// A track not seen for more frames than this is stale (uncertain).
+    pub max_stale_frames: u32,
+    /// Fastest plausible motion of an object between frames, m/s; a larger
+    /// centroid jump (beyond `jump_sigmas`·σ) is inconsistent.
+    pub max_speed: f64,
+    /// Noise allowance of the jump gate, in σ of the two estimates.
+    pub jump_sigmas: f64,
+    /// Once Ready has held, preconditions stop gating (they are still
+    /// reported): the cup may be hidden by the hand that carries it.
+    pub latch_ready: bool,
+    /// Shoulder position in the pelvis frame (left; y mirrored for the
+    /// right), m. G1: shoulder pitch joint via the waist (URDF).
+    pub shoulder_offset: [f64; 3],
+    /// Hand radius for NO_COLLISION, m.
+    pub hand_radius: f64,
+    /// Radius of the body column around the base for NO_COLLISION, m.
+    pub base_radius: f64,
+    /// Obstacles must reach above this height (m, world z) to hit the body.
+    pub floor_clearance: f64,
+    /// Obstacles must start below this height (m, world z) to hit the body.
+    pub body_height: f64,
+    /// The allowed hand workspace in the pelvis frame, m.
+    pub arm_workspace_min: [f64; 3],
+    pub arm_workspace_max: [f64; 3],
+    /// Category of people (not counted by CLEARED).
+    pub person_category: String,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            min_confidence: 0.5,
+            max_stale_frames: 3,
+            max_speed: 2.0,
+            jump_sigmas: 3.0,
+            latch_ready: true,
+            shoulder_offset: [0.004, 0.100, 0.292],
+            hand_radius: 0.04,
+            base_radius: 0.15,
+            floor_clearance: 0.05,
+            body_height: 1.3,
+            arm_workspace_min: [-0.3, -0.8, -0.6],
+            arm_workspace_max: [0.8, 0.8, 0.9],
+            person_category: "person".to_owned(),
+        }
+    }
+}
+
+/// Why a frame cannot be evaluated.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvalError {
+    /// Observation time went backwards.
+    #[error("workspace.stamp: {got} ns is earlier than the previous frame of this subtask ({previous} ns)")]
+    StampRegressed { previous: i64, got: i64 },
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Counter {
+    /// Consecutive frames it held, up to now.
+    holds: u32,
+    /// Consecutive evaluated frames it did not hold (unevaluable frames
+    /// neither extend nor break the run).
+    fails: u32,
+}
+
+#[derive(Debug, PartialEq)]
+struct Memo {
+    r#ref: String,
+    centroid: Vec3,
+    sigma: f64,
+}
+
+impl Clone for Memo {
+    fn clone(&self) -> Self {
+        Memo { r#ref: self.r#ref.clone(), centroid: self.centroid, sigma: self.sigma }
+    }
+
+    fn clone_from(&mut self, other: &Self) {
+        self.r#ref.clone_from(&other.r#ref);
+        self.centroid = other.centroid;
+        self.sigma = other.sigma;
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+struct State {
+    frames: u64,
+    last: Option<Stamp>,
+    ready_latched: bool,
+    counters: Vec<Counter>,
+    memos: Vec<Memo>,
+}
+
+/// The subtask's predicates, shared with the verdicts.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Shared {
+    predicates: Vec<Arc<Predicate>>,
+    paths: Vec<String>,
+}
+
+impl Shared {
+    /// The path of predicate `i` (`preconditions[i]` or `success_conditions[i − pre_len]`).
+    fn path(&mut self, i: usize, pre_len: usize) -> String {
+        if self.paths.len() <= i {
+            for j in self.paths.len()..=i {
+                self.paths.push(if j < pre_len {
+                    format!("preconditions[{j}]")
+                } else {
+                    format!("success_conditions[{}]", j - pre_len)
+                });
+            }
+        }
+        self.paths[i].clone()
+    }
+
+    /// The shared copy of predicate `i`, refreshed when `p` differs.
+    fn get(&mut self, i: usize, p: &Predicate) -> Arc<Predicate> {
+        if self.predicates.len() <= i {
+            self.predicates.resize_with(i + 1, || Arc::new(p.clone()));
+        }
+        if *self.predicates[i] != *p {
+            self.predicates[i] = Arc::new(p.clone());
+        }
+        self.predicates[i].clone()
+    }
+}
+
+/// The per-subtask history the stable-frame rule needs: O(predicates), not
+/// O(frames). A frame with the same stamp as the last replaces it (a retried
+/// request does not count twice).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct History {
+    first: Option<Stamp>,
+    state: State,
+    before_last: State,
+    shared: Shared,
+}
+
+impl History {
+    pub fn new() -> Self {
+        History::default()
+    }
+
+    /// Frames evaluated so far.
+    pub fn frames(&self) -> u64 {
+        self.state.frames
+    }
+
+    /// Stamp of the subtask's first frame.
+    pub fn first_stamp(&self) -> Option<Stamp> {
+        self.first
+    }
+
+    /// Whether Ready has held at some frame.
+    pub fn ready_reached(&self) -> bool {
+        self.state.ready_latched
+    }
+}
+
+/// What one frame needs per entity argument.
+#[derive(Debug, Clone, Copy)]
+struct ArgInfo<'a> {
+    r#ref: &'a str,
+    object: Option<&'a ObjectState>,
+    jumped: bool,
+}
+
+fn kind_of(p: &Predicate, pre: bool) -> ConditionKind {
+    if p.key.spec().invariant {
+        ConditionKind::Invariant
+    } else if pre {
+        ConditionKind::Precondition
+    } else {
+        ConditionKind::Success
+    }
+}
+
+/// The threshold the boolean form compares φ with: the default, widened by
+/// `noise_sigmas`·σ toward holding.
+pub fn effective_threshold(key: PredicateKey, sigma: f64) -> f64 {
+    let s = key.spec();
+    let widen = s.noise_sigmas * sigma;
+    match s.default_op {
+        Op::Le | Op::Lt => s.default_threshold + widen,
+        Op::Ge | Op::Gt => s.default_threshold - widen,
+        Op::Eq | Op::Ne => s.default_threshold,
+    }
+}
+
+/// Signed distance of `phi` to `thr`, positive where `phi op thr` holds.
+fn signed(op: Op, phi: f64, thr: f64) -> f64 {
+    match op {
+        Op::Le | Op::Lt => thr - phi,
+        Op::Ge | Op::Gt => phi - thr,
+        Op::Eq => -(phi - thr).abs(),
+        Op::Ne => (phi - thr).abs(),
+    }
+}
+
+/// eval(p, t) = 1(φ op v) and the margin, for an evaluable φ; `None` for a
+/// value type the key cannot compare (validation rejects those).
+pub fn compare(p: &Predicate, phi: f64, sigma: f64) -> Option<(bool, f64, f64)> {
+    let spec = p.key.spec();
+    match &p.value {
+        PredicateValue::Bool(want) => {
+            let thr = effective_threshold(p.key, sigma);
+            let base = spec.default_op.compare(phi, thr);
+            let m0 = signed(spec.default_op, phi, thr);
+            let want = match p.op {
+                Op::Ne => !want,
+                _ => *want,
+            };
+            Some(if want { (base, m0, thr) } else { (!base, -m0, thr) })
+        }
+        PredicateValue::Number(v) => Some((p.op.compare(phi, *v), signed(p.op, phi, *v), *v)),
+        PredicateValue::Text(_) => None,
+    }
+}
+
+/// The supervisor's evaluator: a configuration and [`Evaluator::evaluate`].
+#[derive(Debug, Clone, Default)]
+pub struct Evaluator {
+    pub config: EvalConfig,
+}
+
+/// [`Evaluator::evaluate`] with the default configuration.
+pub fn evaluate(
+    history: &mut History,
+    subtask: &Subtask,
+    workspace: &WorkspaceState,
+    robot: Option<&RobotView>,
+) -> Result<Verdict, EvalError> {
+    Evaluator::default().evaluate(history, subtask, workspace, robot)
+}
+
+/// Pushes `<base>.<suffix>` when `value` is finite (no `format!`: this runs
+/// about a hundred times a frame).
+fn push_diag(out: &mut Vec<Diagnostic>, base: &str, suffix: &str, value: f64, unit: &'static str) {
+    if value.is_finite() {
+        let mut name = String::with_capacity(base.len() + 1 + suffix.len());
+        name.push_str(base);
+        if !suffix.is_empty() {
+            name.push('.');
+            name.push_str(suffix);
+        }
+        out.push(Diagnostic { name, value, unit: Cow::Borrowed(unit) });
+    }
+}
+
+impl Evaluator {
+    pub fn new(config: EvalConfig) -> Self {
+        Evaluator { config }
+    }
+
+    /// Evaluates one frame of `subtask` and updates `history`.
+    pub fn evaluate(
+        &self,
+        history: &mut History,
+        subtask: &Subtask,
+        workspace: &WorkspaceState,
+        robot: Option<&RobotView>,
+    ) -> Result<Verdict, EvalError> {
+        let cfg = &self.config;
+        let stamp = workspace.stamp;
+        let n_pred = subtask.preconditions.len() + subtask.success_conditions.len();
+        if history.state.counters.len() != n_pred {
+            *history = History::default();
+            history.state.counters = vec![Counter::default(); n_pred];
+        }
+        match history.state.last {
+            Some(last) if stamp < last => {
+                return Err(EvalError::StampRegressed { previous: last.nanos, got: stamp.nanos });
+            }
+            Some(last) if stamp == last => history.state.clone_from(&history.before_last),
+            _ => history.before_last.clone_from(&history.state),
+        }
+        let first = *history.first.get_or_insert(stamp);
+        let elapsed = stamp.secs_since(first).max(0.0);
+
+        // Sources: the robot state first, the workspace's copy otherwise.
+        let hands: &[EffectorState] = match robot {
+            Some(r) if !r.hands.is_empty() => &r.hands,
+            _ => &workspace.effectors,
+        };
+        let base: Option<&Pose> = robot.and_then(|r| r.base_pose.as_ref()).or(workspace.base_pose.as_ref());
+        let needs_named = subtask.predicates().any(|(_, p)| p.key == PredicateKey::NoCollision);
+        let named = if needs_named { subtask.entity_refs() } else { Vec::new() };
+        let scene = Scene { objects: &workspace.objects, hands, base, named: &named };
+
+        // Entity arguments, with the jump gate against the previous frame.
+        let mut args: Vec<ArgInfo<'_>> = Vec::with_capacity(8);
+        let all = subtask.preconditions.iter().chain(&subtask.success_conditions);
+        for p in all.clone() {
+            let roles = p.key.spec().roles;
+            for (role, r) in &p.args {
+                if !roles.iter().any(|s| s.name == role && s.kind == RoleKind::Entity) {
+                    continue;
+                }
+                let r = r.as_str();
+                if args.iter().any(|a| a.r#ref == r) {
+                    continue;
+                }
+                let object = scene.object(r);
+                let jumped = match (object, history.state.last, history.state.memos.iter().find(|m| m.r#ref == r)) {
+                    (Some(o), Some(last), Some(m)) => {
+                        let dt = stamp.secs_since(last).max(0.0);
+                        let allowed =
+                            cfg.max_speed * dt + cfg.jump_sigmas * (o.position_sigma.powi(2) + m.sigma.powi(2)).sqrt();
+                        (v3(o.centroid) - v3(m.centroid)).norm() > allowed
+                    }
+                    _ => false,
+                };
+                args.push(ArgInfo { r#ref: r, object, jumped });
+            }
+        }
+
+        let mut predicates = Vec::with_capacity(n_pred);
+        let mut diagnostics = Vec::with_capacity(n_pred * 5 + args.len() * 3 + 1);
+        let mut next_counters = std::mem::take(&mut history.state.counters);
+        let pre_len = subtask.preconditions.len();
+        for (i, p) in all.enumerate() {
+            let pre = i < pre_len;
+            let path = history.shared.path(i, pre_len);
+            let kind = kind_of(p, pre);
+            let spec = p.key.spec();
+
+            // Uncertainty of the arguments.
+            let mut uncertain = false;
+            let mut detail = String::new();
+            let mut sig2 = 0.0;
+            for (role, r) in &p.args {
+                if !spec.roles.iter().any(|s| s.name == role && s.kind == RoleKind::Entity) {
+                    continue;
+                }
+                let r = r.as_str();
+                let Some(info) = args.iter().find(|a| a.r#ref == r) else { continue };
+                let Some(o) = info.object else { continue };
+                sig2 += o.position_sigma * o.position_sigma;
+                let mut note = |why: String| {
+                    uncertain = true;
+                    if !detail.is_empty() {
+                        detail.push_str("; ");
+                    }
+                    detail.push_str(&why);
+                };
+                // VISIBLE measures confidence and staleness itself.
+                if p.key != PredicateKey::Visible {
+                    if o.confidence < cfg.min_confidence {
+                        note(format!("`{r}` confidence {:.2} < {:.2}", o.confidence, cfg.min_confidence));
+                    }
+                    if o.stale_for > cfg.max_stale_frames {
+                        note(format!("`{r}` stale for {} frames", o.stale_for));
+                    }
+                }
+                if o.inconsistent {
+                    note(format!("`{r}` estimate marked inconsistent"));
+                } else if info.jumped {
+                    note(format!("`{r}` centroid jumped implausibly since the last frame"));
+                }
+            }
+            let sigma = sig2.sqrt();
+
+            let m = measure(p, &scene, sigma, cfg);
+            if let Some(why) = &m.missing {
+                uncertain = true;
+                if !detail.is_empty() {
+                    detail.push_str("; ");
+                }
+                detail.push_str(why);
+            }
+            let evaluated = m.phi.and_then(|phi| compare(p, phi, sigma).map(|c| (phi, c)));
+            let (holds, margin, threshold) = match evaluated {
+                Some((_, (h, margin, thr))) => (h, Some(margin), Some(thr)),
+                None => (false, None, None),
+            };
+            let c = &mut next_counters[i];
+            c.holds = if holds { c.holds.saturating_add(1) } else { 0 };
+            if evaluated.is_some() {
+                c.fails = if holds { 0 } else { c.fails.saturating_add(1) };
+            }
+            let n = p.stable_frames.max(1);
+            let satisfied = c.holds >= n;
+
+            for comp in m.components.iter() {
+                push_diag(&mut diagnostics, &path, comp.name, comp.value, comp.unit);
+            }
+            if let Some(t) = threshold {
+                push_diag(&mut diagnostics, &path, "threshold", t, spec.unit);
+            }
+            if let Some(mg) = margin {
+                push_diag(&mut diagnostics, &path, "margin", mg, spec.unit);
+            }
+            push_diag(&mut diagnostics, &path, "stable_count", c.holds as f64, "frames");
+
+            predicates.push(PredicateResult {
+                path,
+                kind,
+                predicate: history.shared.get(i, p),
+                measure: m.phi,
+                unit: Cow::Borrowed(spec.unit),
+                holds,
+                satisfied,
+                stable_count: c.holds,
+                margin,
+                uncertain,
+                detail,
+            });
+        }
+
+        // Memos for the next frame's jump gate.
+        let mut memos = std::mem::take(&mut history.state.memos);
+        let mut k = 0;
+        for a in &args {
+            if let Some(o) = a.object {
+                match memos.get_mut(k) {
+                    Some(m) => {
+                        if m.r#ref != a.r#ref {
+                            a.r#ref.clone_into(&mut m.r#ref);
+                        }
+                        m.centroid = o.centroid;
+                        m.sigma = o.position_sigma;
+                    }
+                    None => {
+                        memos.push(Memo { r#ref: a.r#ref.to_owned(), centroid: o.centroid, sigma: o.position_sigma })
+                    }
+                }
+                k += 1;
+            }
+        }
+        memos.truncate(k);
+        for a in &args {
+            if let Some(o) = a.object {
+                push_diag(&mut diagnostics, a.r#ref, "confidence", o.confidence, "score");
+                push_diag(&mut diagnostics, a.r#ref, "stale_for", o.stale_for as f64, "frames");
+                push_diag(&mut diagnostics, a.r#ref, "position_sigma", o.position_sigma, "m");
+            }
+        }
+        push_diag(&mut diagnostics, "elapsed_sec", "", elapsed, "s");
+
+        // Ready, Done, invariants.
+        let mut ready = true;
+        let mut done = true;
+        let mut violated: Option<usize> = None;
+        for (i, r) in predicates.iter().enumerate() {
+            match r.kind {
+                ConditionKind::Precondition => ready &= r.satisfied,
+                ConditionKind::Success => done &= r.satisfied,
+                ConditionKind::Invariant => {
+                    if violated.is_none() && next_counters[i].fails >= r.predicate.stable_frames.max(1) {
+                        violated = Some(i);
+                    }
+                }
+            }
+        }
+        let was_latched = history.state.ready_latched;
+        let ready_now = ready || (cfg.latch_ready && was_latched);
+        let counts = |r: &PredicateResult| r.kind != ConditionKind::Precondition || !(cfg.latch_ready && was_latched);
+        let uncertain = predicates.iter().any(|r| counts(r) && r.uncertain);
+        let failing_pre: Vec<&PredicateResult> =
+            predicates.iter().filter(|r| r.kind == ConditionKind::Precondition && !r.holds).collect();
+
+        let (status, reason) = if let Some(i) = violated {
+            let r = &predicates[i];
+            (
+                SubtaskStatus::Failed,
+                format!("invariant {} ({}) violated for {} frames", r.predicate.key, r.path, next_counters[i].fails),
+            )
+        } else if ready_now && done && !uncertain {
+            (SubtaskStatus::Done, String::new())
+        } else if elapsed > subtask.timeout_sec {
+            (
+                SubtaskStatus::Failed,
+                format!("not done after {elapsed:.2} s of observation time (timeout {} s)", subtask.timeout_sec),
+            )
+        } else if !ready_now && !failing_pre.is_empty() {
+            let list: Vec<String> = failing_pre.iter().map(|r| format!("{} ({})", r.predicate.key, r.path)).collect();
+            (SubtaskStatus::Blocked, format!("preconditions do not hold: {}", list.join(", ")))
+        } else if ready_now && done {
+            (SubtaskStatus::InProgress, "success conditions hold but estimates are uncertain: re-observe".to_owned())
+        } else if !ready_now {
+            (SubtaskStatus::InProgress, "preconditions hold, waiting for them to be stable".to_owned())
+        } else {
+            (SubtaskStatus::InProgress, String::new())
+        };
+
+        history.state.counters = next_counters;
+        history.state.memos = memos;
+        history.state.frames += 1;
+        history.state.last = Some(stamp);
+        history.state.ready_latched = was_latched || ready;
+
+        Ok(Verdict {
+            stamp,
+            subtask_id: subtask.subtask_id,
+            status,
+            uncertain,
+            reobserve: uncertain,
+            predicates,
+            diagnostics,
+            elapsed_sec: elapsed,
+            reason,
+        })
+    }
+}
