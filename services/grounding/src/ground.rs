@@ -413,7 +413,7 @@ impl Grounder {
                 let temp =
                     track.map_or(0.5, |t| (-t.mahalanobis2(&c.lifted, stamp, trk) / trk.gate_chi2.max(1e-9)).exp());
                 let s = combine(sem, rel, geo, temp, sel).total;
-                if s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
+                if rel >= sel.min_relation_score && s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
                     best = Some((k, s));
                 }
             }

@@ -12,8 +12,10 @@
 //!    median_gate_mad_k · 1.4826 · MAD) + 3σ_z(median)`;
 //! 4. back-project with the precomputed [`RayTable`];
 //! 5. statistical outlier removal on the organised cloud: for every point the
-//!    mean distance to its `sor_k` nearest of the 8 lattice neighbours; a point
-//!    is an outlier when that exceeds μ + `sor_std_ratio`·σ (or it has none);
+//!    mean distance to its `sor_k` nearest of the 8 lattice neighbours (the
+//!    nearest ones: a foreshortened face has one short lattice direction); a
+//!    point is an outlier when that exceeds max(μ + `sor_std_ratio`·σ,
+//!    `sor_min_ratio`·μ), or it has no neighbour;
 //! 6. centroid and covariance weighted by 1/σ_z² (σ_z = k·z²), in the camera
 //!    frame, then rotated to the world once;
 //! 7. axes: gravity-aligned (world z, yaw from the xy covariance, snapped to 0
@@ -21,8 +23,13 @@
 //!    deterministic order (major first) and signs (right-handed, first axis
 //!    with x ≥ 0);
 //! 8. extents as `extent_percentile`…`1 − extent_percentile` percentiles along
-//!    each axis; the box centre is the reported centroid (the mean of the
-//!    visible surface sits in front of an object's centre);
+//!    each axis, each bound then extended to the farthest inlier within a
+//!    margin (`extent_margin_px` pixel pitches + `extent_margin_sigmas` σ_z) so
+//!    a dense edge keeps its extreme, and the erosion added back
+//!    (`erode_px`·z/f across the line of sight, foreshortened on horizontal
+//!    faces); the same along the world axes gives the AABB, whose centre is the
+//!    reported centroid (the mean of the visible surface sits in front of an
+//!    object's centre);
 //! 9. dominant normal when the cloud is flat (λ_min < `flat_ratio`·λ_mid),
 //!    facing the camera;
 //! 10. q = score × valid-depth fraction × min(1, inliers / `support_points_full`).
@@ -50,8 +57,10 @@ pub struct LiftParams {
     pub median_gate_mad_k: f64,
     /// Neighbours averaged by the outlier removal (of the 8 lattice neighbours).
     pub sor_k: usize,
-    /// Outlier threshold: μ + `sor_std_ratio`·σ of the mean neighbour distance.
+    /// Outlier threshold: μ + `sor_std_ratio`·σ of the mean neighbour distance …
     pub sor_std_ratio: f64,
+    /// … but never below `sor_min_ratio`·μ (a clean cloud has σ ≈ 0).
+    pub sor_min_ratio: f64,
     /// Lower percentile of the extents (the upper one is 1 − this).
     pub extent_percentile: f64,
     /// Gravity-aligned boxes (z up, yaw only) for tabletop objects; else full PCA.
@@ -72,6 +81,14 @@ pub struct LiftParams {
     pub stereo_baseline_m: f64,
     /// Floor of the centroid's measurement sigma, m (partial views bias it).
     pub sigma_floor_m: f64,
+    /// Each percentile bound extends to the farthest inlier within this many
+    /// pixel pitches (z/f) of it …
+    pub extent_margin_px: f64,
+    /// … plus this many depth sigmas, so a dense edge keeps its true extreme
+    /// while stragglers beyond stay out.
+    pub extent_margin_sigmas: f64,
+    /// Add the erosion back (`erode_px`·z/f a side) to the extents.
+    pub compensate_erosion: bool,
 }
 
 impl Default for LiftParams {
@@ -82,8 +99,9 @@ impl Default for LiftParams {
             max_depth_m: 4.0,
             median_gate_min_m: 0.05,
             median_gate_mad_k: 4.0,
-            sor_k: 4,
+            sor_k: 2,
             sor_std_ratio: 2.0,
+            sor_min_ratio: 2.0,
             extent_percentile: 0.02,
             gravity_aligned: true,
             isotropy_ratio: 0.1,
@@ -94,6 +112,9 @@ impl Default for LiftParams {
             stereo_subpixel: 0.08,
             stereo_baseline_m: 0.050,
             sigma_floor_m: 0.005,
+            extent_margin_px: 5.0,
+            extent_margin_sigmas: 3.0,
+            compensate_erosion: true,
         }
     }
 }
@@ -192,7 +213,8 @@ pub fn lift(
     }
     let eroded = mask.eroded(p.erode_px);
     let area = eroded.area();
-    let (m, area) = if area >= p.min_points.max(1) { (&eroded, area) } else { (mask, mask.area()) };
+    let used_erosion = area >= p.min_points.max(1) && p.erode_px > 0;
+    let (m, area) = if used_erosion { (&eroded, area) } else { (mask, mask.area()) };
     if area == 0 {
         return Err(LiftError::EmptyMask);
     }
@@ -321,7 +343,7 @@ pub fn lift(
     }
     let mean = sum / cnt.max(1) as f64;
     let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
-    let thr = (mean + p.sor_std_ratio * std) as f32;
+    let thr = (mean + p.sor_std_ratio * std).max(p.sor_min_ratio * mean) as f32;
 
     // 6. weighted mean and covariance in the camera frame (inliers only)
     let (mut w_sum, mut m1, mut m2) = (0f64, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
@@ -355,34 +377,23 @@ pub fn lift(
     // 7. axes
     let axes = if p.gravity_aligned { gravity_axes(&cov_w, p.isotropy_ratio) } else { pca_axes(&cov_w) };
 
-    // 8. percentile extents along the axes: proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w)
+    // 8. percentile extents along the box axes, and along the world axes for the AABB
     let t = camera_pose.translation.vector;
-    for (kax, proj) in s.proj.iter_mut().enumerate() {
-        let a = axes.column(kax).into_owned();
-        let b = rm.transpose() * a;
-        let c = a.dot(&(t - mean_w));
-        let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
-        proj.clear();
-        proj.extend(
-            s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
-        );
-    }
-    let pc = p.extent_percentile.clamp(0.0, 0.49);
-    let i_lo = (pc * (inliers - 1) as f64).floor() as usize;
-    let i_hi = ((1.0 - pc) * (inliers - 1) as f64).ceil() as usize;
-    let mut lo = Vector3::zeros();
-    let mut hi = Vector3::zeros();
-    for kax in 0..3 {
-        let proj = &mut s.proj[kax];
-        lo[kax] = f64::from(select(proj, i_lo));
-        hi[kax] = f64::from(select(proj, i_hi.min(inliers - 1)));
-    }
-    let mid = (lo + hi) * 0.5;
-    let centroid = mean_w + axes * mid;
-    let half = (hi - lo) * 0.5;
+    let zf = f64::from(med);
+    let pitch = zf / fx;
+    let bounds = ExtentBounds {
+        percentile: p.extent_percentile.clamp(0.0, 0.49),
+        margin: (p.extent_margin_px * pitch + p.extent_margin_sigmas * sigma_med) as f32,
+        erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
+        gravity_aligned: p.gravity_aligned,
+    };
+    let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, thr, inliers);
+    let obb_center = mean_w + axes * ((lo + hi) * 0.5);
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
-    let obb = Obb::new(centroid, half, rotation);
-    let aabb = obb.aabb();
+    let obb = Obb::new(obb_center, (hi - lo) * 0.5, rotation);
+    let (wlo, whi) = bounds.along(&Matrix3::identity(), &rm, &t, &mean_w, s, thr, inliers);
+    let aabb = Aabb::new(mean_w + wlo, mean_w + whi);
+    let centroid = aabb.center();
 
     // 9. principal axis and normal from the full covariance
     let pca = pca_axes(&cov_w);
@@ -397,7 +408,6 @@ pub fn lift(
     // 10. confidence and measurement covariance
     let support = (inliers as f64 / p.support_points_full.max(1) as f64).min(1.0);
     let confidence = (score.clamp(0.0, 1.0) * valid_fraction * support).clamp(0.0, 1.0);
-    let zf = f64::from(med);
     let sigma_z = p.sigma_floor_m + p.depth_sigma(zf, fx);
     let sigma_lat = p.sigma_floor_m + zf / fx;
     let cov_meas = rm
@@ -418,6 +428,92 @@ pub fn lift(
         median_depth_m: zf,
         covariance: cov_meas,
     })
+}
+
+/// How the box bounds are taken from the inlier projections.
+struct ExtentBounds {
+    percentile: f64,
+    margin: f32,
+    erosion: f64,
+    gravity_aligned: bool,
+}
+
+impl ExtentBounds {
+    /// Bounds `(lo, hi)` along the columns of `axes`, relative to `mean_w`.
+    #[allow(clippy::too_many_arguments)]
+    fn along(
+        &self,
+        axes: &Matrix3<f64>,
+        rm: &Matrix3<f64>,
+        t: &Vector3<f64>,
+        mean_w: &Vector3<f64>,
+        s: &mut LiftScratch,
+        thr: f32,
+        inliers: usize,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        // proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w): no per-point world transform
+        for (kax, proj) in s.proj.iter_mut().enumerate() {
+            let a = axes.column(kax).into_owned();
+            let b = rm.transpose() * a;
+            let c = a.dot(&(t - mean_w));
+            let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
+            proj.clear();
+            proj.extend(
+                s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
+            );
+        }
+        let i_lo = (self.percentile * (inliers - 1) as f64).floor() as usize;
+        let i_hi = (((1.0 - self.percentile) * (inliers - 1) as f64).ceil() as usize).min(inliers - 1);
+        let grow = erosion_growth(axes, &(mean_w - t), self.erosion, self.gravity_aligned);
+        let (mut lo, mut hi) = (Vector3::zeros(), Vector3::zeros());
+        for kax in 0..3 {
+            let proj = &mut s.proj[kax];
+            let plo = select(proj, i_lo);
+            let phi = select(proj, i_hi);
+            let (mut elo, mut ehi) = (plo, phi);
+            for &x in proj.iter() {
+                if x < elo && x >= plo - self.margin {
+                    elo = x;
+                }
+                if x > ehi && x <= phi + self.margin {
+                    ehi = x;
+                }
+            }
+            lo[kax] = f64::from(elo) - grow[kax].0;
+            hi[kax] = f64::from(ehi) + grow[kax].1;
+        }
+        (lo, hi)
+    }
+}
+
+/// How much the erosion (a band `w` m wide across the line of sight) took
+/// off each end `(lo, hi)` of each axis. For gravity-aligned boxes seen from
+/// above: a horizontal axis loses `w` laterally at both ends, plus `w / sin α`
+/// (α the depression of the line of sight) at its far end, where the top
+/// face's back edge is foreshortened; the vertical axis loses `w / cos α` at
+/// the bottom (a vertical face's lower edge) and nothing at the top (the top
+/// face's edge lies at the top's height). Otherwise `w` at every end.
+fn erosion_growth(axes: &Matrix3<f64>, view: &Vector3<f64>, w: f64, gravity_aligned: bool) -> [(f64, f64); 3] {
+    if w <= 0.0 {
+        return [(0.0, 0.0); 3];
+    }
+    let d = view.try_normalize(1e-9).unwrap_or_else(Vector3::z);
+    if !gravity_aligned {
+        return [(w, w); 3];
+    }
+    let sin_a = (-d.z).clamp(0.25, 1.0);
+    let cos_a = (1.0 - sin_a * sin_a).sqrt().max(0.25);
+    let h = Vector3::new(d.x, d.y, 0.0).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let mut out = [(w, w); 3];
+    for (k, o) in out.iter_mut().enumerate().take(2) {
+        let a = axes.column(k).into_owned();
+        let c = a.dot(&h);
+        let lateral = (1.0 - c * c).max(0.0).sqrt() * w;
+        let far = c.abs() * w / sin_a + lateral;
+        *o = if c >= 0.0 { (lateral, far) } else { (far, lateral) };
+    }
+    out[2] = (w / cos_a, 0.0);
+    out
 }
 
 /// The `k`-th smallest value (reorders `v`).

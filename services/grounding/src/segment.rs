@@ -406,6 +406,9 @@ impl SimSegmenter {
                 let Some(stat) = stats.get(&label.id) else { continue };
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(base, u64::from(label.id)));
                 let occ = stat.occlusion();
+                if !n.enabled && level == MatchLevel::Lookalike {
+                    continue;
+                }
                 if n.enabled {
                     if stat.area < n.min_area_px {
                         continue;

@@ -42,6 +42,9 @@ pub struct SelectionParams {
     pub w_temp: f64,
     /// A best S_e below this selects nothing (the entity is not seen).
     pub min_score: f64,
+    /// A candidate whose S_rel is below this is not the entity the relations
+    /// describe (e.g. the cup right of the bottle for "left of the bottle").
+    pub min_relation_score: f64,
     /// Vertical tolerance of "on", m (plus 2σ of the estimates).
     pub on_eps_z_m: f64,
     /// Scale of the left/right/front/behind sigmoid, m.
@@ -78,6 +81,7 @@ impl Default for SelectionParams {
             w_geo: 0.1,
             w_temp: 0.15,
             min_score: 0.3,
+            min_relation_score: 0.25,
             on_eps_z_m: 0.03,
             direction_scale_m: 0.05,
             closest_scale_m: 0.15,

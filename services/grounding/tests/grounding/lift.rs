@@ -1,0 +1,136 @@
+//! The lift against ground truth: noiseless, with the D435 noise model, with
+//! injected outliers, and a yawed box.
+
+use cybo_grounding::frame::Intrinsics;
+use cybo_grounding::frame::{RayTable, U16Image};
+use cybo_grounding::lift::{LiftParams, LiftScratch, Lifted, lift};
+use cybo_grounding::mask::Mask;
+use nalgebra::Vector3;
+
+use crate::raycast::{self, CX, CY, FX, FY, H, Noise, Object, W};
+
+fn rays() -> RayTable {
+    RayTable::new(&Intrinsics { width: W, height: H, fx: FX, fy: FY, cx: CX, cy: CY })
+}
+
+fn mask_of(ids: &[u16], id: u16) -> Mask {
+    Mask::from_fn(W, H, (0, 0, W, H), |u, v| ids[(v * W + u) as usize] == id)
+}
+
+fn lift_object(objects: &[Object], id: u16, noise: Noise, eye_target: [f64; 3]) -> (Lifted, Object) {
+    let pose = raycast::head(eye_target);
+    let r = raycast::render(objects, &pose, noise);
+    let depth = U16Image { width: W, height: H, data: r.depth };
+    let m = mask_of(&r.ids, id);
+    let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default());
+    let obj = objects.iter().find(|o| o.id == id).cloned();
+    match (l, obj) {
+        (Ok(l), Some(o)) => (l, o),
+        (l, o) => panic!("lift of {id} failed: {l:?} {o:?}"),
+    }
+}
+
+fn tabletop() -> Vec<Object> {
+    vec![
+        raycast::table(1),
+        Object::boxed(2, "box", &["box"], [200, 30, 30], [0.95, 0.1, 0.81], [0.05, 0.04, 0.06]),
+        Object::cylinder(3, "cup", &["cup"], [30, 60, 200], [1.0, -0.15, 0.81], 0.04, 0.06),
+        Object::boxed(4, "book", &["book"], [30, 160, 60], [1.1, 0.3, 0.765], [0.1, 0.075, 0.015]),
+    ]
+}
+
+#[test]
+fn noiseless_centroid_within_5mm_and_extents_within_1cm() {
+    let scene = tabletop();
+    for id in [2u16, 3, 4] {
+        let (l, o) = lift_object(&scene, id, Noise::NONE, [1.0, 0.0, 0.75]);
+        let (c, dims) = o.truth();
+        let err = (l.centroid - c).norm();
+        let ext = l.aabb.dims() - dims;
+        eprintln!(
+            "id {id}: centroid error {:.4} m {:?}, extent error {:?}, rot {:?}",
+            err,
+            (l.centroid - c).as_slice(),
+            ext.as_slice(),
+            l.obb.rotation.euler_angles()
+        );
+        assert!(err <= 0.005, "id {id}: centroid error {err} m");
+        assert!(ext.amax() <= 0.01, "id {id}: extents {:?} vs {:?}", l.aabb.dims(), dims);
+        assert!(l.confidence > 0.8 && l.valid_fraction > 0.99, "{l:?}");
+    }
+}
+
+#[test]
+fn default_noise_at_one_and_a_half_metres_within_2cm() {
+    let scene = vec![
+        raycast::table(1),
+        Object::cylinder(2, "bottle", &["bottle"], [30, 160, 60], [1.4, 0.0, 0.85], 0.035, 0.1),
+        Object::boxed(3, "box", &["box"], [200, 30, 30], [1.4, 0.25, 0.81], [0.05, 0.05, 0.06]),
+    ];
+    for seed in 0..5u64 {
+        for id in [2u16, 3] {
+            let (l, o) = lift_object(&scene, id, Noise::d435(seed), [1.4, 0.0, 0.8]);
+            let (c, _) = o.truth();
+            let range = (c - Vector3::new(0.0, 0.0, 1.3)).norm();
+            assert!((1.4..1.6).contains(&range), "object at {range} m");
+            let err = (l.centroid - c).norm();
+            assert!(err <= 0.02, "seed {seed} id {id}: centroid error {err} m at {range} m");
+            assert!(l.normal.is_none() || id == 3);
+        }
+    }
+}
+
+#[test]
+fn injected_outliers_are_removed() {
+    let scene = tabletop();
+    let pose = raycast::head([1.0, 0.0, 0.75]);
+    let r = raycast::render(&scene, &pose, Noise::NONE);
+    let m = mask_of(&r.ids, 3);
+    let mut depth = r.depth.clone();
+    // every 37th mask pixel off the surface by 8–60 cm, towards and away from the camera
+    let mut k = 0usize;
+    let mut injected = 0usize;
+    m.for_each(|u, v| {
+        k += 1;
+        if k % 37 == 0 {
+            let i = (v * W + u) as usize;
+            let off = if k % 2 == 0 { 80 + (k % 500) as i32 } else { -80 - (k % 300) as i32 };
+            depth[i] = (i32::from(depth[i]) + off).max(1) as u16;
+            injected += 1;
+        }
+    });
+    let depth = U16Image { width: W, height: H, data: depth };
+    let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default());
+    let Ok(l) = l else { panic!("{l:?}") };
+    let (c, dims) = scene[2].truth();
+    assert!(l.outliers_removed >= injected * 8 / 10, "removed {} of {injected}", l.outliers_removed);
+    assert!((l.centroid - c).norm() <= 0.005, "{:?} vs {c:?}", l.centroid);
+    assert!((l.aabb.dims() - dims).amax() <= 0.01, "{:?} vs {dims:?}", l.aabb.dims());
+}
+
+#[test]
+fn yawed_box_gets_a_gravity_aligned_yaw() {
+    let mut o = Object::boxed(2, "box", &["box"], [200, 30, 30], [1.0, 0.0, 0.79], [0.12, 0.03, 0.04]);
+    if let raycast::Shape::Box { yaw, .. } = &mut o.shape {
+        *yaw = 0.5;
+    }
+    let scene = vec![raycast::table(1), o];
+    let (l, _) = lift_object(&scene, 2, Noise::NONE, [1.0, 0.0, 0.75]);
+    let z = l.obb.rotation * Vector3::z();
+    assert!((z - Vector3::z()).norm() < 1e-9, "z axis {z:?}");
+    let x = l.obb.rotation * Vector3::x();
+    let yaw = x.y.atan2(x.x);
+    assert!((yaw - 0.5).abs() < 0.12, "yaw {yaw}");
+    assert!((l.centroid - Vector3::new(1.0, 0.0, 0.79)).norm() < 0.01, "{:?}", l.centroid);
+}
+
+#[test]
+fn a_flat_object_gets_an_upward_normal() {
+    let scene = vec![
+        raycast::table(1),
+        Object::boxed(2, "plate", &["plate"], [240, 240, 240], [1.0, 0.0, 0.752], [0.12, 0.12, 0.002]),
+    ];
+    let (l, _) = lift_object(&scene, 2, Noise::NONE, [1.0, 0.0, 0.75]);
+    let n = l.normal.unwrap_or_else(Vector3::zeros);
+    assert!(n.z > 0.99, "normal {n:?}");
+}
