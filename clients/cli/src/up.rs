@@ -1,10 +1,12 @@
 //! `cybo up`'s in-process starter: all six services in one process, each a
-//! real gRPC server on its own loopback port.
+//! real gRPC server on its own loopback port, plus the agent's HTTP/JSON API.
 //!
 //! [`start`] binds every listener first (so a busy port fails before anything
-//! runs, and clients may connect as soon as it returns), then spawns the six
-//! servers. [`Up::shutdown`] fires one shutdown for all of them; each drains
-//! within `server.drain_timeout_ms`, so the whole stop is bounded by it.
+//! runs, and clients may connect as soon as it returns), points the agent at
+//! the five other services' *bound* addresses (listen addresses may be port
+//! 0), then spawns the servers. [`Up::shutdown`] fires one shutdown for all
+//! of them; each drains within `server.drain_timeout_ms`, so the whole stop
+//! is bounded by it.
 
 use crate::services::ServiceKind;
 use cybo_runtime::shutdown::{self, ShutdownTrigger};
@@ -43,6 +45,12 @@ pub enum UpError {
         /// Its error.
         source: ServeError,
     },
+    /// The agent failed to start or stopped with an error.
+    #[error("agent failed: {source}")]
+    Agent {
+        /// Its error.
+        source: cybo_agent::RunError,
+    },
     /// A server task panicked or was cancelled.
     #[error("{service} server task ended abnormally: {source}")]
     Join {
@@ -60,17 +68,19 @@ pub struct RunningServer {
     pub service: ServiceKind,
     /// The address it actually listens on.
     pub addr: SocketAddr,
-    task: JoinHandle<Result<(), ServeError>>,
+    task: JoinHandle<Result<(), UpError>>,
 }
 
 /// The six running servers.
 #[derive(Debug)]
 pub struct Up {
     servers: Vec<RunningServer>,
+    http_addr: SocketAddr,
     trigger: ShutdownTrigger,
 }
 
-/// Binds all six listeners from `config`, then starts the servers.
+/// Binds all six listeners (and the agent's HTTP listener) from `config`,
+/// then starts the servers.
 pub async fn start(config: &Config) -> Result<Up, UpError> {
     let mut listeners = Vec::with_capacity(ServiceKind::ALL.len());
     for service in ServiceKind::ALL {
@@ -79,15 +89,46 @@ pub async fn start(config: &Config) -> Result<Up, UpError> {
         let addr = listener.local_addr().map_err(|source| UpError::LocalAddr { service, source })?;
         listeners.push((service, addr, listener));
     }
+    let http_addr = config.agent.http_listen;
+    let http = TcpListener::bind(http_addr).await.map_err(|source| UpError::Bind {
+        service: ServiceKind::Agent,
+        addr: http_addr,
+        source,
+    })?;
+    let http_addr = http.local_addr().map_err(|source| UpError::LocalAddr { service: ServiceKind::Agent, source })?;
+
+    // The agent drives the other five at the addresses they actually got.
+    let mut agent_config = config.clone();
+    let bound = |kind: ServiceKind| listeners.iter().find(|(s, _, _)| *s == kind).map(|(_, a, _)| a.to_string());
+    let upstream = [
+        (ServiceKind::Planner, &mut agent_config.agent.planner),
+        (ServiceKind::Grounding, &mut agent_config.agent.grounding),
+        (ServiceKind::Supervisor, &mut agent_config.agent.supervisor),
+        (ServiceKind::Execution, &mut agent_config.agent.execution),
+        (ServiceKind::Bridge, &mut agent_config.agent.bridge),
+    ];
+    for (kind, endpoint) in upstream {
+        if let Some(addr) = bound(kind) {
+            *endpoint = addr;
+        }
+    }
+
     let (trigger, signal) = shutdown::channel();
+    let mut http = Some(http);
     let servers = listeners
         .into_iter()
         .map(|(service, addr, listener)| {
-            let future = service.run(config.clone(), listener, signal.clone().wait());
-            RunningServer { service, addr, task: tokio::spawn(future) }
+            let task = if service == ServiceKind::Agent {
+                let future = cybo_agent::run_with(agent_config.clone(), listener, http.take(), signal.clone().wait());
+                tokio::spawn(async move { future.await.map_err(|source| UpError::Agent { source }) })
+            } else {
+                let future = service.run(config.clone(), listener, signal.clone().wait());
+                tokio::spawn(async move { future.await.map_err(|source| UpError::Serve { service, source }) })
+            };
+            RunningServer { service, addr, task }
         })
         .collect();
-    Ok(Up { servers, trigger })
+    Ok(Up { servers, http_addr, trigger })
 }
 
 impl Up {
@@ -101,6 +142,11 @@ impl Up {
         self.servers.iter().find(|s| s.service == service).map(|s| s.addr)
     }
 
+    /// The address of the agent's HTTP/JSON API.
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http_addr
+    }
+
     /// The table `cybo up` prints at start.
     pub fn table(&self) -> String {
         let mut out = String::new();
@@ -108,6 +154,11 @@ impl Up {
         for s in &self.servers {
             let _ = writeln!(out, "{:<12} {:<22} {}", s.service.name(), s.addr, s.service.grpc_names().join(", "));
         }
+        let _ = writeln!(
+            out,
+            "{:<12} {:<22} HTTP/JSON Agent API: http://{}/v1/tasks",
+            "agent-http", self.http_addr, self.http_addr
+        );
         out
     }
 
@@ -119,8 +170,7 @@ impl Up {
         let mut first_error = None;
         for s in self.servers {
             let result = match s.task.await {
-                Ok(Ok(())) => Ok(()),
-                Ok(Err(source)) => Err(UpError::Serve { service: s.service, source }),
+                Ok(result) => result,
                 Err(source) => Err(UpError::Join { service: s.service, source }),
             };
             if let Err(e) = result {

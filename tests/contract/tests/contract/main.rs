@@ -5,6 +5,9 @@
 mod support;
 
 mod agent;
+mod agent_fakes;
+mod agent_http;
+mod agent_store;
 mod bridge;
 mod execution;
 mod grounding;

@@ -32,6 +32,11 @@ pub(crate) struct Server {
 pub(crate) fn test_config() -> Config {
     let mut config = Config::default();
     config.server.drain_timeout_ms = 500;
+    // The agent: HTTP on an ephemeral port, a store and no episode records
+    // on disk (tests that need them set their own).
+    config.agent.http_listen = cybo_runtime::config::loopback(0);
+    config.agent.store = ":memory:".to_owned();
+    config.agent.episodes_dir = String::new();
     config
 }
 
