@@ -46,29 +46,20 @@ pub struct Aabb {
 impl Aabb {
     /// The box spanned by two corners, in any order.
     pub fn new(a: Vector3<f64>, b: Vector3<f64>) -> Self {
-        Self {
-            min: a.inf(&b),
-            max: a.sup(&b),
-        }
+        Self { min: a.inf(&b), max: a.sup(&b) }
     }
 
     /// The box with this centre and these half extents (absolute values taken).
     pub fn from_center_half_extents(center: Vector3<f64>, half: Vector3<f64>) -> Self {
         let h = half.abs();
-        Self {
-            min: center - h,
-            max: center + h,
-        }
+        Self { min: center - h, max: center + h }
     }
 
     /// The smallest box holding every point (`None` for no points).
     pub fn from_points<'a, I: IntoIterator<Item = &'a Vector3<f64>>>(points: I) -> Option<Self> {
         let mut it = points.into_iter();
         let first = *it.next()?;
-        let mut b = Self {
-            min: first,
-            max: first,
-        };
+        let mut b = Self { min: first, max: first };
         for p in it {
             b.min = b.min.inf(p);
             b.max = b.max.sup(p);
@@ -113,19 +104,12 @@ impl Aabb {
     pub fn intersection(&self, other: &Aabb) -> Option<Aabb> {
         let min = self.min.sup(&other.min);
         let max = self.max.inf(&other.max);
-        if (0..3).all(|i| min[i] <= max[i]) {
-            Some(Aabb { min, max })
-        } else {
-            None
-        }
+        if (0..3).all(|i| min[i] <= max[i]) { Some(Aabb { min, max }) } else { None }
     }
 
     /// The same box moved by `t`.
     pub fn translated(&self, t: &Vector3<f64>) -> Aabb {
-        Aabb {
-            min: self.min + t,
-            max: self.max + t,
-        }
+        Aabb { min: self.min + t, max: self.max + t }
     }
 }
 
@@ -143,25 +127,13 @@ pub struct Obb {
 
 impl Obb {
     /// An oriented box.
-    pub fn new(
-        center: Vector3<f64>,
-        half_extents: Vector3<f64>,
-        rotation: UnitQuaternion<f64>,
-    ) -> Self {
-        Self {
-            center,
-            half_extents: half_extents.abs(),
-            rotation,
-        }
+    pub fn new(center: Vector3<f64>, half_extents: Vector3<f64>, rotation: UnitQuaternion<f64>) -> Self {
+        Self { center, half_extents: half_extents.abs(), rotation }
     }
 
     /// An axis-aligned box as an oriented one (identity rotation).
     pub fn from_aabb(b: &Aabb) -> Self {
-        Self {
-            center: b.center(),
-            half_extents: b.half_extents(),
-            rotation: UnitQuaternion::identity(),
-        }
+        Self { center: b.center(), half_extents: b.half_extents(), rotation: UnitQuaternion::identity() }
     }
 
     /// The eight corners in the world frame.
@@ -228,9 +200,7 @@ pub fn height_gap(a: &Aabb, b: &Aabb) -> f64 {
 /// over B's top face, (2) |A.min_z − B.max_z| ≤ `eps_z` (m; see
 /// [`DEFAULT_EPS_Z`]) and (3) A's centroid is above B's top.
 pub fn supported_by(a: &Aabb, b: &Aabb, eps_z: f64) -> bool {
-    footprint_overlap(a, b) >= SUPPORT_MIN_OVERLAP
-        && height_gap(a, b).abs() <= eps_z.abs()
-        && a.center().z > b.max.z
+    footprint_overlap(a, b) >= SUPPORT_MIN_OVERLAP && height_gap(a, b).abs() <= eps_z.abs() && a.center().z > b.max.z
 }
 
 /// Fraction (0..1, unitless) of A's volume inside B.
@@ -239,11 +209,7 @@ pub fn supported_by(a: &Aabb, b: &Aabb, eps_z: f64) -> bool {
 pub fn containment_ratio(a: &Aabb, b: &Aabb) -> f64 {
     let va = a.volume();
     if va <= TINY {
-        return if b.contains_point(&a.center()) {
-            1.0
-        } else {
-            0.0
-        };
+        return if b.contains_point(&a.center()) { 1.0 } else { 0.0 };
     }
     match a.intersection(b) {
         Some(i) => (i.volume() / va).clamp(0.0, 1.0),
@@ -479,9 +445,7 @@ mod tests {
         // overlapping boxes have zero gap
         let d = a.translated(&Vector3::new(0.05, 0.05, 0.05));
         assert_eq!(gap_distance(&a, &d), 0.0);
-        assert!(
-            (centroid_distance(&a, &c) - (0.13f64.powi(2) + 0.14f64.powi(2)).sqrt()).abs() < 1e-12
-        );
+        assert!((centroid_distance(&a, &c) - (0.13f64.powi(2) + 0.14f64.powi(2)).sqrt()).abs() < 1e-12);
     }
 
     #[test]

@@ -5,10 +5,7 @@ use nalgebra::Vector3;
 use proptest::prelude::*;
 
 fn aabb() -> impl Strategy<Value = Aabb> {
-    (
-        prop::array::uniform3(-2.0f64..2.0),
-        prop::array::uniform3(0.001f64..1.0),
-    )
+    (prop::array::uniform3(-2.0f64..2.0), prop::array::uniform3(0.001f64..1.0))
         .prop_map(|(c, h)| Aabb::from_center_half_extents(Vector3::from(c), Vector3::from(h)))
 }
 

@@ -23,6 +23,8 @@ use crate::camera::Intrinsics;
 use crate::scene::Rgb;
 
 const NEAR: f32 = 0.01;
+/// Face code of a curved surface (normal computed per pixel).
+const CURVED: u8 = 255;
 const NOISE_TABLE: usize = 4096;
 
 /// What a primitive is, in its own frame.
@@ -67,6 +69,8 @@ struct Prim {
     id: u16,
     color: [f32; 3],
     alt_color: [f32; 3],
+    /// Shade factor per flat face (2·axis + (1 if the +half face)).
+    face_shade: [f32; 6],
     rect: [usize; 4],
 }
 
@@ -127,6 +131,8 @@ pub(crate) struct Renderer {
     ray_b: Vec<f32>,
     zbuf: Vec<f32>,
     win: Vec<u16>,
+    /// Face of the winning primitive (boxes and the room), `CURVED` otherwise.
+    face: Vec<u8>,
     prims: Vec<Prim>,
     noise: Vec<f32>,
     wall_id: u16,
@@ -157,6 +163,7 @@ impl Renderer {
             ray_b,
             zbuf: vec![f32::INFINITY; n],
             win: vec![u16::MAX; n],
+            face: vec![CURVED; n],
             prims: Vec::new(),
             noise,
             wall_id,
@@ -185,41 +192,72 @@ impl Renderer {
             let rect = if matches!(p.shape, PrimShape::Room(_)) {
                 [0, 0, w, h]
             } else {
-                let mut rect = [usize::MAX, usize::MAX, 0usize, 0usize];
-                let mut behind = 0;
-                let mut straddle = false;
-                for i in 0..8 {
+                // Project the bounding box's corners; corners behind the
+                // near plane are replaced by the box edges' crossings of it.
+                const ZN: f64 = 0.02;
+                let mut q = [Vector3::zeros(); 8];
+                for (i, qi) in q.iter_mut().enumerate() {
                     let s = Vector3::new(
                         if i & 1 == 0 { -half.x } else { half.x },
                         if i & 2 == 0 { -half.y } else { half.y },
                         if i & 4 == 0 { -half.z } else { half.z },
                     );
-                    let q = c_cam + r_lc * s;
-                    if q.z <= 0.0 {
-                        behind += 1;
-                        straddle = true;
-                        continue;
-                    }
-                    if q.z < 0.05 {
-                        straddle = true;
-                    }
-                    let u = self.intr.fx * q.x / q.z + self.intr.cx;
-                    let v = self.intr.fy * q.y / q.z + self.intr.cy;
-                    let u0 = (u.floor() - 1.0).clamp(0.0, w as f64) as usize;
-                    let u1 = (u.ceil() + 2.0).clamp(0.0, w as f64) as usize;
-                    let v0 = (v.floor() - 1.0).clamp(0.0, h as f64) as usize;
-                    let v1 = (v.ceil() + 2.0).clamp(0.0, h as f64) as usize;
-                    rect = [rect[0].min(u0), rect[1].min(v0), rect[2].max(u1), rect[3].max(v1)];
+                    *qi = c_cam + r_lc * s;
                 }
-                if behind == 8 {
+                if q.iter().all(|p| p.z < ZN) {
                     continue;
                 }
-                if straddle { [0, 0, w, h] } else { rect }
+                let mut lo = [f64::INFINITY; 2];
+                let mut hi = [f64::NEG_INFINITY; 2];
+                let mut add = |p: &Vector3<f64>| {
+                    let u = self.intr.fx * p.x / p.z + self.intr.cx;
+                    let v = self.intr.fy * p.y / p.z + self.intr.cy;
+                    lo = [lo[0].min(u), lo[1].min(v)];
+                    hi = [hi[0].max(u), hi[1].max(v)];
+                };
+                for p in q.iter().filter(|p| p.z >= ZN) {
+                    add(p);
+                }
+                for i in 0..8usize {
+                    for bit in [1usize, 2, 4] {
+                        let j = i | bit;
+                        if j == i {
+                            continue;
+                        }
+                        let (a, b) = (q[i], q[j]);
+                        if (a.z < ZN) != (b.z < ZN) {
+                            let t = (ZN - a.z) / (b.z - a.z);
+                            add(&(a + (b - a) * t));
+                        }
+                    }
+                }
+                let clampu = |x: f64| x.clamp(0.0, w as f64) as usize;
+                let clampv = |x: f64| x.clamp(0.0, h as f64) as usize;
+                [
+                    clampu(lo[0].floor() - 1.0),
+                    clampv(lo[1].floor() - 1.0),
+                    clampu(hi[0].ceil() + 2.0),
+                    clampv(hi[1].ceil() + 2.0),
+                ]
             };
             if rect[0] >= rect[2] || rect[1] >= rect[3] {
                 continue;
             }
             let c = |i: usize| -> Vector3<f32> { r_cl.column(i).into_owned().cast::<f32>() };
+            let mut face_shade = [1.0f32; 6];
+            let light = Vector3::new(0.3, 0.2, 1.0).normalize();
+            let inward = matches!(p.shape, PrimShape::Room(_));
+            for (f, fs) in face_shade.iter_mut().enumerate() {
+                let axis = f / 2;
+                let sign = if f % 2 == 1 { 1.0 } else { -1.0 };
+                let mut nl = Vector3::zeros();
+                nl[axis] = if inward { -sign } else { sign };
+                let mut fc = Vector3::zeros();
+                fc[axis] = sign * half[axis];
+                let v = o - fc;
+                let head = if v.norm() > 1e-9 { (v[axis] / v.norm()).abs() } else { 1.0 };
+                *fs = shade_of(&(p.rot * nl), head, &light) as f32;
+            }
             self.prims.push(Prim {
                 shape: p.shape,
                 c0: c(0),
@@ -230,6 +268,7 @@ impl Renderer {
                 id: p.id,
                 color: [p.color[0] as f32, p.color[1] as f32, p.color[2] as f32],
                 alt_color: [p.alt_color[0] as f32, p.alt_color[1] as f32, p.alt_color[2] as f32],
+                face_shade,
                 rect,
             });
         }
@@ -250,21 +289,13 @@ impl Renderer {
         let n = w * h;
         self.zbuf.iter_mut().for_each(|z| *z = f32::INFINITY);
         self.win.iter_mut().for_each(|x| *x = u16::MAX);
-        for (pi, p) in self.prims.iter().enumerate() {
-            let [u0, v0, u1, v1] = p.rect;
-            for v in v0..v1 {
-                let b = self.ray_b[v];
-                let base = p.c1 * b + p.c2;
-                let row = v * w;
-                for u in u0..u1 {
-                    let d = p.c0 * self.ray_a[u] + base;
-                    let t = intersect(&p.shape, &p.o, &d);
-                    let idx = row + u;
-                    if t < self.zbuf[idx] {
-                        self.zbuf[idx] = t;
-                        self.win[idx] = pi as u16;
-                    }
-                }
+        for pi in 0..self.prims.len() {
+            let p = self.prims[pi];
+            // One monomorphic loop per shape (the match stays out of the pixel loop).
+            match p.shape {
+                PrimShape::Box(h) => self.raster(pi, &p, |o, d| intersect_box(&h, o, d)),
+                PrimShape::Room(h) => self.raster(pi, &p, |o, d| intersect_room(&h, o, d)),
+                shape => self.raster(pi, &p, |o, d| intersect(&shape, o, d)),
             }
         }
         out.width = self.intr.width;
@@ -284,21 +315,51 @@ impl Renderer {
                     out.ids[idx] = 0;
                     continue;
                 };
-                let t = self.zbuf[idx];
-                let d = p.c0 * self.ray_a[u] + p.c1 * b + p.c2;
-                let hit = p.o + d * t;
-                let (nl, wall) = normal(&p.shape, &hit);
-                let nw = p.rot * nl;
-                let head = d.normalize().dot(&nl).abs();
-                let shade = 0.35 + 0.45 * nw.dot(&light).max(0.0) + 0.2 * head;
+                let f = self.face[idx];
+                let (shade, wall) = if f == CURVED {
+                    let t = self.zbuf[idx];
+                    let d = p.c0 * self.ray_a[u] + p.c1 * b + p.c2;
+                    let hit = p.o + d * t;
+                    let nl = curved_normal(&p.shape, &hit);
+                    let head = d.normalize().dot(&nl).abs();
+                    (0.35 + 0.45 * (p.rot * nl).dot(&light).max(0.0) + 0.2 * head, false)
+                } else {
+                    // Room: every face but the floor (z−, code 4) is wall.
+                    (p.face_shade[f as usize], matches!(p.shape, PrimShape::Room(_)) && f != 4)
+                };
                 let (id, col) = if wall { (self.wall_id, p.alt_color) } else { (p.id, p.color) };
-                for c in 0..3 {
-                    out.rgb[idx * 3 + c] = (col[c] * shade).clamp(0.0, 255.0) as u8;
-                }
+                let px = &mut out.rgb[idx * 3..idx * 3 + 3];
+                px[0] = (col[0] * shade).clamp(0.0, 255.0) as u8;
+                px[1] = (col[1] * shade).clamp(0.0, 255.0) as u8;
+                px[2] = (col[2] * shade).clamp(0.0, 255.0) as u8;
                 out.ids[idx] = id;
             }
         }
         self.depth_pass(noise, frame_key, out);
+    }
+
+    #[inline(always)]
+    fn raster<F: Fn(&Vector3<f32>, &Vector3<f32>) -> (f32, u8)>(&mut self, pi: usize, p: &Prim, hit: F) {
+        let w = self.intr.width as usize;
+        let [u0, v0, u1, v1] = p.rect;
+        for v in v0..v1 {
+            let b = self.ray_b[v];
+            let base = p.c1 * b + p.c2;
+            let row = v * w;
+            let zrow = &mut self.zbuf[row + u0..row + u1];
+            let wrow = &mut self.win[row + u0..row + u1];
+            let frow = &mut self.face[row + u0..row + u1];
+            let arow = &self.ray_a[u0..u1];
+            for k in 0..arow.len() {
+                let d = p.c0 * arow[k] + base;
+                let (t, f) = hit(&p.o, &d);
+                if t < zrow[k] {
+                    zrow[k] = t;
+                    wrow[k] = pi as u16;
+                    frow[k] = f;
+                }
+            }
+        }
     }
 
     fn depth_pass(&self, noise: &NoiseParams, frame_key: u64, out: &mut Frame) {
@@ -341,51 +402,84 @@ impl Renderer {
                     let g = self.noise[((r >> 12) as usize) & (NOISE_TABLE - 1)];
                     z += g * k * z * z;
                 }
-                out.depth[idx] = if z < zmin || z > zmax { 0 } else { (z * 1000.0).round().clamp(1.0, 65535.0) as u16 };
+                out.depth[idx] = if z < zmin || z > zmax { 0 } else { (z * 1000.0 + 0.5).clamp(1.0, 65535.0) as u16 };
             }
         }
     }
 }
 
 /// Ray (origin `o`, direction `d`, both local) against a shape: the ray
-/// parameter of the first hit beyond NEAR, or +∞.
+/// parameter of the first hit beyond NEAR (or +∞) and the face code.
 #[inline(always)]
-fn intersect(shape: &PrimShape, o: &Vector3<f32>, d: &Vector3<f32>) -> f32 {
+fn intersect(shape: &PrimShape, o: &Vector3<f32>, d: &Vector3<f32>) -> (f32, u8) {
     match *shape {
-        PrimShape::Box(h) => {
-            let mut tn = f32::NEG_INFINITY;
-            let mut tf = f32::INFINITY;
-            for i in 0..3 {
-                let inv = 1.0 / d[i];
-                let t1 = (-h[i] - o[i]) * inv;
-                let t2 = (h[i] - o[i]) * inv;
-                tn = tn.max(t1.min(t2));
-                tf = tf.min(t1.max(t2));
-            }
-            if tn <= tf && tn > NEAR { tn } else { f32::INFINITY }
-        }
-        PrimShape::Room(h) => {
-            let mut tf = f32::INFINITY;
-            for i in 0..3 {
-                let inv = 1.0 / d[i];
-                let t1 = (-h[i] - o[i]) * inv;
-                let t2 = (h[i] - o[i]) * inv;
-                tf = tf.min(t1.max(t2));
-            }
-            if tf > NEAR { tf } else { f32::INFINITY }
-        }
+        PrimShape::Box(h) => intersect_box(&h, o, d),
+        PrimShape::Room(h) => intersect_room(&h, o, d),
         PrimShape::Sphere(r) => {
             let b = o.dot(d);
             let a = d.dot(d);
             let c = o.dot(o) - r * r;
             let disc = b * b - a * c;
             if disc < 0.0 {
-                return f32::INFINITY;
+                return MISS;
             }
             let t = (-b - disc.sqrt()) / a;
-            if t > NEAR { t } else { f32::INFINITY }
+            if t > NEAR { (t, CURVED) } else { MISS }
         }
-        PrimShape::Cylinder(r, hh) => {
+        PrimShape::Cylinder(r, hh) => intersect_cylinder(r, hh, o, d),
+    }
+}
+
+const MISS: (f32, u8) = (f32::INFINITY, CURVED);
+
+#[inline(always)]
+fn intersect_box(h: &Vector3<f32>, o: &Vector3<f32>, d: &Vector3<f32>) -> (f32, u8) {
+    {
+        {
+            let mut tn = f32::NEG_INFINITY;
+            let mut tf = f32::INFINITY;
+            let mut face = 0u8;
+            for i in 0..3 {
+                let inv = 1.0 / d[i];
+                let t1 = (-h[i] - o[i]) * inv;
+                let t2 = (h[i] - o[i]) * inv;
+                let (lo, hi, f) = if t1 < t2 { (t1, t2, 2 * i as u8) } else { (t2, t1, 2 * i as u8 + 1) };
+                if lo > tn {
+                    tn = lo;
+                    face = f;
+                }
+                tf = tf.min(hi);
+            }
+            if tn <= tf && tn > NEAR { (tn, face) } else { MISS }
+        }
+    }
+}
+
+#[inline(always)]
+fn intersect_room(h: &Vector3<f32>, o: &Vector3<f32>, d: &Vector3<f32>) -> (f32, u8) {
+    {
+        {
+            let mut tf = f32::INFINITY;
+            let mut face = 0u8;
+            for i in 0..3 {
+                let inv = 1.0 / d[i];
+                let t1 = (-h[i] - o[i]) * inv;
+                let t2 = (h[i] - o[i]) * inv;
+                let (hi, f) = if t1 > t2 { (t1, 2 * i as u8) } else { (t2, 2 * i as u8 + 1) };
+                if hi < tf {
+                    tf = hi;
+                    face = f;
+                }
+            }
+            if tf > NEAR { (tf, face) } else { MISS }
+        }
+    }
+}
+
+#[inline(always)]
+fn intersect_cylinder(r: f32, hh: f32, o: &Vector3<f32>, d: &Vector3<f32>) -> (f32, u8) {
+    {
+        {
             let mut best = f32::INFINITY;
             let a = d.x * d.x + d.y * d.y;
             if a > 1e-12 {
@@ -410,39 +504,29 @@ fn intersect(shape: &PrimShape, o: &Vector3<f32>, d: &Vector3<f32>) -> f32 {
                     }
                 }
             }
-            best
+            (best, CURVED)
         }
     }
 }
 
-/// Outward normal (local) at a hit point; `true` when the hit is a room wall
-/// or ceiling rather than the floor.
+fn shade_of(n_world: &Vector3<f64>, head: f64, light: &Vector3<f64>) -> f64 {
+    0.35 + 0.45 * n_world.dot(light).max(0.0) + 0.2 * head
+}
+
+/// Outward normal (local) of a curved surface at a hit point.
 #[inline(always)]
-fn normal(shape: &PrimShape, p: &Vector3<f32>) -> (Vector3<f32>, bool) {
+fn curved_normal(shape: &PrimShape, p: &Vector3<f32>) -> Vector3<f32> {
     match *shape {
-        PrimShape::Box(h) => {
-            let q = Vector3::new(p.x / h.x, p.y / h.y, p.z / h.z);
-            let i = q.iamax();
-            let mut n = Vector3::zeros();
-            n[i] = q[i].signum();
-            (n, false)
-        }
-        PrimShape::Room(h) => {
-            let q = Vector3::new(p.x / h.x, p.y / h.y, p.z / h.z);
-            let i = q.iamax();
-            let mut n = Vector3::zeros();
-            n[i] = -q[i].signum();
-            (n, !(i == 2 && q[2] < 0.0))
-        }
-        PrimShape::Sphere(r) => (p / r, false),
+        PrimShape::Sphere(r) => p / r,
         PrimShape::Cylinder(r, hh) => {
             if (p.z.abs() - hh).abs() < 1e-3 && p.x * p.x + p.y * p.y < r * r * 0.999 {
-                (Vector3::new(0.0, 0.0, p.z.signum()), false)
+                Vector3::new(0.0, 0.0, p.z.signum())
             } else {
                 let n = Vector3::new(p.x, p.y, 0.0);
                 let l = n.norm();
-                (if l > 0.0 { n / l } else { Vector3::z() }, false)
+                if l > 0.0 { n / l } else { Vector3::z() }
             }
         }
+        PrimShape::Box(_) | PrimShape::Room(_) => Vector3::z(),
     }
 }

@@ -356,8 +356,7 @@ impl Sim {
             };
             entities.push(Entity { info: info.clone(), pose: *pose, body: handle, holder: None });
         }
-        let mut params = rp::IntegrationParameters::default();
-        params.dt = spec.physics.max_substep as f32;
+        let params = rp::IntegrationParameters { dt: spec.physics.max_substep as f32, ..Default::default() };
         let phys = Physics {
             pipeline: rp::PhysicsPipeline::new(),
             params,
@@ -390,7 +389,7 @@ impl Sim {
             .collect();
         let n = entities.len();
         let sim = Sim {
-            renderer: Renderer::new(intr, seed ^ 0x5EED_0F_D0E5, 2),
+            renderer: Renderer::new(intr, seed ^ 0x005E_ED0F_D0E5, 2),
             body: Body::new(x, y, yaw, cam.pitch),
             rng: ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x6752_A5B1),
             layout,
@@ -504,9 +503,9 @@ impl Sim {
         // Joints, hands.
         let before = self.body.closure;
         self.body.track(h);
-        for hand in 0..2 {
+        for (hand, was) in before.into_iter().enumerate() {
             let c = self.body.closure[hand];
-            if self.holding[hand].is_none() && before[hand] < GRASP_CLOSURE && c >= GRASP_CLOSURE {
+            if self.holding[hand].is_none() && was < GRASP_CLOSURE && c >= GRASP_CLOSURE {
                 self.try_grasp(hand);
             } else if self.holding[hand].is_some() && c < RELEASE_CLOSURE {
                 self.release(hand);
@@ -744,9 +743,12 @@ impl Sim {
         let key = self.layout.seed ^ self.frame_index.wrapping_mul(0xA24B_AED4_963E_E407);
         self.renderer.render(&rot, &pose.translation.vector, &self.prims, &self.noise, key, &mut self.frame);
         self.pixel_counts.iter_mut().for_each(|c| *c = 0);
+        let counts = &mut self.pixel_counts;
+        let n = counts.len();
         for &id in &self.frame.ids {
-            if let Some(c) = self.pixel_counts.get_mut(id as usize) {
-                *c += 1;
+            let i = id as usize;
+            if i < n {
+                counts[i] += 1;
             }
         }
         &self.frame

@@ -135,7 +135,9 @@ impl Sim {
     fn in_any_container(&self, i: usize) -> bool {
         let a = self.entity_aabb(i);
         (0..self.entities.len()).any(|c| {
-            c != i && matches!(self.entities[c].info.kind, EntityKind::Container { .. }) && inside(&a, &self.entity_aabb(c), INSIDE_EPS)
+            c != i
+                && matches!(self.entities[c].info.kind, EntityKind::Container { .. })
+                && inside(&a, &self.entity_aabb(c), INSIDE_EPS)
         })
     }
 
