@@ -285,13 +285,12 @@ impl Executor {
             return Err(ExecError::invalid("target", "this subtask needs a grounded target handle"));
         }
         let manip = subtask.manipulation;
-        if let Some(m) = manip {
-            if subtask.kind == SubtaskKind::Manipulation
-                && matches!(m.action, Action::Place | Action::Handover)
-                && destination.is_none()
-            {
-                return Err(ExecError::invalid("destination", format!("{:?} needs a grounded destination", m.action)));
-            }
+        if let Some(m) = manip
+            && subtask.kind == SubtaskKind::Manipulation
+            && matches!(m.action, Action::Place | Action::Handover)
+            && destination.is_none()
+        {
+            return Err(ExecError::invalid("destination", format!("{:?} needs a grounded destination", m.action)));
         }
         for m in &mut self.mpc {
             m.reset();
@@ -500,14 +499,15 @@ impl Executor {
             return Ok(out);
         }
         // manipulation
-        if !fb.preconditions_met && a.repositions < self.cfg.max_repositions {
-            if let Some(goal) = self.reposition_goal(a, input) {
-                a.mode = self.walk_to(input.world, state, goal, true, a);
-                a.repositions += 1;
-                let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
-                self.set_closure(&mut out, a);
-                return Ok(out);
-            }
+        if !fb.preconditions_met
+            && a.repositions < self.cfg.max_repositions
+            && let Some(goal) = self.reposition_goal(a, input)
+        {
+            a.mode = self.walk_to(input.world, state, goal, true, a);
+            a.repositions += 1;
+            let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
+            self.set_closure(&mut out, a);
+            return Ok(out);
         }
         self.manipulate(a, input)
     }
@@ -686,14 +686,14 @@ impl Executor {
             }
         } else if moving_goal && state.stamp - a.best_at > self.cfg.stall_time {
             // stalled out of tolerance: reposition once more, else unreachable
-            if a.repositions < self.cfg.max_repositions {
-                if let Some(goal) = self.reposition_goal(a, input) {
-                    a.mode = self.walk_to(input.world, state, goal, true, a);
-                    a.repositions += 1;
-                    a.best_error = f64::INFINITY;
-                    a.best_at = state.stamp;
-                    return Ok(out);
-                }
+            if a.repositions < self.cfg.max_repositions
+                && let Some(goal) = self.reposition_goal(a, input)
+            {
+                a.mode = self.walk_to(input.world, state, goal, true, a);
+                a.repositions += 1;
+                a.best_error = f64::INFINITY;
+                a.best_at = state.stamp;
+                return Ok(out);
             }
             a.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::Unreachable));
             out.status = ExecStatus::NeedsRecovery(Reason::Unreachable);
@@ -877,10 +877,10 @@ impl Executor {
                 .into_iter()
                 .filter(|(n, _)| n.z.abs() < 0.5)
                 .max_by(|x, y| (x.0.dot(&c) - x.1).total_cmp(&(y.0.dot(&c) - y.1)));
-            if let Some((n, off)) = best {
-                if n.dot(&c) - off > 0.03 {
-                    out.push(WorldHalfSpace { point: BodyPoint::Hand, normal: n, offset: off + 0.02 });
-                }
+            if let Some((n, off)) = best
+                && n.dot(&c) - off > 0.03
+            {
+                out.push(WorldHalfSpace { point: BodyPoint::Hand, normal: n, offset: off + 0.02 });
             }
         }
         out.truncate(self.cfg.mpc.max_halfspaces);

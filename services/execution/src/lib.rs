@@ -4,6 +4,8 @@
 //!
 //! Pure and synchronous; the gRPC `ExecutionService` wraps [`coordinator::Executor`].
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// The numeric kernels index several arrays in step, as the maths is written.
+#![allow(clippy::needless_range_loop)]
 
 pub mod coordinator;
 pub mod error;

@@ -96,7 +96,7 @@ impl Default for MpcConfig {
             joint_margin: 0.02,
             max_halfspaces: 4,
             halfspace_margin: 0.01,
-            tolerance: 1e-6,
+            tolerance: 1e-5,
             time_limit: 0.01,
             max_iter: 50,
         }
@@ -219,6 +219,9 @@ impl Pattern {
     }
 }
 
+/// Positions and velocities of a planned trajectory.
+type Plan = (Vec<Vec<f64>>, Vec<Vec<f64>>);
+
 /// The upper-body MPC of one arm chain; build once, call [`UpperBodyMpc::solve`] every tick.
 pub struct UpperBodyMpc {
     cfg: MpcConfig,
@@ -241,7 +244,7 @@ pub struct UpperBodyMpc {
     q_vec: Vec<f64>,
     b_vec: Vec<f64>,
     solver: Option<DefaultSolver<f64>>,
-    previous: Option<(Vec<Vec<f64>>, Vec<Vec<f64>>)>,
+    previous: Option<Plan>,
     a_static: Vec<f64>,
 }
 
@@ -454,7 +457,7 @@ impl UpperBodyMpc {
             .tol_gap_abs(tol)
             .tol_gap_rel(tol)
             .tol_feas(tol)
-            .tol_ktratio(tol.sqrt().min(1e-3).max(1e-6))
+            .tol_ktratio(tol.sqrt().clamp(1e-6, 1e-3))
             .iterative_refinement_enable(false)
             .build()
             .map_err(|e| ExecError::Solver(e.to_string()))

@@ -38,7 +38,7 @@ proptest! {
         let side = if side { Side::Left } else { Side::Right };
         let arm = G1Arm::new(side, false);
         let mut mpc = UpperBodyMpc::new(&arm, mpc_cfg()).unwrap();
-        let ty = ty * side.sign() * -1.0;
+        let ty = -(ty * side.sign());
         let target = MpcTarget { position: Vector3::new(tx, ty, tz), orientation: None };
         let hs = table_halfspaces(top);
         let mut q = arm.rest_posture();

@@ -115,20 +115,20 @@ impl KinSim {
                         self.objects[i].attached = Some((h.side, off));
                     }
                 }
-            } else if h.closure <= 0.2 {
-                if let Some(i) = held {
-                    self.objects[i].attached = None;
-                    // drop onto the highest surface under it
-                    let c = self.objects[i].handle.centroid;
-                    let half = self.objects[i].handle.extent[2] / 2.0;
-                    let below = self
-                        .furniture
-                        .iter()
-                        .filter(|f| f.footprint_distance([c[0], c[1]]) <= 0.0 && f.top() <= c[2] - half + 0.03)
-                        .map(|f| f.top())
-                        .fold(0.0, f64::max);
-                    self.objects[i].handle.centroid[2] = below + half;
-                }
+            } else if h.closure <= 0.2
+                && let Some(i) = held
+            {
+                self.objects[i].attached = None;
+                // drop onto the highest surface under it
+                let c = self.objects[i].handle.centroid;
+                let half = self.objects[i].handle.extent[2] / 2.0;
+                let below = self
+                    .furniture
+                    .iter()
+                    .filter(|f| f.footprint_distance([c[0], c[1]]) <= 0.0 && f.top() <= c[2] - half + 0.03)
+                    .map(|f| f.top())
+                    .fold(0.0, f64::max);
+                self.objects[i].handle.centroid[2] = below + half;
             }
             let holding = self.objects.iter().any(|o| o.attached.is_some_and(|(sd, _)| sd == h.side));
             let st = if h.side == Side::Left { &mut self.state.left_hand } else { &mut self.state.right_hand };
