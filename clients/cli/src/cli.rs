@@ -34,6 +34,39 @@ pub enum Command {
     /// Starts the six services in this process (ephemeral loopback ports) unless --remote.
     /// Exit codes: 0 the ground truth says the task succeeded, 3 it did not, 1 an error.
     Run(RunArgs),
+    /// Run the paper's task suite x seeds x variants on the simulated body, in parallel.
+    ///
+    /// Prints success counts beside the paper's tables and writes one JSON file per episode.
+    Bench(BenchArgs),
+}
+
+/// `cybo bench`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// The suite: `paper` (the eight built-in task scenes).
+    #[arg(long, default_value = "paper")]
+    pub suite: String,
+    /// Run the *.toml scene files of this folder instead of the suite.
+    #[arg(long, value_name = "DIR")]
+    pub scenes: Option<PathBuf>,
+    /// Seeds per scene and variant (1..=N).
+    #[arg(long, default_value_t = 20)]
+    pub seeds: u64,
+    /// First seed.
+    #[arg(long, default_value_t = 1)]
+    pub first_seed: u64,
+    /// Comma-separated variants: full, no-supervisor, stable-frames-1, no-replan.
+    #[arg(long, default_value = "full,no-supervisor", value_delimiter = ',')]
+    pub variants: Vec<String>,
+    /// Parallel workers, each a full service stack (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Folder for one JSON file per episode.
+    #[arg(long, value_name = "DIR", default_value = "target/bench")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    /// The configuration.
+    pub config: ConfigArgs,
 }
 
 /// `cybo run`.

@@ -5,6 +5,7 @@
 //! - [`services`]: the six services behind one enum;
 //! - [`validate`]: plan validation with error paths and exit codes.
 
+pub mod bench;
 pub mod cli;
 pub mod run;
 pub mod services;

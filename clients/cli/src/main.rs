@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use cybo_cli::cli::{Cli, Command, ConfigArgs, RunArgs, SchemaArgs, ServeArgs, UpArgs, ValidateArgs};
+use cybo_cli::cli::{BenchArgs, Cli, Command, ConfigArgs, RunArgs, SchemaArgs, ServeArgs, UpArgs, ValidateArgs};
 use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
 use std::process::ExitCode;
 
@@ -13,6 +13,7 @@ fn main() -> ExitCode {
         Command::Schema(args) => schema(&args),
         Command::Up(args) => report(run_async(up(args))),
         Command::Serve(args) => report(run_async(serve(args))),
+        Command::Bench(args) => report(run_async(bench(args))),
         Command::Run(args) => match run_async(run(args)) {
             Ok(true) => ExitCode::SUCCESS,
             Ok(false) => ExitCode::from(3),
@@ -99,7 +100,9 @@ fn schema(args: &SchemaArgs) -> ExitCode {
 
 async fn run(args: RunArgs) -> anyhow::Result<bool> {
     use cybo_cli::run as r;
-    let config = load(&args.config)?;
+    let mut config = Config::load(args.config.config.as_deref(), &process_env())?;
+    quiet_by_default(&mut config);
+    init_tracing(&config.log)?;
     let scenes = r::builtin_scenes();
     let scene = match &args.scene {
         Some(s) => s.clone(),
@@ -134,4 +137,58 @@ async fn run(args: RunArgs) -> anyhow::Result<bool> {
     let report = report?;
     print!("{}", r::outcome_text(&report, started.elapsed().as_secs_f64()));
     Ok(report.success())
+}
+
+async fn bench(args: BenchArgs) -> anyhow::Result<()> {
+    use cybo_cli::bench as b;
+    let mut config = Config::load(args.config.config.as_deref(), &process_env())?;
+    quiet_by_default(&mut config);
+    init_tracing(&config.log)?;
+    let scenes = match &args.scenes {
+        Some(dir) => b::suite_from_dir(dir)?,
+        None if args.suite == "paper" => b::paper_suite(),
+        None => anyhow::bail!("unknown suite {:?} (known: paper)", args.suite),
+    };
+    let mut variants = Vec::new();
+    for v in &args.variants {
+        let known: Vec<&str> = b::Variant::ALL.iter().map(|v| v.name()).collect();
+        variants.push(
+            b::Variant::parse(v.trim())
+                .with_context(|| format!("unknown variant {v:?} (known: {})", known.join(", ")))?,
+        );
+    }
+    anyhow::ensure!(args.seeds >= 1, "--seeds must be at least 1");
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.seeds).collect();
+    let plan = b::BenchPlan { scenes, seeds, variants: variants.clone(), jobs, out: Some(args.out.clone()) };
+    let total = plan.scenes.len() * plan.seeds.len() * plan.variants.len();
+    eprintln!(
+        "{total} episodes ({} scenes x {} seeds x {} variants) on {jobs} workers",
+        plan.scenes.len(),
+        plan.seeds.len(),
+        plan.variants.len()
+    );
+    let started = std::time::Instant::now();
+    let results = b::run_bench(&config, &plan).await?;
+    print!("{}", b::summary(&results, &variants));
+    let errors: Vec<&b::EpisodeResult> = results.iter().filter(|r| r.error.is_some()).collect();
+    if let Some(first) = errors.first() {
+        println!(
+            "{} episodes could not run; first error ({} seed {}): {}",
+            errors.len(),
+            first.scene,
+            first.seed,
+            first.error.as_deref().unwrap_or("")
+        );
+    }
+    println!("wall time {:.1} s; one JSON file per episode in {}", started.elapsed().as_secs_f64(), args.out.display());
+    Ok(())
+}
+
+/// `run` and `bench` print their own progress: unless CYBO_LOG or the config
+/// asks for more, service logs show warnings only.
+fn quiet_by_default(config: &mut Config) {
+    if std::env::var_os("CYBO_LOG").is_none() && config.log.filter == "info" {
+        config.log.filter = "warn,tower_http=off".to_owned();
+    }
 }
