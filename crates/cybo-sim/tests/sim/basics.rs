@@ -399,3 +399,14 @@ fn observation_carries_labels_camera_and_robot_state() {
     assert_eq!(&bytes[..8.min(bytes.len())], b"\x89PNG\r\n\x1a\n");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_minimal_scene_in_the_docs_loads() {
+    let doc = include_str!("../../../../docs/scenes.md");
+    let start = doc.find("## A minimal scene").and_then(|i| doc[i..].find("```toml").map(|j| i + j + 7));
+    let Some(start) = start else { panic!("no minimal scene in docs/scenes.md") };
+    let end = doc[start..].find("```").map(|j| start + j).unwrap_or(doc.len());
+    let spec = SceneSpec::from_toml(&doc[start..end], "docs/scenes.md").unwrap_or_else(|e| panic!("{e}"));
+    let sim = Sim::new(&spec, 0).unwrap_or_else(|e| panic!("{e}"));
+    assert!(!sim.goal_status().done());
+}
