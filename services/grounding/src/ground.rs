@@ -90,11 +90,17 @@ fn field(path: impl Into<String>, reason: impl Into<String>) -> FieldError {
     FieldError::new(path, reason)
 }
 
-/// `table_1` → `table`: the paper's groundable predicate references.
+/// `table_1` → `table`: the paper's groundable predicate references
+/// (category plus index); generic handles such as `obj_1` name no category.
 fn phrase_from_ref(r: &str) -> Option<String> {
     let (stem, idx) = r.rsplit_once('_')?;
-    (!stem.is_empty() && !stem.starts_with('_') && idx.chars().all(|c| c.is_ascii_digit()))
-        .then(|| stem.replace('_', " "))
+    let generic = matches!(stem, "obj" | "object" | "target" | "entity" | "item" | "dest" | "destination");
+    (!stem.is_empty()
+        && !generic
+        && !stem.starts_with('_')
+        && !idx.is_empty()
+        && idx.chars().all(|c| c.is_ascii_digit()))
+    .then(|| stem.replace('_', " "))
 }
 
 fn relation_kind(v: i32, path: &str) -> Result<RelKind, FieldError> {

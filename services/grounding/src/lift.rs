@@ -491,7 +491,7 @@ impl ExtentBounds {
 /// above: a horizontal axis loses `w` laterally at both ends, plus `w / sin α`
 /// (α the depression of the line of sight) at its far end, where the top
 /// face's back edge is foreshortened; the vertical axis loses `w / cos α` at
-/// the bottom (a vertical face's lower edge) and nothing at the top (the top
+/// the bottom (a vertical face's lower edge; at most 1.5·w) and nothing at the top (the top
 /// face's edge lies at the top's height). Otherwise `w` at every end.
 fn erosion_growth(axes: &Matrix3<f64>, view: &Vector3<f64>, w: f64, gravity_aligned: bool) -> [(f64, f64); 3] {
     if w <= 0.0 {
@@ -512,7 +512,8 @@ fn erosion_growth(axes: &Matrix3<f64>, view: &Vector3<f64>, w: f64, gravity_alig
         let far = c.abs() * w / sin_a + lateral;
         *o = if c >= 0.0 { (lateral, far) } else { (far, lateral) };
     }
-    out[2] = (w / cos_a, 0.0);
+    // capped: looking steeply down, no vertical face is seen at all
+    out[2] = ((w / cos_a).min(1.5 * w), 0.0);
     out
 }
 

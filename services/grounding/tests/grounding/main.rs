@@ -7,3 +7,4 @@ mod raycast;
 mod lift;
 mod pipeline;
 mod segmenter;
+mod service;
