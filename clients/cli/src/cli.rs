@@ -38,6 +38,52 @@ pub enum Command {
     ///
     /// Prints success counts beside the paper's tables and writes one JSON file per episode.
     Bench(BenchArgs),
+    /// Print the plan the planner makes for an instruction (JSON).
+    Plan(PlanArgs),
+    /// Look at a simulated scene.
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+/// `cybo plan`.
+#[derive(Debug, Clone, Args)]
+pub struct PlanArgs {
+    /// What the person says.
+    #[arg(value_name = "INSTRUCTION")]
+    pub instruction: String,
+    /// Tell the planner what this scene holds (a built-in name or a .toml file); without it
+    /// the planner knows nothing of the scene.
+    #[arg(long, value_name = "SCENE")]
+    pub scene: Option<String>,
+    /// Seed of the scene layout.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Planner config (TOML with a [planner] section: backend, model, ...).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+}
+
+/// `cybo sim ...`.
+#[derive(Debug, Clone, Subcommand)]
+pub enum SimCommand {
+    /// Render a scene's first frame: RGB, colour-mapped depth and instance ids side by side.
+    Show(SimShowArgs),
+    /// List the built-in scenes with their default instructions.
+    List,
+}
+
+/// `cybo sim show`.
+#[derive(Debug, Clone, Args)]
+pub struct SimShowArgs {
+    /// A built-in scene name or a .toml file.
+    #[arg(value_name = "SCENE")]
+    pub scene: String,
+    /// Seed of the layout and the noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The PNG to write.
+    #[arg(long, value_name = "FILE.png")]
+    pub out: PathBuf,
 }
 
 /// `cybo bench`.

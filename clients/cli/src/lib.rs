@@ -8,6 +8,7 @@
 pub mod bench;
 pub mod cli;
 pub mod run;
+pub mod scene_tools;
 pub mod services;
 pub mod up;
 pub mod validate;

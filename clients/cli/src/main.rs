@@ -2,7 +2,9 @@
 
 use anyhow::Context;
 use clap::Parser;
-use cybo_cli::cli::{BenchArgs, Cli, Command, ConfigArgs, RunArgs, SchemaArgs, ServeArgs, UpArgs, ValidateArgs};
+use cybo_cli::cli::{
+    BenchArgs, Cli, Command, ConfigArgs, PlanArgs, RunArgs, SchemaArgs, ServeArgs, SimCommand, UpArgs, ValidateArgs,
+};
 use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
 use std::process::ExitCode;
 
@@ -14,6 +16,8 @@ fn main() -> ExitCode {
         Command::Up(args) => report(run_async(up(args))),
         Command::Serve(args) => report(run_async(serve(args))),
         Command::Bench(args) => report(run_async(bench(args))),
+        Command::Plan(args) => report(run_async(plan(args))),
+        Command::Sim(cmd) => report(sim(cmd)),
         Command::Run(args) => match run_async(run(args)) {
             Ok(true) => ExitCode::SUCCESS,
             Ok(false) => ExitCode::from(3),
@@ -191,4 +195,33 @@ fn quiet_by_default(config: &mut Config) {
     if std::env::var_os("CYBO_LOG").is_none() && config.log.filter == "info" {
         config.log.filter = "warn,tower_http=off".to_owned();
     }
+}
+
+async fn plan(args: PlanArgs) -> anyhow::Result<()> {
+    let env = process_env();
+    let (_, settings) = cybo_planner::settings::load(args.config.as_deref(), &env)?;
+    let scene = match &args.scene {
+        Some(s) => cybo_cli::scene_tools::scene_summary(&cybo_cli::scene_tools::load_scene(s)?, args.seed)?,
+        None => Default::default(),
+    };
+    let json = cybo_planner::plan_command(&args.instruction, &scene, &settings, &env)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!("{json}");
+    Ok(())
+}
+
+fn sim(cmd: SimCommand) -> anyhow::Result<()> {
+    match cmd {
+        SimCommand::Show(args) => {
+            let spec = cybo_cli::scene_tools::load_scene(&args.scene)?;
+            println!("{}", cybo_cli::scene_tools::sim_show(&spec, args.seed, &args.out)?);
+        }
+        SimCommand::List => {
+            for (name, instruction) in cybo_cli::run::builtin_scenes() {
+                println!("{name:<18} {instruction}");
+            }
+        }
+    }
+    Ok(())
 }
