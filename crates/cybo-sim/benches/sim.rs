@@ -40,5 +40,31 @@ fn bench_step(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_render, bench_step);
+/// 10 ms steps while objects are in motion: every 0.5 s of sim time the
+/// three clutter objects are dropped again from 20 cm above the desk.
+fn bench_step_dynamic(c: &mut Criterion) {
+    let Ok(mut sim) = Sim::builtin("tidy-desk", 1) else { return };
+    let start: Vec<_> = sim
+        .ground_truth()
+        .into_iter()
+        .filter(|e| ["cup_1", "bottle_1", "can_1"].contains(&e.id.as_str()))
+        .map(|e| (e.id, e.pose))
+        .collect();
+    let mut k = 0u64;
+    c.bench_function("step_10ms_sim_time/tidy-desk-objects-falling", |b| {
+        b.iter(|| {
+            if k.is_multiple_of(50) {
+                for (id, pose) in &start {
+                    let mut p = *pose;
+                    p.translation.z += 0.2;
+                    let _ = sim.set_entity_pose(id, p);
+                }
+            }
+            k += 1;
+            black_box(sim.step(&BodyCommand::stand(), 0.010).is_ok())
+        })
+    });
+}
+
+criterion_group!(benches, bench_render, bench_step, bench_step_dynamic);
 criterion_main!(benches);
