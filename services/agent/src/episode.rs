@@ -27,38 +27,20 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 pub enum EpisodeError {
     /// A service answered with an error.
     #[error("{service}.{rpc} failed: {code:?}: {message}")]
-    Upstream {
-        service: &'static str,
-        rpc: &'static str,
-        code: tonic::Code,
-        message: String,
-    },
+    Upstream { service: &'static str, rpc: &'static str, code: tonic::Code, message: String },
     /// A service could not be reached.
     #[error("cannot connect to the {service} at {endpoint}: {source}")]
-    Connect {
-        service: &'static str,
-        endpoint: String,
-        source: tonic::transport::Error,
-    },
+    Connect { service: &'static str, endpoint: String, source: tonic::transport::Error },
     /// A service answered without a field the loop needs.
     #[error("{service}.{rpc} answered without `{field}`")]
-    Missing {
-        service: &'static str,
-        rpc: &'static str,
-        field: &'static str,
-    },
+    Missing { service: &'static str, rpc: &'static str, field: &'static str },
     /// The planner returned a plan that does not validate.
     #[error("the planner returned an invalid plan: {0}")]
     InvalidPlan(cybo_model::ValidationErrors),
 }
 
 fn upstream(service: &'static str, rpc: &'static str) -> impl FnOnce(tonic::Status) -> EpisodeError {
-    move |s| EpisodeError::Upstream {
-        service,
-        rpc,
-        code: s.code(),
-        message: s.message().to_owned(),
-    }
+    move |s| EpisodeError::Upstream { service, rpc, code: s.code(), message: s.message().to_owned() }
 }
 
 /// Addresses of the five services the loop drives.
@@ -82,16 +64,8 @@ pub struct Clients {
 }
 
 async fn channel(service: &'static str, endpoint: &str) -> Result<Channel, EpisodeError> {
-    let uri = if endpoint.contains("://") {
-        endpoint.to_owned()
-    } else {
-        format!("http://{endpoint}")
-    };
-    let connect_err = |source| EpisodeError::Connect {
-        service,
-        endpoint: endpoint.to_owned(),
-        source,
-    };
+    let uri = if endpoint.contains("://") { endpoint.to_owned() } else { format!("http://{endpoint}") };
+    let connect_err = |source| EpisodeError::Connect { service, endpoint: endpoint.to_owned(), source };
     Channel::from_shared(uri)
         .map_err(|e| EpisodeError::Upstream {
             service,
@@ -134,8 +108,29 @@ impl Clients {
 /// segmenter with each phrase (as an open-vocabulary detector would be
 /// prompted) and tells the planner what it found.
 pub const SURVEY_VOCABULARY: &[&str] = &[
-    "table", "desk", "counter", "shelf", "coffee table", "tray", "basket", "bin", "box", "cup", "mug", "bottle",
-    "can", "book", "apple", "orange", "banana", "bowl", "plate", "coffee", "vase", "plant pot", "person",
+    "table",
+    "desk",
+    "counter",
+    "shelf",
+    "coffee table",
+    "tray",
+    "basket",
+    "bin",
+    "box",
+    "cup",
+    "mug",
+    "bottle",
+    "can",
+    "book",
+    "apple",
+    "orange",
+    "banana",
+    "bowl",
+    "plate",
+    "coffee",
+    "vase",
+    "plant pot",
+    "person",
 ];
 
 /// Settings of one episode, including the paper's ablations.
@@ -164,6 +159,8 @@ pub struct EpisodeOptions {
     /// Phrases looked for before planning, to tell the planner what is
     /// around (the scene summary).
     pub survey_phrases: Vec<String>,
+    /// Head pitches (rad, positive looks down) the survey looks from.
+    pub survey_pitches: Vec<f64>,
 }
 
 impl Default for EpisodeOptions {
@@ -180,6 +177,7 @@ impl Default for EpisodeOptions {
             reground_after_uncertain: 10,
             reobserve_ticks: 3,
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
+            survey_pitches: vec![0.25, 0.55],
         }
     }
 }
@@ -278,9 +276,7 @@ impl Episode<'_> {
         let mut ev = pb::TaskEvent {
             task_id: self.task_id.clone(),
             seq: self.seq,
-            stamp: Some(pb::Stamp {
-                nanos: (self.now_sec * 1e9) as i64,
-            }),
+            stamp: Some(pb::Stamp { nanos: (self.now_sec * 1e9) as i64 }),
             kind: kind as i32,
             message: message.into(),
             ..Default::default()
@@ -359,10 +355,7 @@ impl Episode<'_> {
         let resp = self
             .clients
             .bridge
-            .step(pb::StepBodyRequest {
-                command: Some(command),
-                dt: self.opts.tick_sec,
-            })
+            .step(pb::StepBodyRequest { command: Some(command), dt: self.opts.tick_sec })
             .await
             .map_err(upstream("bridge", "Step"))?
             .into_inner();
@@ -376,10 +369,7 @@ impl Episode<'_> {
         let resp = self
             .clients
             .execution
-            .halt(pb::HaltRequest {
-                session_id: self.task_id.clone(),
-                reason: reason.to_owned(),
-            })
+            .halt(pb::HaltRequest { session_id: self.task_id.clone(), reason: reason.to_owned() })
             .await
             .map_err(upstream("execution", "Halt"))?
             .into_inner();
@@ -394,9 +384,29 @@ impl Episode<'_> {
         Ok(())
     }
 
+    /// Tilts the head to `pitch` and holds the body still until the camera
+    /// has settled (or a second of observation time has passed).
+    async fn look(&mut self, pitch: f64) -> Result<pb::Observation, EpisodeError> {
+        let mut obs = self.observe().await?;
+        for _ in 0..10 {
+            let now = obs.robot.as_ref().map(|r| r.head_pitch).unwrap_or(pitch);
+            if (now - pitch).abs() < 0.02 {
+                break;
+            }
+            let mut cmd = self.hold_command("look").await?;
+            cmd.head_pitch = Some(pitch);
+            self.step_body(cmd).await?;
+            obs = self.observe().await?;
+        }
+        Ok(obs)
+    }
+
+    /// Looks around before planning: at each survey pitch, prompts the
+    /// segmenter with the survey vocabulary (every instance), so the planner
+    /// learns what is around. The head returns to its starting pitch.
     async fn survey(&mut self) -> Result<(), EpisodeError> {
-        let obs = self.observe().await?;
-        self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
+        let start = self.observe().await?;
+        let home = start.robot.as_ref().map(|r| r.head_pitch).unwrap_or(0.0);
         let queries: Vec<pb::EntityQuery> = self
             .opts
             .survey_phrases
@@ -408,17 +418,22 @@ impl Episode<'_> {
                 ..Default::default()
             })
             .collect();
-        self.ground(&obs, &queries).await?;
+        let pitches = self.opts.survey_pitches.clone();
+        for pitch in pitches {
+            let obs = self.look(pitch).await?;
+            if self.last_image.is_none() {
+                self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
+            }
+            self.ground(&obs, &queries).await?;
+        }
+        self.look(home).await?;
         Ok(())
     }
 
     fn add_revision(&mut self, plan: &Plan, reason: String) {
         self.revision += 1;
-        let rev = pb::PlanRevision {
-            revision: self.revision,
-            plan: Some(pb::Plan::from(plan)),
-            reason: reason.clone(),
-        };
+        let rev =
+            pb::PlanRevision { revision: self.revision, plan: Some(pb::Plan::from(plan)), reason: reason.clone() };
         self.report.revisions.push(rev.clone());
         for st in &plan.subtasks {
             if !self.report.subtasks.iter().any(|s| s.subtask_id == st.subtask_id) {
@@ -465,10 +480,7 @@ impl Episode<'_> {
         let queries = entity_queries(st);
         self.clients
             .supervisor
-            .reset(pb::ResetSupervisorRequest {
-                session_id: self.task_id.clone(),
-                subtask_id: Some(st.subtask_id),
-            })
+            .reset(pb::ResetSupervisorRequest { session_id: self.task_id.clone(), subtask_id: Some(st.subtask_id) })
             .await
             .map_err(upstream("supervisor", "Reset"))?;
 
@@ -604,10 +616,7 @@ impl Episode<'_> {
     async fn reground(&mut self, refs: Vec<String>) -> Result<(), EpisodeError> {
         self.clients
             .grounding
-            .reset(pb::ResetGroundingRequest {
-                session_id: self.task_id.clone(),
-                refs,
-            })
+            .reset(pb::ResetGroundingRequest { session_id: self.task_id.clone(), refs })
             .await
             .map_err(upstream("grounding", "Reset"))?;
         Ok(())
@@ -662,11 +671,7 @@ impl Episode<'_> {
             .await
             .map_err(upstream("planner", "Replan"))?
             .into_inner();
-        let wire = resp.plan.ok_or(EpisodeError::Missing {
-            service: "planner",
-            rpc: "Replan",
-            field: "plan",
-        })?;
+        let wire = resp.plan.ok_or(EpisodeError::Missing { service: "planner", rpc: "Replan", field: "plan" })?;
         let mut new = Plan::try_from(wire).map_err(EpisodeError::InvalidPlan)?;
         self.apply_overrides(&mut new);
         self.report.replans += 1;
@@ -700,11 +705,7 @@ impl Episode<'_> {
             .await
             .map_err(upstream("planner", "Plan"))?
             .into_inner();
-        let wire = resp.plan.ok_or(EpisodeError::Missing {
-            service: "planner",
-            rpc: "Plan",
-            field: "plan",
-        })?;
+        let wire = resp.plan.ok_or(EpisodeError::Missing { service: "planner", rpc: "Plan", field: "plan" })?;
         let mut plan = Plan::try_from(wire).map_err(EpisodeError::InvalidPlan)?;
         self.apply_overrides(&mut plan);
         self.add_revision(&plan, format!("initial plan ({} backend)", resp.backend));
@@ -737,7 +738,8 @@ impl Episode<'_> {
                             self.set_status(&st, pb::SubtaskStatus::Failed);
                             if self.opts.no_supervisor {
                                 // The ablation has no recovery.
-                                self.report.outcome = format!("subtask {} failed (no supervisor, no recovery)", st.subtask_id);
+                                self.report.outcome =
+                                    format!("subtask {} failed (no supervisor, no recovery)", st.subtask_id);
                                 return Ok(());
                             }
                             let before = plan.subtasks.len();
@@ -796,10 +798,7 @@ pub async fn run_episode(
     if let Some(scene) = &opts.scene {
         clients
             .bridge
-            .reset(pb::ResetBodyRequest {
-                scene: scene.clone(),
-                seed: opts.seed,
-            })
+            .reset(pb::ResetBodyRequest { scene: scene.clone(), seed: opts.seed })
             .await
             .map_err(upstream("bridge", "Reset"))?;
     }
@@ -856,6 +855,7 @@ pub fn entity_queries(st: &Subtask) -> Vec<pb::EntityQuery> {
         attributes: target.attributes.clone(),
         relations: target.relations.clone(),
         role: pb::EntityRole::Target as i32,
+        ..Default::default()
     });
     if let Some(d) = &st.destination {
         out.push(pb::EntityQuery {
@@ -875,13 +875,7 @@ pub fn entity_queries(st: &Subtask) -> Vec<pb::EntityQuery> {
             .map(str::to_owned)
             .or_else(|| category.as_ref().map(|c| c.replace('_', " ")))
             .unwrap_or_else(|| r.to_owned());
-        out.push(pb::EntityQuery {
-            r#ref: r.to_owned(),
-            phrase,
-            category,
-            role: role as i32,
-            ..Default::default()
-        });
+        out.push(pb::EntityQuery { r#ref: r.to_owned(), phrase, category, role: role as i32, ..Default::default() });
     };
     for rel in &st.target.relations {
         if let Some(r) = &rel.r#ref {
@@ -925,10 +919,7 @@ fn insert_reposition(plan: &mut Plan, st: &Subtask) {
         target,
         destination: None,
         manipulation: Default::default(),
-        locomotion: cybo_model::Locomotion {
-            gait: Some(cybo_model::Gait::Forward),
-            ..Default::default()
-        },
+        locomotion: cybo_model::Locomotion { gait: Some(cybo_model::Gait::Forward), ..Default::default() },
         preconditions: vec![],
         success_conditions: success,
         failure_handlers: vec![],
@@ -985,7 +976,12 @@ pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
         .filter(|p| !p.satisfied)
         .map(|p| {
             let key = p.predicate.as_ref().map(|p| p.key.as_str()).unwrap_or("?");
-            let m = p.measure.map(|m| format!(" phi={m:.3}{}", if p.unit.is_empty() { String::new() } else { format!(" {}", p.unit) })).unwrap_or_default();
+            let m = p
+                .measure
+                .map(|m| {
+                    format!(" phi={m:.3}{}", if p.unit.is_empty() { String::new() } else { format!(" {}", p.unit) })
+                })
+                .unwrap_or_default();
             format!("{key}{m} [{}/{}]", p.stable_count, p.predicate.as_ref().map(|p| p.stable_frames).unwrap_or(0))
         })
         .collect();
