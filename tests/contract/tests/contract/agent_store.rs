@@ -1,6 +1,6 @@
-//! The task store across restarts: an agent whose runtime is torn down
-//! mid-task (no graceful shutdown, as a crash) loses no acknowledged task
-//! or event; the running task comes back INTERRUPTED and can be resumed;
+//! The task store across restarts: an agent killed with SIGKILL mid-task
+//! (a child process: this test binary re-executed) loses no acknowledged
+//! task or event; the running task comes back INTERRUPTED and can be resumed;
 //! a graceful stop marks running tasks INTERRUPTED too. Episode records are
 //! written per task and replay to the stored task.
 
@@ -26,7 +26,7 @@ fn state(t: &pb::Task) -> pb::TaskState {
     pb::TaskState::try_from(t.state).unwrap_or(pb::TaskState::Unspecified)
 }
 
-/// What the first agent acknowledged before it died.
+/// What the first agent acknowledged before it was killed.
 struct BeforeCrash {
     failed_id: String,
     failed_events: Vec<pb::TaskEvent>,
@@ -34,59 +34,118 @@ struct BeforeCrash {
     running_seen: Vec<pb::TaskEvent>,
 }
 
+const CHILD_ENV: &str = "CYBO_CONTRACT_CRASH_CHILD";
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> anyhow::Result<Vec<u8>> {
+    (0..s.len()).step_by(2).map(|i| Ok(u8::from_str_radix(s.get(i..i + 2).unwrap_or("zz"), 16)?)).collect()
+}
+
+/// The agent that gets `kill -9`ed: run as a child process by the test
+/// below (it re-executes this test binary); without its environment
+/// variable it does nothing. Prints what it was acknowledged, then waits.
+#[test]
+#[ignore = "the child process of a_crash_loses_nothing_acknowledged_..."]
+fn crash_child() -> anyhow::Result<()> {
+    let Ok(spec) = std::env::var(CHILD_ENV) else { return Ok(()) };
+    let mut parts = spec.splitn(3, ',');
+    let (dir, failing, ticking) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(async {
+        let print = |name: &str, events: &[pb::TaskEvent]| {
+            for e in events {
+                println!("{name} {}", hex(&prost_encode(e)));
+            }
+        };
+        let mut config = crate::support::test_config();
+        crate::agent_fakes::point_at(&mut config, failing.parse()?);
+        on_disk(&mut config, std::path::Path::new(dir));
+        let agent = start_agent(config).await?;
+        let mut client = agent.client();
+        let failed_id = client.submit_task(submit("tidy", "r-fail")).await?.into_inner().task_id;
+        let failed_events = watch_all(&mut client, &failed_id).await?;
+        agent.stop().await?;
+        let mut config = crate::support::test_config();
+        crate::agent_fakes::point_at(&mut config, ticking.parse()?);
+        on_disk(&mut config, std::path::Path::new(dir));
+        let agent: AgentServer = start_agent(config).await?;
+        let mut client = agent.client();
+        let running_id = client.submit_task(submit("Help me tidy up the desk.", "r-run")).await?.into_inner().task_id;
+        let mut stream =
+            client.watch_task(pb::WatchTaskRequest { task_id: running_id.clone(), after_seq: 0 }).await?.into_inner();
+        let mut running_seen = Vec::new();
+        while let Some(ev) = stream.message().await? {
+            let verdict = is_verdict(&ev);
+            running_seen.push(ev);
+            if verdict {
+                break;
+            }
+        }
+        println!("crash-child:failed_id {failed_id}");
+        println!("crash-child:running_id {running_id}");
+        print("crash-child:failed", &failed_events);
+        print("crash-child:running", &running_seen);
+        println!("crash-child:ready");
+        std::future::pending::<()>().await;
+        drop(agent);
+        anyhow::Ok(())
+    })
+}
+
+fn prost_encode(e: &pb::TaskEvent) -> Vec<u8> {
+    prost::Message::encode_to_vec(e)
+}
+
 #[test]
 fn a_crash_loses_nothing_acknowledged_and_the_running_task_is_interrupted() -> anyhow::Result<()> {
+    use std::io::BufRead;
     let dir = temp_dir("crash")?;
-    // The first agent runs in its own runtime, which is then dropped without
-    // any shutdown: its tasks are abandoned mid-flight, as by `kill -9`.
-    let crashed = std::thread::spawn({
-        let dir = dir.clone();
-        move || -> anyhow::Result<BeforeCrash> {
-            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-            let result = rt.block_on(async {
-                let (mut config, fakes_fail) = with_fakes(Mode::PlannerUnimplemented).await?;
-                on_disk(&mut config, &dir);
-                let agent = start_agent(config.clone()).await?;
-                let mut client = agent.client();
-                let failed_id = client.submit_task(submit("tidy", "r-fail")).await?.into_inner().task_id;
-                let failed_events = watch_all(&mut client, &failed_id).await?;
-                drop(fakes_fail);
-                // A second agent config, pointed at ticking fakes, cannot
-                // share the store while the first runs: re-point this one by
-                // restarting it gracefully first.
-                agent.stop().await?;
-                let (mut config, fakes) = with_fakes(Mode::Tick).await?;
-                on_disk(&mut config, &dir);
-                let agent: AgentServer = start_agent(config).await?;
-                let mut client = agent.client();
-                let running_id =
-                    client.submit_task(submit("Help me tidy up the desk.", "r-run")).await?.into_inner().task_id;
-                let mut stream = client
-                    .watch_task(pb::WatchTaskRequest { task_id: running_id.clone(), after_seq: 0 })
-                    .await?
-                    .into_inner();
-                let mut running_seen = Vec::new();
-                while let Some(ev) = stream.message().await? {
-                    let verdict = is_verdict(&ev);
-                    running_seen.push(ev);
-                    if verdict {
-                        break;
-                    }
-                }
-                // Leak the server and the fakes into the dying runtime.
-                std::mem::forget(agent);
-                std::mem::forget(fakes);
-                anyhow::Ok(BeforeCrash { failed_id, failed_events, running_id, running_seen })
-            });
-            rt.shutdown_background();
-            result
+    let fakes_rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let failing = fakes_rt.block_on(crate::agent_fakes::start(Mode::PlannerUnimplemented))?;
+    let ticking = fakes_rt.block_on(crate::agent_fakes::start(Mode::Tick))?;
+    let mut child = std::process::Command::new(std::env::current_exe()?)
+        .args(["--exact", "agent_store::crash_child", "--ignored", "--nocapture", "--test-threads=1"])
+        .env(CHILD_ENV, format!("{},{},{}", dir.display(), failing.addr, ticking.addr))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()?;
+    let stdout = child.stdout.take().ok_or_else(|| anyhow::anyhow!("child stdout"))?;
+    let mut before = BeforeCrash {
+        failed_id: String::new(),
+        failed_events: vec![],
+        running_id: String::new(),
+        running_seen: vec![],
+    };
+    for line in std::io::BufReader::new(stdout).lines() {
+        let line = line?;
+        // The harness may print `test ... ` on the same line first.
+        let Some(at) = line.find("crash-child:") else { continue };
+        let line = &line[at..];
+        let (key, value) = line.split_once(' ').unwrap_or((line, ""));
+        let decode = |v: &str| -> anyhow::Result<pb::TaskEvent> {
+            Ok(<pb::TaskEvent as prost::Message>::decode(unhex(v)?.as_slice())?)
+        };
+        match key {
+            "crash-child:failed_id" => before.failed_id = value.to_owned(),
+            "crash-child:running_id" => before.running_id = value.to_owned(),
+            "crash-child:failed" => before.failed_events.push(decode(value)?),
+            "crash-child:running" => before.running_seen.push(decode(value)?),
+            "crash-child:ready" => break,
+            _ => {}
         }
-    });
-    let before = crashed.join().map_err(|_| anyhow::anyhow!("the first agent's thread panicked"))??;
+    }
+    // SIGKILL: no shutdown, no drain, no destructor.
+    child.kill()?;
+    child.wait()?;
+    anyhow::ensure!(!before.running_id.is_empty(), "the child agent reported nothing");
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async {
-        let (mut config, _fakes) = with_fakes(Mode::Tick).await?;
+        let mut config = crate::support::test_config();
+        crate::agent_fakes::point_at(&mut config, ticking.addr);
         on_disk(&mut config, &dir);
         let agent = start_agent(config).await?;
         let mut client = agent.client();
@@ -134,6 +193,8 @@ fn a_crash_loses_nothing_acknowledged_and_the_running_task_is_interrupted() -> a
         agent.stop().await?;
         anyhow::Ok(())
     })?;
+    drop((failing, ticking));
+    fakes_rt.shutdown_timeout(std::time::Duration::from_secs(1));
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
