@@ -166,10 +166,11 @@ impl Segmentation {
     }
 }
 
+/// A checked segment request: image size, instance image, labels.
+type CheckedSegment = (Option<(u32, u32)>, Option<frame::U16Image>, Vec<frame::Label>);
+
 /// Checks a segment request; the phrases, image size and instance image.
-fn check_segment_request(
-    req: &SegmentRequest,
-) -> Result<(Option<(u32, u32)>, Option<frame::U16Image>, Vec<frame::Label>), FieldError> {
+fn check_segment_request(req: &SegmentRequest) -> Result<CheckedSegment, FieldError> {
     frame::check_segment_image(req.image.as_ref(), "image")?;
     if req.phrases.is_empty() {
         return Err(FieldError::new("phrases", "at least one phrase is required"));

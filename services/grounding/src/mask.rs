@@ -189,7 +189,7 @@ impl Mask {
         let mut cursor = 0u64;
         let push_run = |start: u64, len: u64, counts: &mut Vec<u32>, cursor: &mut u64| {
             let zeros = start - *cursor;
-            if zeros == 0 && counts.len() % 2 == 0 && !counts.is_empty() {
+            if zeros == 0 && counts.len().is_multiple_of(2) && !counts.is_empty() {
                 // Continues the previous ones-run (it ended at a row end).
                 if let Some(last) = counts.last_mut() {
                     *last += len as u32;
@@ -217,7 +217,7 @@ impl Mask {
             }
         }
         if cursor < total || counts.is_empty() {
-            if counts.len() % 2 == 0 {
+            if counts.len().is_multiple_of(2) {
                 counts.push((total - cursor) as u32);
             } else if let Some(last) = counts.last_mut() {
                 *last += (total - cursor) as u32;

@@ -92,9 +92,9 @@ fn injected_outliers_are_removed() {
     let mut injected = 0usize;
     m.for_each(|u, v| {
         k += 1;
-        if k % 37 == 0 {
+        if k.is_multiple_of(37) {
             let i = (v * W + u) as usize;
-            let off = if k % 2 == 0 { 80 + (k % 500) as i32 } else { -80 - (k % 300) as i32 };
+            let off = if k.is_multiple_of(2) { 80 + (k % 500) as i32 } else { -80 - (k % 300) as i32 };
             depth[i] = (i32::from(depth[i]) + off).max(1) as u16;
             injected += 1;
         }

@@ -72,7 +72,7 @@ async fn ground_segment_reset_and_invalid_arguments_over_grpc() -> Result<(), Bo
     assert_eq!(resp.target.map(|t| t.r#ref), Some("obj_1".to_owned()));
     g.reset(pb::ResetGroundingRequest { session_id: "t".into(), refs: vec![] }).await?;
 
-    let bad: Vec<(Box<dyn Fn(&mut pb::GroundRequest)>, &str)> = vec![
+    let bad: Vec<(GroundMutation, &str)> = vec![
         (Box::new(|r| r.observation = None), "observation"),
         (Box::new(|r| r.queries.clear()), "queries"),
         (Box::new(|r| r.queries[0].phrase = " ".into()), "queries[0].phrase"),
@@ -134,6 +134,9 @@ async fn ground_segment_reset_and_invalid_arguments_over_grpc() -> Result<(), Bo
     task.await??;
     Ok(())
 }
+
+/// A change that spoils a request.
+type GroundMutation = Box<dyn Fn(&mut pb::GroundRequest)>;
 
 fn frame_of(r: &mut pb::GroundRequest) -> &mut pb::RgbdFrame {
     match r.observation.as_mut().and_then(|o| o.frame.as_mut()) {
