@@ -64,17 +64,19 @@ fn bench(c: &mut Criterion) {
         format!("{{\"steps\":{n},\"native_median_s\":{nm},\"native_p99_s\":{np},\"tract_median_s\":{tm},\"tract_p99_s\":{tp}}}\n"),
     )
     .unwrap();
+    // observations precomputed, so only the step is timed
+    let inputs: Vec<[f32; OBS_DIM]> = (0..1024).map(obs).collect();
     let mut k = 0usize;
     c.bench_function("policy_step_native", |b| {
         b.iter(|| {
-            k += 1;
-            native.forward(&obs(k))
+            k = (k + 1) % inputs.len();
+            native.forward(&inputs[k])
         })
     });
     c.bench_function("policy_step_tract_onnx", |b| {
         b.iter(|| {
-            k += 1;
-            tract.forward(&obs(k), None).unwrap()
+            k = (k + 1) % inputs.len();
+            tract.forward(&inputs[k], None).unwrap()
         })
     });
 }

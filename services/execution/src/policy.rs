@@ -182,27 +182,32 @@ pub trait LegPolicy: std::fmt::Debug + Send {
     fn reset(&mut self);
 }
 
-/// Dot product with eight independent accumulators, so the compiler can vectorise it.
+/// Dot product with sixteen independent accumulators, so the compiler can
+/// vectorise it even on the baseline x86-64 target (SSE2).
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ac, ar) = a.split_at(a.len() - a.len() % 8);
+    let mut acc = [0.0f32; 16];
+    let (ac, ar) = a.split_at(a.len() - a.len() % 16);
     let (bc, br) = b.split_at(ac.len());
-    for (x, y) in ac.chunks_exact(8).zip(bc.chunks_exact(8)) {
-        for k in 0..8 {
+    for (x, y) in ac.chunks_exact(16).zip(bc.chunks_exact(16)) {
+        for k in 0..16 {
             acc[k] += x[k] * y[k];
         }
     }
-    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    let mut s = 0.0;
+    for k in 0..8 {
+        s += acc[k] + acc[k + 8];
+    }
     for (x, y) in ar.iter().zip(br) {
         s += x * y;
     }
     s
 }
 
+/// Logistic function as `½(1 + tanh(x/2))` (one libm call, cheaper than `exp` here).
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    0.5 + 0.5 * (0.5 * x).tanh()
 }
 
 /// The policy evaluated natively from the raw weights.
