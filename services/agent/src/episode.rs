@@ -161,6 +161,18 @@ pub struct EpisodeOptions {
     pub survey_phrases: Vec<String>,
     /// Head pitches (rad, positive looks down) the survey looks from.
     pub survey_pitches: Vec<f64>,
+    /// Continue an interrupted task instead of planning afresh.
+    pub resume: Option<Resume>,
+}
+
+/// Where an interrupted task stopped: its latest plan and what was done.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resume {
+    pub plan: Plan,
+    /// The plan's revision number.
+    pub revision: u32,
+    pub completed_subtask_ids: BTreeSet<u32>,
+    pub retries: BTreeMap<u32, u32>,
 }
 
 impl Default for EpisodeOptions {
@@ -178,6 +190,7 @@ impl Default for EpisodeOptions {
             reobserve_ticks: 3,
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
             survey_pitches: vec![0.25, 0.55],
+            resume: None,
         }
     }
 }
@@ -691,6 +704,24 @@ impl Episode<'_> {
     }
 
     async fn run(&mut self, instruction: &str) -> Result<(), EpisodeError> {
+        let mut plan = match self.opts.resume.clone() {
+            Some(r) => {
+                // Resume: the stored plan, keeping what was done.
+                self.completed = r.completed_subtask_ids;
+                self.retries = r.retries;
+                self.revision = r.revision.saturating_sub(1);
+                self.observe().await?;
+                let n = self.completed.len();
+                self.add_revision(&r.plan, format!("resumed with {n} subtasks done"));
+                r.plan
+            }
+            None => self.initial_plan(instruction).await?,
+        };
+        self.emit(pb::TaskEventKind::State, "running", |e| e.state = pb::TaskState::Running as i32);
+        self.execute(&mut plan).await
+    }
+
+    async fn initial_plan(&mut self, instruction: &str) -> Result<Plan, EpisodeError> {
         self.emit(pb::TaskEventKind::State, "planning", |e| e.state = pb::TaskState::Planning as i32);
         self.survey().await?;
         let resp = self
@@ -709,8 +740,10 @@ impl Episode<'_> {
         let mut plan = Plan::try_from(wire).map_err(EpisodeError::InvalidPlan)?;
         self.apply_overrides(&mut plan);
         self.add_revision(&plan, format!("initial plan ({} backend)", resp.backend));
-        self.emit(pb::TaskEventKind::State, "running", |e| e.state = pb::TaskState::Running as i32);
+        Ok(plan)
+    }
 
+    async fn execute(&mut self, plan: &mut Plan) -> Result<(), EpisodeError> {
         'plan: loop {
             let pending: Vec<Subtask> =
                 plan.subtasks.iter().filter(|s| !self.completed.contains(&s.subtask_id)).cloned().collect();
@@ -743,7 +776,7 @@ impl Episode<'_> {
                                 return Ok(());
                             }
                             let before = plan.subtasks.len();
-                            let wants_replan = self.recover(&st, &fb, &mut plan).await?;
+                            let wants_replan = self.recover(&st, &fb, plan).await?;
                             if plan.subtasks.len() != before {
                                 // A reposition subtask was inserted before this one.
                                 let p = plan.clone();
@@ -771,7 +804,7 @@ impl Episode<'_> {
                                 );
                                 return Ok(());
                             }
-                            plan = self.replan(&plan, *fb).await?;
+                            *plan = self.replan(plan, *fb).await?;
                             continue 'plan;
                         }
                     }
