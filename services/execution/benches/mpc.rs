@@ -139,6 +139,9 @@ fn closed_loop_stats() {
         }
     }
     drop(dump);
+    if let Some((kkt, l)) = l.mpc.kkt_nonzeros() {
+        println!("kkt nonzeros {kkt}, factor nonzeros {l}");
+    }
     let med_s = quantile(&mut solve.clone(), 0.5);
     let p99_s = quantile(&mut solve.clone(), 0.99);
     let med_w = quantile(&mut wall.clone(), 0.5);

@@ -2,7 +2,25 @@
 //! grounded target handle, the workspace obstacles and the robot state into
 //! body commands, tick by tick.
 //!
-//! Pure and synchronous; the gRPC `ExecutionService` wraps [`coordinator::Executor`].
+//! Pure and synchronous, no I/O and no wall clock in the logic (time is the
+//! observation stamp; only solve-time telemetry reads a clock). The gRPC
+//! `ExecutionService` is a thin layer over [`coordinator::Executor`]:
+//!
+//! * `Begin`  → [`coordinator::Executor::begin`]`(&Subtask, Option<&TargetHandle>, Option<&TargetHandle>, &Workspace, &RobotState) -> Result<BeginInfo>`
+//! * `Step`   → [`coordinator::Executor::step`]`(StepInput) -> Result<TickOutput>`
+//! * `Halt`   → [`coordinator::Executor::halt`]`(&RobotState) -> Result<TickOutput>`
+//!
+//! Errors are [`ExecError`]; [`ExecError::kind`] gives the status class and
+//! [`ExecError::field`] the offending field path for INVALID_ARGUMENT. The
+//! input types live in [`types`] (plain Rust, converted from proto at the
+//! boundary). Joint-level bodies run [`policy::WalkingController`] at 50 Hz
+//! on the tick's base command (velocity and gait id).
+//!
+//! Modules: [`gait`] (the 12-clip / 7-primitive table), [`policy`] and
+//! [`onnx`] (unitree's G1 walking policy, native and tract-onnx),
+//! [`kinematics`] and [`g1`] (arm models), [`mpc`] (upper-body MPC with
+//! Clarabel, DLS fallback), [`nav`] (stance, A*, path follower),
+//! [`primitives`] (manipulation phase machines), [`coordinator`].
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 // The numeric kernels index several arrays in step, as the maths is written.
 #![allow(clippy::needless_range_loop)]

@@ -441,6 +441,11 @@ impl UpperBodyMpc {
         QpValues { p: self.p_vals.clone(), q: self.q_vec.clone(), a: self.a_vals.clone(), b: self.b_vec.clone() }
     }
 
+    /// Sizes of the KKT system and of its LDLᵀ factor `(nnz KKT, nnz L)`, once set up.
+    pub fn kkt_nonzeros(&self) -> Option<(usize, usize)> {
+        self.solver.as_ref().map(|s| (s.info.linsolver.nnzA, s.info.linsolver.nnzL))
+    }
+
     /// Clarabel's raw primal solution of the last solve (QP variable order).
     pub fn last_raw_solution(&self) -> Option<&[f64]> {
         self.solver.as_ref().map(|s| s.solution.x.as_slice())
