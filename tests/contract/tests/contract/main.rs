@@ -12,6 +12,8 @@ mod bridge;
 mod execution;
 mod grounding;
 mod planner;
+mod planner_logic;
 mod runtime;
 mod supervisor;
+mod supervisor_eval;
 mod up;

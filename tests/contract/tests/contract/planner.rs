@@ -4,7 +4,7 @@ use crate::support::*;
 use cybo_cli::services::ServiceKind;
 use cybo_proto::names::PLANNER;
 use cybo_proto::v1::planner_service_client::PlannerServiceClient;
-use cybo_proto::v1::{Feedback, PlanRequest, ReplanRequest, VerifyRequest};
+use cybo_proto::v1::{Feedback, ReplanRequest, VerifyRequest};
 
 #[tokio::test]
 async fn health_and_reflection() -> anyhow::Result<()> {
@@ -12,15 +12,6 @@ async fn health_and_reflection() -> anyhow::Result<()> {
     assert!(server.addr.ip().is_loopback() && server.addr.port() != 0, "{}", server.addr);
     assert_serving(&server.channel, &[PLANNER]).await?;
     assert_reflected(&server.channel, &[PLANNER]).await?;
-    server.stop().await
-}
-
-#[tokio::test]
-async fn plan_is_unimplemented_until_issue_6() -> anyhow::Result<()> {
-    let server = start(ServiceKind::Planner).await?;
-    let mut client = PlannerServiceClient::new(server.channel.clone());
-    let request = PlanRequest { instruction: "Help me tidy up the desk.".to_owned(), ..Default::default() };
-    assert_unimplemented(client.plan(request).await, "PlannerService.Plan", 6);
     server.stop().await
 }
 
@@ -37,13 +28,13 @@ async fn replan_validates_the_plan_first() -> anyhow::Result<()> {
     needles.extend(paths.iter().map(String::as_str));
     assert_invalid(client.replan(broken).await, &needles);
 
-    let valid = ReplanRequest {
+    let no_feedback = ReplanRequest {
         plan: Some(appendix_plan()?),
         feedback: Some(Feedback::default()),
         completed_subtask_ids: vec![],
         ..Default::default()
     };
-    assert_unimplemented(client.replan(valid).await, "PlannerService.Replan", 6);
+    assert_invalid(client.replan(no_feedback).await, &["feedback.subtask"]);
     server.stop().await
 }
 
@@ -56,7 +47,9 @@ async fn verify_validates_the_subtask_first() -> anyhow::Result<()> {
     let mut needles = vec!["invalid subtask: "];
     needles.extend(BROKEN_PATHS);
     assert_invalid(client.verify(broken).await, &needles);
+    // The default rules backend has no VLM to verify with.
     let valid = VerifyRequest { subtask: Some(appendix_subtask()?), ..Default::default() };
-    assert_unimplemented(client.verify(valid).await, "PlannerService.Verify", 6);
+    let status = client.verify(valid).await.expect_err("rules backend");
+    assert_eq!(status.code(), tonic::Code::Unavailable, "{}", status.message());
     server.stop().await
 }

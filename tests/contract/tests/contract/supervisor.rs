@@ -3,8 +3,8 @@
 use crate::support::*;
 use cybo_cli::services::ServiceKind;
 use cybo_proto::names::SUPERVISOR;
+use cybo_proto::v1::EvaluateRequest;
 use cybo_proto::v1::supervisor_service_client::SupervisorServiceClient;
-use cybo_proto::v1::{EvaluateRequest, ResetSupervisorRequest};
 
 #[tokio::test]
 async fn health_and_reflection() -> anyhow::Result<()> {
@@ -15,7 +15,7 @@ async fn health_and_reflection() -> anyhow::Result<()> {
 }
 
 #[tokio::test]
-async fn evaluate_validates_the_subtask_then_is_unimplemented_until_issue_5() -> anyhow::Result<()> {
+async fn evaluate_validates_the_subtask() -> anyhow::Result<()> {
     let server = start(ServiceKind::Supervisor).await?;
     let mut client = SupervisorServiceClient::new(server.channel.clone());
     assert_invalid(client.evaluate(EvaluateRequest::default()).await, &["missing field `subtask`"]);
@@ -23,16 +23,5 @@ async fn evaluate_validates_the_subtask_then_is_unimplemented_until_issue_5() ->
     let mut needles = vec!["invalid subtask: "];
     needles.extend(BROKEN_PATHS);
     assert_invalid(client.evaluate(broken).await, &needles);
-    let valid =
-        EvaluateRequest { session_id: "s1".to_owned(), subtask: Some(appendix_subtask()?), ..Default::default() };
-    assert_unimplemented(client.evaluate(valid).await, "SupervisorService.Evaluate", 5);
-    server.stop().await
-}
-
-#[tokio::test]
-async fn reset_is_unimplemented_until_issue_5() -> anyhow::Result<()> {
-    let server = start(ServiceKind::Supervisor).await?;
-    let mut client = SupervisorServiceClient::new(server.channel.clone());
-    assert_unimplemented(client.reset(ResetSupervisorRequest::default()).await, "SupervisorService.Reset", 5);
     server.stop().await
 }
