@@ -144,8 +144,8 @@ fn onnx_err(e: impl std::fmt::Display) -> ExecError {
 
 /// An ONNX leg policy with the I/O contract above, run with tract-onnx.
 ///
-/// The model must take `obs` [1,47], `h_in` [1,64], `c_in` [1,64] (and, for
-/// a gait-conditioned policy, `gait_id` [1,1]) and return `action` [1,12],
+/// The model must take `obs` `[1,47]`, `h_in` `[1,64]`, `c_in` `[1,64]` (and, for
+/// a gait-conditioned policy, `gait_id` `[1,1]`) and return `action` `[1,12]`,
 /// `h_out`, `c_out`, in that order.
 pub struct TractPolicy {
     plan: Arc<TypedSimplePlan>,

@@ -2,9 +2,9 @@
 //!
 //! The TorchScript zip (`motion.pt`) stores its tensors as raw little-endian
 //! f32 zip entries `<archive>/data/N` (facts in `reference/g1-protocol.md`):
-//! 0 hidden state h, 1 cell state c, 2 `actor.0.weight` [32, 64], 3 its bias,
-//! 4 `actor.2.weight` [12, 32], 5 its bias, 6 `weight_ih` [256, 47],
-//! 7 `weight_hh` [256, 64], 8 `bias_ih`, 9 `bias_hh`. The network is
+//! 0 hidden state h, 1 cell state c, 2 `actor.0.weight` `[32, 64]`, 3 its bias,
+//! 4 `actor.2.weight` `[12, 32]`, 5 its bias, 6 `weight_ih` `[256, 47]`,
+//! 7 `weight_hh` `[256, 64]`, 8 `bias_ih`, 9 `bias_hh`. The network is
 //! LSTM(47 → 64) → Linear(64 → 32) → ELU(α = 1) → Linear(32 → 12), the LSTM
 //! gate order is i, f, g, o. It runs at 50 Hz with 12 leg actions; the
 //! targets are `action × 0.25 + default` tracked by PD gains on the body.
@@ -51,25 +51,25 @@ pub const KD: [f64; ACTIONS] = [2.0, 2.0, 2.0, 4.0, 2.0, 2.0, 2.0, 2.0, 2.0, 4.0
 /// The raw weights of the policy, row-major as stored.
 #[derive(Clone, PartialEq)]
 pub struct PolicyWeights {
-    /// Initial hidden state stored in the file, [64].
+    /// Initial hidden state stored in the file, `[64]`.
     pub h0: Vec<f32>,
-    /// Initial cell state stored in the file, [64].
+    /// Initial cell state stored in the file, `[64]`.
     pub c0: Vec<f32>,
-    /// `weight_ih`, [256, 47].
+    /// `weight_ih`, `[256, 47]`.
     pub w_ih: Vec<f32>,
-    /// `weight_hh`, [256, 64].
+    /// `weight_hh`, `[256, 64]`.
     pub w_hh: Vec<f32>,
-    /// `bias_ih`, [256].
+    /// `bias_ih`, `[256]`.
     pub b_ih: Vec<f32>,
-    /// `bias_hh`, [256].
+    /// `bias_hh`, `[256]`.
     pub b_hh: Vec<f32>,
-    /// `actor.0.weight`, [32, 64].
+    /// `actor.0.weight`, `[32, 64]`.
     pub w1: Vec<f32>,
-    /// `actor.0.bias`, [32].
+    /// `actor.0.bias`, `[32]`.
     pub b1: Vec<f32>,
-    /// `actor.2.weight`, [12, 32].
+    /// `actor.2.weight`, `[12, 32]`.
     pub w2: Vec<f32>,
-    /// `actor.2.bias`, [12].
+    /// `actor.2.bias`, `[12]`.
     pub b2: Vec<f32>,
 }
 
@@ -130,7 +130,7 @@ impl PolicyWeights {
         })
     }
 
-    /// `[W_ih | W_hh]` row-major, [256, 111], the gate matrix acting on `[obs, h]`.
+    /// `[W_ih | W_hh]` row-major, `[256, 111]`, the gate matrix acting on `[obs, h]`.
     pub fn fused_gate_matrix(&self) -> Vec<f32> {
         let mut w = Vec::with_capacity(GATES * FUSED_IN);
         for r in 0..GATES {
@@ -140,7 +140,7 @@ impl PolicyWeights {
         w
     }
 
-    /// `b_ih + b_hh`, [256].
+    /// `b_ih + b_hh`, `[256]`.
     pub fn fused_gate_bias(&self) -> Vec<f32> {
         self.b_ih.iter().zip(&self.b_hh).map(|(a, b)| a + b).collect()
     }

@@ -161,12 +161,12 @@ pub struct TargetHandle {
     pub extent: [f64; 3],
     /// Yaw of its box, rad.
     pub yaw: f64,
-    /// Grounding confidence in [0, 1].
+    /// Grounding confidence in `[0, 1]`.
     pub confidence: f64,
 }
 
 impl TargetHandle {
-    /// Rejects non-finite geometry and a confidence outside [0, 1], naming `field`.
+    /// Rejects non-finite geometry and a confidence outside `[0, 1]`, naming `field`.
     pub fn validate(&self, field: &str) -> Result<()> {
         all_finite(&format!("{field}.centroid"), &self.centroid)?;
         all_finite(&format!("{field}.extent"), &self.extent)?;
