@@ -51,7 +51,9 @@ pub struct ExecutorConfig {
     pub nav: NavConfig,
     /// Path following.
     pub follower: FollowerConfig,
-    /// Include the waist in the arm chains.
+    /// Include the waist (yaw, roll, pitch) in the arm chains. Limitation:
+    /// with BOTH arms each chain plans the waist on its own and both send
+    /// waist setpoints; use it with one arm.
     pub include_waist: bool,
     /// Following error (decayed sum over ticks of commanded minus measured
     /// hand position) that counts as a tracking fault, m.

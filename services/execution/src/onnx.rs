@@ -235,3 +235,71 @@ impl LegPolicy for TractPolicy {
         self.rec = LstmState::zeros();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn weights() -> PolicyWeights {
+        let pt = std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt"
+        ))
+        .unwrap();
+        PolicyWeights::from_torchscript_zip(&pt).unwrap()
+    }
+
+    /// The export with a declared `gait_id` input that shifts every action by
+    /// `0.001 × gait_id`, so a test can see the id arrive.
+    fn with_gait_input(bytes: &[u8]) -> Vec<u8> {
+        let mut m = pb::ModelProto::decode(bytes).unwrap();
+        let g = m.graph.as_mut().unwrap();
+        for n in &mut g.node {
+            for o in &mut n.output {
+                if o == "action" {
+                    *o = "action_raw".into();
+                }
+            }
+        }
+        g.input.push(value_info(GAIT_INPUT, &[1, 1]));
+        g.initializer.push(initializer("gait_scale", &[1, 1], &[0.001]));
+        g.node.push(node("Mul", &[GAIT_INPUT, "gait_scale"], &["gait_shift"], vec![]));
+        g.node.push(node("Add", &["action_raw", "gait_shift"], &["action"], vec![]));
+        m.encode_to_vec()
+    }
+
+    #[test]
+    fn a_declared_gait_input_is_detected_and_fed() {
+        let w = weights();
+        let plain = export_policy_onnx(&w);
+        let mut a = TractPolicy::from_onnx_bytes(&plain).unwrap();
+        assert_eq!(a.conditioning(), Conditioning::CommandProfile);
+        let mut b = TractPolicy::from_onnx_bytes(&with_gait_input(&plain)).unwrap();
+        assert_eq!(b.conditioning(), Conditioning::GaitInput);
+        let obs = [0.1f32; OBS_DIM];
+        let base = a.forward(&obs, None).unwrap();
+        let carry = GaitId::parse("gait", 4).unwrap();
+        let shifted = b.forward(&obs, Some(carry)).unwrap();
+        for j in 0..ACTIONS {
+            assert!((shifted[j] - base[j] - 0.004).abs() < 1e-5, "{j}: {} vs {}", shifted[j], base[j]);
+        }
+    }
+
+    #[test]
+    fn a_model_without_the_contract_inputs_is_refused() {
+        let mut m = pb::ModelProto::decode(export_policy_onnx(&weights()).as_slice()).unwrap();
+        if let Some(g) = m.graph.as_mut() {
+            g.input[1].name = "hidden".into();
+            for n in &mut g.node {
+                for i in &mut n.input {
+                    if i == "h_in" {
+                        *i = "hidden".into();
+                    }
+                }
+            }
+        }
+        let err = TractPolicy::from_onnx_bytes(&m.encode_to_vec()).unwrap_err();
+        assert!(err.to_string().contains("h_in"), "{err}");
+        assert!(matches!(TractPolicy::from_onnx_bytes(b"junk"), Err(ExecError::Onnx(_))));
+    }
+}

@@ -4,7 +4,7 @@
 use crate::sim::{KinSim, standing};
 use cybo_execution::coordinator::{ExecStatus, Executor, ExecutorConfig, Reason, StepInput, TickOutput};
 use cybo_execution::gait::Primitive;
-use cybo_execution::kinematics::Side;
+use cybo_execution::kinematics::{ArmKinematics, Side};
 use cybo_execution::primitives::Phase;
 use cybo_execution::types::{
     Action, ArmRequest, Feedback, LocomotionSpec, ManipulationSpec, Obstacle, Pose2, Subtask, SubtaskKind, TargetHandle,
@@ -324,4 +324,16 @@ fn bad_input_names_the_field() {
         })
         .unwrap_err();
     assert!(matches!(err, cybo_execution::ExecError::FailedPrecondition(_)), "{err}");
+}
+
+#[test]
+fn the_waist_can_join_the_arm_chain() {
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.15)]);
+    let mut c = cfg();
+    c.include_waist = true;
+    let mut ex = Executor::new(c).unwrap();
+    assert_eq!(ex.arm(Side::Right).dof(), 10);
+    let r = run(&mut ex, &mut sim, &manip(1, Action::Reach, ArmRequest::Right, true), "obj_1", None, nominal, 300);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
+    assert_eq!(r.last.arms[0].joint_indices[..3], [12, 13, 14]);
 }
