@@ -4,7 +4,7 @@
 use crate::sim::{KinSim, standing};
 use cybo_execution::coordinator::{ExecStatus, Executor, ExecutorConfig, Reason, StepInput, TickOutput};
 use cybo_execution::gait::Primitive;
-use cybo_execution::kinematics::{ArmKinematics, Side};
+use cybo_execution::kinematics::Side;
 use cybo_execution::primitives::Phase;
 use cybo_execution::types::{
     Action, ArmRequest, Feedback, LocomotionSpec, ManipulationSpec, Obstacle, Pose2, Subtask, SubtaskKind, TargetHandle,
