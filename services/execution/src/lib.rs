@@ -35,6 +35,7 @@ pub mod nav;
 pub mod onnx;
 pub mod policy;
 pub mod primitives;
+pub mod server;
 pub mod types;
 
 pub use error::{ErrorKind, ExecError, Result};

@@ -1,29 +1,46 @@
-//! The gRPC `ExecutionService` around the execution core.
+//! The gRPC `ExecutionService` around the execution core
+//! ([`crate::coordinator::Executor`]): one executor per session (one task on
+//! one robot). The wire types are converted here, at the boundary; a bad
+//! field becomes `INVALID_ARGUMENT` naming it.
 //!
-//! This is the skeleton of issue 2: `Begin` already converts and validates
-//! its subtask (`INVALID_ARGUMENT` with the field path), then every RPC
-//! answers `UNIMPLEMENTED` naming what is missing; the coordinator that turns
-//! a subtask, its handle and the robot state into body commands arrives with
-//! issue 7.
-//!
-//! The module uses only the shared crates (`cybo-proto`, `cybo-model`,
-//! `cybo-runtime`), not the rest of this crate, so it compiles on its own.
+//! Subtask types: MANIPULATION and LOCOMOTION go to the executor.
+//! PERCEPTION ("find the person") is handled here: the body turns in place
+//! (the turn-left gait) until the target is grounded in view; the supervisor
+//! judges `VISIBLE`.
 
-use cybo_proto::v1::execution_service_server::{ExecutionService, ExecutionServiceServer};
-use cybo_proto::v1::{
-    BeginRequest, BeginResponse, HaltRequest, HaltResponse, StepExecutionRequest, StepExecutionResponse,
-};
-use cybo_runtime::{Config, NotYet, ServeError, ServeOptions, ServiceError};
+use std::collections::BTreeMap;
 use std::future::Future;
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+
+use cybo_proto::v1 as pb;
+use cybo_proto::v1::execution_service_server::{ExecutionService, ExecutionServiceServer};
+use cybo_runtime::{Config, ServeError, ServeOptions, ServiceError};
+use nalgebra::UnitQuaternion;
 use tokio::net::TcpListener;
 use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status};
 
+use crate::coordinator::{ExecStatus, Executor, ExecutorConfig, Reason, StepInput, TickOutput};
+use crate::gait::ClipSelection;
+use crate::kinematics::Side;
+use crate::types::{
+    Action, ArmRequest, Feedback, HandState, LocomotionSpec, ManipulationSpec, Obstacle, RobotState, Subtask,
+    SubtaskKind, TargetHandle, VerdictStatus, Workspace,
+};
+use crate::{ErrorKind, ExecError};
+
 /// The gRPC services this server hosts.
 pub const SERVICE_NAMES: &[&str] = &[cybo_proto::names::EXECUTION];
 
-/// The issue that brings the execution logic.
-pub const LOGIC_ISSUE: u32 = 7;
+/// Largest message accepted (workspace states of cluttered scenes).
+pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
+
+/// Turn rate of a PERCEPTION subtask's search, rad/s.
+pub const SEARCH_YAW_RATE: f64 = 0.5;
+/// The turn-left gait clip used to search.
+pub const SEARCH_GAIT: u32 = 10;
+/// Sessions kept; the least recently used is dropped beyond this.
+pub const MAX_SESSIONS: usize = 64;
 
 /// The execution service's one error type at the gRPC boundary.
 #[derive(Debug, thiserror::Error)]
@@ -34,16 +51,27 @@ pub enum ExecutionServiceError {
     /// The request's subtask does not convert or validate.
     #[error("invalid subtask: {0}")]
     InvalidSubtask(cybo_model::ValidationErrors),
-    /// The logic arrives with a later issue.
+    /// A field is malformed.
+    #[error("{field}: {reason}")]
+    Invalid { field: String, reason: String },
+    /// The executor refused.
     #[error(transparent)]
-    NotYet(#[from] NotYet),
+    Exec(#[from] ExecError),
+    /// `Step` before `Begin`.
+    #[error("no subtask begun in session {0:?}: call Begin first")]
+    NoSession(String),
 }
 
 impl ServiceError for ExecutionServiceError {
     fn code(&self) -> Code {
         match self {
-            Self::Missing(_) | Self::InvalidSubtask(_) => Code::InvalidArgument,
-            Self::NotYet(e) => e.code(),
+            Self::Missing(_) | Self::InvalidSubtask(_) | Self::Invalid { .. } => Code::InvalidArgument,
+            Self::NoSession(_) => Code::FailedPrecondition,
+            Self::Exec(e) => match e.kind() {
+                ErrorKind::InvalidArgument => Code::InvalidArgument,
+                ErrorKind::FailedPrecondition => Code::FailedPrecondition,
+                ErrorKind::Internal => Code::Internal,
+            },
         }
     }
 }
@@ -54,49 +82,491 @@ impl From<ExecutionServiceError> for Status {
     }
 }
 
-fn not_yet(rpc: &'static str, missing: &'static str) -> Status {
-    ExecutionServiceError::NotYet(NotYet { rpc, missing, issue: LOGIC_ISSUE }).into()
+type Res<T> = Result<T, ExecutionServiceError>;
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ExecutionServiceError {
+    ExecutionServiceError::Invalid { field: field.into(), reason: reason.into() }
+}
+
+/// What a session is doing.
+#[derive(Debug)]
+enum Job {
+    /// The executor runs the subtask.
+    Exec,
+    /// A PERCEPTION search for this ref (or phrase).
+    Search { r#ref: String, phrase: String },
+}
+
+#[derive(Debug)]
+struct Session {
+    executor: Executor,
+    job: Option<Job>,
+    subtask: Option<cybo_model::Subtask>,
+    last_state: Option<RobotState>,
+    used: u64,
 }
 
 /// The execution gRPC handler.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Execution {
-    _config: cybo_runtime::config::ExecutionConfig,
+    cfg: ExecutorConfig,
+    sessions: Arc<Mutex<BTreeMap<String, Session>>>,
+    clock: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Default for Execution {
+    fn default() -> Self {
+        Self::with_config(ExecutorConfig::default())
+    }
 }
 
 impl Execution {
     /// An execution handler configured by `config.execution`.
-    pub fn new(config: &Config) -> Self {
-        Self { _config: config.execution.clone() }
+    pub fn new(_config: &Config) -> Self {
+        Self::default()
+    }
+
+    /// With explicit executor parameters.
+    pub fn with_config(cfg: ExecutorConfig) -> Self {
+        Self { cfg, sessions: Arc::new(Mutex::new(BTreeMap::new())), clock: Arc::new(0.into()) }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, BTreeMap<String, Session>> {
+        self.sessions.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn begin_inner(&self, req: pb::BeginRequest) -> Res<pb::BeginResponse> {
+        let wire = req.subtask.ok_or(ExecutionServiceError::Missing("subtask"))?;
+        let subtask = cybo_model::Subtask::try_from(wire).map_err(ExecutionServiceError::InvalidSubtask)?;
+        let robot = req.robot.as_ref().ok_or(ExecutionServiceError::Missing("robot"))?;
+        let state = robot_from_pb(robot, "robot")?;
+        let ws = req.workspace.unwrap_or_default();
+        let mut sessions = self.lock();
+        let used = self.clock.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if !sessions.contains_key(&req.session_id) && sessions.len() >= MAX_SESSIONS {
+            let oldest = sessions.iter().min_by_key(|(_, s)| s.used).map(|(k, _)| k.clone());
+            if let Some(k) = oldest {
+                sessions.remove(&k);
+            }
+        }
+        if !sessions.contains_key(&req.session_id) {
+            let executor = Executor::new(self.cfg.clone())?;
+            sessions.insert(
+                req.session_id.clone(),
+                Session { executor, job: None, subtask: None, last_state: None, used },
+            );
+        }
+        let session = sessions.get_mut(&req.session_id).ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        session.used = used;
+        session.last_state = Some(state.clone());
+        if subtask.kind == cybo_model::SubtaskType::Perception {
+            session.job = Some(Job::Search {
+                r#ref: subtask.target.r#ref.clone().unwrap_or_default(),
+                phrase: subtask.target.phrase.clone(),
+            });
+            session.subtask = Some(subtask);
+            return Ok(pb::BeginResponse { primitive: "search".to_owned() });
+        }
+        let core = subtask_to_core(&subtask)?;
+        let target_ref = subtask.target.r#ref.clone();
+        let target = req.handle.as_ref().map(|h| handle_from_pb(h, &ws, "handle")).transpose()?;
+        let destination = destination_of(&subtask, &ws)?;
+        let world = workspace_from_pb(&ws, target_ref.as_deref())?;
+        let info = session.executor.begin(&core, target.as_ref(), destination.as_ref(), &world, &state)?;
+        session.job = Some(Job::Exec);
+        session.subtask = Some(subtask);
+        let what = match core.manipulation {
+            Some(m) if core.kind == SubtaskKind::Manipulation => format!("{:?}", m.action).to_lowercase(),
+            _ => "walk".to_owned(),
+        };
+        let primitive = if info.approach && core.kind == SubtaskKind::Manipulation { format!("approach+{what}") } else { what };
+        Ok(pb::BeginResponse { primitive })
+    }
+
+    fn step_inner(&self, req: pb::StepExecutionRequest) -> Res<pb::StepExecutionResponse> {
+        let robot = req.robot.as_ref().ok_or(ExecutionServiceError::Missing("robot"))?;
+        let state = robot_from_pb(robot, "robot")?;
+        let ws = req.workspace.unwrap_or_default();
+        let mut sessions = self.lock();
+        let session =
+            sessions.get_mut(&req.session_id).ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        session.last_state = Some(state.clone());
+        let subtask = session.subtask.clone().ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        match &session.job {
+            Some(Job::Search { r#ref, phrase }) => {
+                let found = ws
+                    .objects
+                    .iter()
+                    .any(|o| o.visible && o.confidence > 0.5 && ((!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase));
+                let done_by_supervisor = req.verdict.as_ref().is_some_and(|v| v.status == pb::SubtaskStatus::Done as i32);
+                let complete = found || done_by_supervisor;
+                let wz = if complete { 0.0 } else { SEARCH_YAW_RATE };
+                let command = pb::BodyCommand {
+                    stamp: robot.stamp,
+                    base: Some(pb::BaseCommand {
+                        velocity: Some(pb::Twist2 { vx: 0.0, vy: 0.0, wz }),
+                        gait_id: if complete { 0 } else { SEARCH_GAIT },
+                    }),
+                    ..Default::default()
+                };
+                Ok(pb::StepExecutionResponse {
+                    command: Some(command),
+                    phase: if complete { "search/found".to_owned() } else { "search/turning".to_owned() },
+                    primitive_complete: complete,
+                    ..Default::default()
+                })
+            }
+            Some(Job::Exec) => {
+                let target = req.handle.as_ref().map(|h| handle_from_pb(h, &ws, "handle")).transpose()?;
+                let destination = destination_of(&subtask, &ws)?;
+                let world = workspace_from_pb(&ws, subtask.target.r#ref.as_deref())?;
+                let feedback = feedback_from_pb(req.verdict.as_ref());
+                let out = session.executor.step(StepInput {
+                    state: &state,
+                    world: &world,
+                    target: target.as_ref(),
+                    destination: destination.as_ref(),
+                    feedback,
+                })?;
+                Ok(tick_to_pb(&out, &state, robot.stamp))
+            }
+            None => Err(ExecutionServiceError::NoSession(req.session_id.clone())),
+        }
+    }
+
+    fn halt_inner(&self, req: pb::HaltRequest) -> Res<pb::HaltResponse> {
+        let mut sessions = self.lock();
+        let stand = pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2::default()), gait_id: 0 }),
+            ..Default::default()
+        };
+        let Some(session) = sessions.get_mut(&req.session_id) else {
+            // Nothing begun: standing still is the safe command.
+            return Ok(pb::HaltResponse { command: Some(stand) });
+        };
+        session.job = None;
+        session.subtask = None;
+        let Some(state) = session.last_state.clone() else {
+            return Ok(pb::HaltResponse { command: Some(stand) });
+        };
+        let out = session.executor.halt(&state)?;
+        let mut resp = tick_to_pb(&out, &state, None);
+        if let Some(c) = resp.command.as_mut()
+            && c.base.is_none()
+        {
+            c.base = stand.base;
+        }
+        Ok(pb::HaltResponse { command: resp.command })
     }
 }
 
 #[tonic::async_trait]
 impl ExecutionService for Execution {
-    async fn begin(&self, request: Request<BeginRequest>) -> Result<Response<BeginResponse>, Status> {
-        let subtask = request.into_inner().subtask.ok_or(ExecutionServiceError::Missing("subtask"))?;
-        let _subtask = cybo_model::Subtask::try_from(subtask).map_err(ExecutionServiceError::InvalidSubtask)?;
-        Err(not_yet(
-            "ExecutionService.Begin",
-            "the coordinator that chooses a primitive for the subtask (approach with a gait, upper-body MPC manipulation)",
-        ))
+    async fn begin(&self, request: Request<pb::BeginRequest>) -> Result<Response<pb::BeginResponse>, Status> {
+        Ok(Response::new(self.begin_inner(request.into_inner())?))
     }
 
-    async fn step(&self, _request: Request<StepExecutionRequest>) -> Result<Response<StepExecutionResponse>, Status> {
-        Err(not_yet(
-            "ExecutionService.Step",
-            "turning a tick into body commands (the gait policy and the upper-body MPC behind the coordinator)",
-        ))
+    async fn step(
+        &self,
+        request: Request<pb::StepExecutionRequest>,
+    ) -> Result<Response<pb::StepExecutionResponse>, Status> {
+        Ok(Response::new(self.step_inner(request.into_inner())?))
     }
 
-    async fn halt(&self, _request: Request<HaltRequest>) -> Result<Response<HaltResponse>, Status> {
-        Err(not_yet("ExecutionService.Halt", "the coordinator's command that brings the body to rest"))
+    async fn halt(&self, request: Request<pb::HaltRequest>) -> Result<Response<pb::HaltResponse>, Status> {
+        Ok(Response::new(self.halt_inner(request.into_inner())?))
     }
+}
+
+fn finite(field: &str, v: f64) -> Res<f64> {
+    if v.is_finite() { Ok(v) } else { Err(invalid(field, format!("must be a finite number, got {v}"))) }
+}
+
+fn vec3(field: &str, v: Option<&pb::Vec3>) -> Res<[f64; 3]> {
+    let v = v.ok_or_else(|| invalid(field, "is required"))?;
+    Ok([finite(&format!("{field}.x"), v.x)?, finite(&format!("{field}.y"), v.y)?, finite(&format!("{field}.z"), v.z)?])
+}
+
+fn yaw_of(q: Option<&pb::Quat>) -> f64 {
+    match q {
+        Some(q) if (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z) > 1e-12 => {
+            let uq = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+            uq.euler_angles().2
+        }
+        _ => 0.0,
+    }
+}
+
+/// The wire robot state in the core's form (joints by name into the 29-DoF order).
+pub fn robot_from_pb(r: &pb::RobotState, field: &str) -> Res<RobotState> {
+    let stamp = r.stamp.map(|s| s.nanos as f64 * 1e-9).unwrap_or(0.0);
+    let pose = r.base_pose.as_ref().ok_or_else(|| invalid(format!("{field}.base_pose"), "is required"))?;
+    let base_position = vec3(&format!("{field}.base_pose.position"), pose.position.as_ref())?;
+    let o = pose.orientation.unwrap_or(pb::Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 });
+    let mut q = vec![0.0; crate::types::G1_JOINTS];
+    let mut dq = vec![0.0; crate::types::G1_JOINTS];
+    let mut seen = [false; crate::types::G1_JOINTS];
+    for (i, j) in r.joints.iter().enumerate() {
+        let idx = cybo_g1::index(&j.name)
+            .ok_or_else(|| invalid(format!("{field}.joints[{i}].name"), format!("unknown joint {:?}", j.name)))?;
+        q[idx] = finite(&format!("{field}.joints[{i}].position"), j.position)?;
+        dq[idx] = finite(&format!("{field}.joints[{i}].velocity"), j.velocity)?;
+        seen[idx] = true;
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(invalid(
+            format!("{field}.joints"),
+            format!("needs all {} G1 joints; {} is missing", crate::types::G1_JOINTS, cybo_g1::JOINT_NAMES[missing]),
+        ));
+    }
+    let mut hands = [HandState::default(); 2];
+    for (i, h) in r.hands.iter().enumerate() {
+        let slot = match pb::HandSide::try_from(h.side) {
+            Ok(pb::HandSide::Left) => 0,
+            Ok(pb::HandSide::Right) => 1,
+            _ => return Err(invalid(format!("{field}.hands[{i}].side"), "must be LEFT or RIGHT")),
+        };
+        hands[slot] = HandState { closure: finite(&format!("{field}.hands[{i}].closure"), h.closure)?, holding: Some(h.has_object) };
+    }
+    let gyro = r.imu.as_ref().and_then(|i| i.gyroscope).map(|g| [g.x, g.y, g.z]).unwrap_or([0.0; 3]);
+    let state = RobotState {
+        stamp,
+        base_position,
+        base_orientation: [o.w, o.x, o.y, o.z],
+        gyro,
+        q,
+        dq,
+        left_hand: hands[0],
+        right_hand: hands[1],
+    };
+    state.validate()?;
+    Ok(state)
+}
+
+fn handle_from_pb(h: &pb::TargetHandle, ws: &pb::WorkspaceState, field: &str) -> Res<TargetHandle> {
+    let yaw = ws
+        .objects
+        .iter()
+        .find(|o| o.r#ref == h.r#ref)
+        .and_then(|o| o.obb.as_ref())
+        .map(|b| yaw_of(b.orientation.as_ref()))
+        .unwrap_or(0.0);
+    let t = TargetHandle {
+        ref_id: h.r#ref.clone(),
+        centroid: vec3(&format!("{field}.centroid"), h.centroid.as_ref())?,
+        extent: vec3(&format!("{field}.extent"), h.extent.as_ref())?,
+        yaw,
+        confidence: h.confidence,
+    };
+    t.validate(field)?;
+    Ok(t)
+}
+
+fn object_handle(o: &pb::ObjectState, field: &str) -> Res<TargetHandle> {
+    let t = TargetHandle {
+        ref_id: o.r#ref.clone(),
+        centroid: vec3(&format!("{field}.centroid"), o.centroid.as_ref())?,
+        extent: vec3(&format!("{field}.extent"), o.extent.as_ref())?,
+        yaw: o.obb.as_ref().map(|b| yaw_of(b.orientation.as_ref())).unwrap_or(0.0),
+        confidence: o.confidence,
+    };
+    t.validate(field)?;
+    Ok(t)
+}
+
+fn normalise(p: &str) -> String {
+    p.split_whitespace().collect::<Vec<_>>().join(" ").to_lowercase()
+}
+
+/// The destination entity of a subtask in the workspace: by ref, else by phrase.
+fn destination_of(st: &cybo_model::Subtask, ws: &pb::WorkspaceState) -> Res<Option<TargetHandle>> {
+    let Some(d) = &st.destination else { return Ok(None) };
+    let phrase = normalise(&d.phrase);
+    let found = ws.objects.iter().enumerate().find(|(_, o)| match &d.r#ref {
+        Some(r) => &o.r#ref == r,
+        None => normalise(&o.phrase) == phrase,
+    });
+    found.map(|(i, o)| object_handle(o, &format!("workspace.objects[{i}]"))).transpose()
+}
+
+/// Every grounded entity but the target as an obstacle box.
+fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>) -> Res<Workspace> {
+    let mut obstacles = Vec::with_capacity(ws.objects.len());
+    for (i, o) in ws.objects.iter().enumerate() {
+        if Some(o.r#ref.as_str()) == target {
+            continue;
+        }
+        let field = format!("workspace.objects[{i}]");
+        let (center, half, yaw) = match &o.obb {
+            Some(b) => (
+                vec3(&format!("{field}.obb.center"), b.center.as_ref())?,
+                vec3(&format!("{field}.obb.half_extents"), b.half_extents.as_ref())?,
+                yaw_of(b.orientation.as_ref()),
+            ),
+            None => {
+                let c = vec3(&format!("{field}.centroid"), o.centroid.as_ref())?;
+                let e = vec3(&format!("{field}.extent"), o.extent.as_ref())?;
+                (c, [e[0] / 2.0, e[1] / 2.0, e[2] / 2.0], 0.0)
+            }
+        };
+        obstacles.push(Obstacle { id: o.r#ref.clone(), center, half_extents: half, yaw });
+    }
+    Ok(Workspace { obstacles })
+}
+
+fn subtask_to_core(st: &cybo_model::Subtask) -> Res<Subtask> {
+    let kind = match st.kind {
+        cybo_model::SubtaskType::Manipulation => SubtaskKind::Manipulation,
+        cybo_model::SubtaskType::Locomotion | cybo_model::SubtaskType::Perception => SubtaskKind::Locomotion,
+    };
+    let manipulation = match (st.kind, st.manipulation.action) {
+        (cybo_model::SubtaskType::Manipulation, Some(a)) => Some(ManipulationSpec {
+            arm: match st.manipulation.arm {
+                Some(cybo_model::Arm::Left) => ArmRequest::Left,
+                Some(cybo_model::Arm::Right) => ArmRequest::Right,
+                Some(cybo_model::Arm::Both) => ArmRequest::Both,
+                None => ArmRequest::Auto,
+            },
+            action: match a {
+                cybo_model::Action::Reach => Action::Reach,
+                // PICK is GRASP then LIFT; the core's GRASP ends lifted clear of the support.
+                cybo_model::Action::Grasp | cybo_model::Action::Pick => Action::Grasp,
+                cybo_model::Action::Lift => Action::Lift,
+                cybo_model::Action::Place => Action::Place,
+                cybo_model::Action::Release => Action::Release,
+                cybo_model::Action::Handover => Action::Handover,
+                cybo_model::Action::Retract => Action::Retract,
+            },
+            use_upper_body_mpc: st.manipulation.use_upper_body_mpc.unwrap_or(true),
+        }),
+        (cybo_model::SubtaskType::Manipulation, None) => {
+            return Err(invalid("subtask.manipulation.action", "required for a MANIPULATION subtask"));
+        }
+        _ => None,
+    };
+    let gait_id = match (st.locomotion.gait_id, st.locomotion.gait) {
+        (Some(id), _) => Some(i64::from(id)),
+        (None, Some(g)) => g.clips().first().map(|c| i64::from(*c)),
+        (None, None) => None,
+    };
+    Ok(Subtask {
+        subtask_id: st.subtask_id,
+        kind,
+        manipulation,
+        locomotion: LocomotionSpec { gait_id, clip: ClipSelection::Canonical, goal: None },
+        timeout_sec: st.timeout_sec,
+    })
+}
+
+fn feedback_from_pb(v: Option<&pb::Verdict>) -> Feedback {
+    let Some(v) = v else { return Feedback::nominal() };
+    let status = match pb::SubtaskStatus::try_from(v.status) {
+        Ok(pb::SubtaskStatus::Done) => VerdictStatus::Done,
+        Ok(pb::SubtaskStatus::Blocked) => VerdictStatus::Blocked,
+        Ok(pb::SubtaskStatus::Failed) => VerdictStatus::Failed,
+        _ => VerdictStatus::InProgress,
+    };
+    let failing = |kind: pb::ConditionKind| v.predicates.iter().any(|p| p.kind == kind as i32 && !p.satisfied && p.measure.is_some());
+    let handed_over = v
+        .predicates
+        .iter()
+        .any(|p| p.holds && p.predicate.as_ref().is_some_and(|k| k.key == "HANDED_OVER"));
+    // A precondition counts as unmet for repositioning only when it is a reach problem.
+    let reach_fails = v.predicates.iter().any(|p| {
+        p.kind == pb::ConditionKind::Precondition as i32
+            && !p.satisfied
+            && p.predicate.as_ref().is_some_and(|k| k.key == "REACHABLE")
+    });
+    Feedback {
+        status,
+        preconditions_met: !reach_fails,
+        safety_ok: !failing(pb::ConditionKind::Invariant),
+        handed_over,
+    }
+}
+
+fn tick_to_pb(out: &TickOutput, state: &RobotState, stamp: Option<pb::Stamp>) -> pb::StepExecutionResponse {
+    let base = pb::BaseCommand {
+        velocity: Some(pb::Twist2 { vx: out.base.velocity.vx, vy: out.base.velocity.vy, wz: out.base.velocity.wz }),
+        gait_id: u32::from(out.base.gait.get()),
+    };
+    let joints = arms_to_trajectory(out, state.stamp);
+    let hands = out
+        .hands
+        .iter()
+        .map(|h| pb::HandCommand {
+            side: match h.side {
+                Side::Left => pb::HandSide::Left,
+                Side::Right => pb::HandSide::Right,
+            } as i32,
+            closure: h.closure.clamp(0.0, 1.0),
+        })
+        .collect();
+    let command = pb::BodyCommand { stamp, base: Some(base), joints, hands, head_pitch: None };
+    let stuck = matches!(
+        out.status,
+        ExecStatus::Failed(_) | ExecStatus::NeedsRecovery(Reason::Unreachable | Reason::NoStance | Reason::NoPath)
+    );
+    let action = out.action.map(|a| format!("{a:?}").to_lowercase()).unwrap_or_else(|| "walk".to_owned());
+    let t = &out.telemetry;
+    let telemetry = vec![
+        pb::Telemetry { name: "tracking_error".into(), value: t.tracking_error, unit: "m".into() },
+        pb::Telemetry { name: "following_error".into(), value: t.following_error, unit: "m".into() },
+        pb::Telemetry { name: "mpc_solve_time".into(), value: t.solve_time, unit: "s".into() },
+        pb::Telemetry { name: "path_remaining".into(), value: t.path_remaining, unit: "m".into() },
+    ];
+    pb::StepExecutionResponse {
+        command: Some(command),
+        phase: format!("{action}/{:?}", out.phase).to_lowercase(),
+        primitive_complete: out.complete,
+        stuck,
+        detail: format!("{:?}", out.status),
+        telemetry,
+    }
+}
+
+/// The arms' stamped setpoints as one joint trajectory (times relative to
+/// the state's stamp); arms are merged point by point.
+fn arms_to_trajectory(out: &TickOutput, now: f64) -> Option<pb::JointTrajectory> {
+    if out.arms.is_empty() {
+        return None;
+    }
+    let mut names: Vec<String> = Vec::new();
+    for a in &out.arms {
+        for &i in &a.joint_indices {
+            if let Some(n) = cybo_g1::JOINT_NAMES.get(i) {
+                names.push((*n).to_owned());
+            }
+        }
+    }
+    let n_points = out.arms.iter().map(|a| a.points.len()).min().unwrap_or(0);
+    let mut points = Vec::with_capacity(n_points);
+    let mut last_t = -1.0;
+    for k in 0..n_points {
+        let t = out.arms[0].points[k].t - now;
+        if t <= last_t {
+            continue;
+        }
+        last_t = t;
+        let mut positions = Vec::with_capacity(names.len());
+        let mut velocities = Vec::with_capacity(names.len());
+        for a in &out.arms {
+            positions.extend_from_slice(&a.points[k].q);
+            velocities.extend_from_slice(&a.points[k].dq);
+        }
+        points.push(pb::JointTrajectoryPoint { time_from_start: t.max(0.0), positions, velocities });
+    }
+    if points.is_empty() {
+        return None;
+    }
+    Some(pb::JointTrajectory { joint_names: names, points, kp: vec![], kd: vec![] })
 }
 
 /// The execution tonic service.
 pub fn service(config: &Config) -> ExecutionServiceServer<Execution> {
     ExecutionServiceServer::new(Execution::new(config))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// Everything this server routes (health and reflection are added by [`run`]).
