@@ -79,6 +79,10 @@ pub fn ephemeral(mut config: Config) -> Config {
     config.supervisor.listen = any;
     config.execution.listen = any;
     config.bridge.listen = any;
+    // `run` and `bench` drive the loop directly; the agent service they also
+    // start keeps nothing on disk.
+    config.agent.store = ":memory:".to_owned();
+    config.agent.episodes_dir = String::new();
     config
 }
 

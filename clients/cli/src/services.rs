@@ -7,12 +7,7 @@ use std::net::SocketAddr;
 use tokio::net::TcpListener;
 
 /// The execution service's gRPC server.
-///
-/// TEMPORARY: `services/execution/src/server.rs` is compiled here by path
-/// until `cybo-execution` declares `pub mod server;` and depends on the
-/// shared crates; then this becomes `pub use cybo_execution::server as execution;`.
-#[path = "../../../services/execution/src/server.rs"]
-pub mod execution;
+pub use cybo_execution::server as execution;
 
 /// One of the six services.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, clap::ValueEnum)]

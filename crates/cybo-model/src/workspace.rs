@@ -150,6 +150,9 @@ pub struct ObjectState {
     pub inconsistent: bool,
     /// Number of 3D points behind the estimate.
     pub support_points: u32,
+    /// Other phrases the same object answered to.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub aliases: Vec<String>,
 }
 
 /// A pairwise relation derived from W_t (see the proto for the fields' meaning).
@@ -423,6 +426,7 @@ pub(crate) fn object_from_pb(o: pb::ObjectState, path: &str, c: &mut Errs) -> Ob
         position_sigma,
         inconsistent: o.inconsistent,
         support_points: o.support_points,
+        aliases: o.aliases,
     }
 }
 
@@ -464,7 +468,9 @@ impl TryFrom<pb::WorkspaceState> for WorkspaceState {
         for (i, r) in w.relations.into_iter().enumerate() {
             let path = format!("relations[{i}]");
             for (field, name) in [("a", &r.a), ("b", &r.b)] {
-                if !objects.iter().any(|o| &o.r#ref == name) {
+                // Hand-object relations name a hand (`left_hand`, `right_hand`).
+                let hand = crate::predicate::HAND_REFS.contains(&name.as_str());
+                if !hand && !objects.iter().any(|o| &o.r#ref == name) {
                     c.push(format!("{path}.{field}"), format!("`{name}` names no object of this state"));
                 }
             }
@@ -580,6 +586,7 @@ impl From<&ObjectState> for pb::ObjectState {
             position_sigma: o.position_sigma,
             inconsistent: o.inconsistent,
             support_points: o.support_points,
+            aliases: o.aliases.clone(),
         }
     }
 }
@@ -677,6 +684,7 @@ pub(crate) mod tests {
                     position_sigma,
                     inconsistent,
                     support_points,
+                    aliases: vec![],
                 }
             })
     }

@@ -106,13 +106,15 @@ impl Clients {
 /// The detection vocabulary of the survey before planning: supports,
 /// containers, people and common household objects. The survey prompts the
 /// segmenter with each phrase (as an open-vocabulary detector would be
-/// prompted) and tells the planner what it found.
+/// prompted) and tells the planner what it found. Specific names come
+/// before general ones (`desk` before `table`): when one object answers
+/// both with the same score, the first phrase names it.
 pub const SURVEY_VOCABULARY: &[&str] = &[
-    "table",
     "desk",
+    "coffee table",
     "counter",
     "shelf",
-    "coffee table",
+    "table",
     "tray",
     "basket",
     "bin",
@@ -161,6 +163,10 @@ pub struct EpisodeOptions {
     pub survey_phrases: Vec<String>,
     /// Head pitches (rad, positive looks down) the survey looks from.
     pub survey_pitches: Vec<f64>,
+    /// Frames grounded at each survey pitch (detections are noisy).
+    pub survey_frames: u32,
+    /// Ticks spent looking for a subtask's target before it counts as not visible.
+    pub acquire_ticks: u32,
     /// Continue an interrupted task instead of planning afresh.
     pub resume: Option<Resume>,
 }
@@ -190,6 +196,8 @@ impl Default for EpisodeOptions {
             reobserve_ticks: 3,
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
             survey_pitches: vec![0.25, 0.55],
+            survey_frames: 3,
+            acquire_ticks: 20,
             resume: None,
         }
     }
@@ -346,20 +354,35 @@ impl Episode<'_> {
                 continue;
             }
             let support = support_of(o, ws);
-            let container = is_container(&o.category);
+            let container = is_container(&o.category) || o.aliases.iter().any(|a| is_container(a));
+            let phrases = std::iter::once(&o.phrase).chain(o.aliases.iter());
             match self.scene.entities.iter_mut().find(|e| e.r#ref == o.r#ref) {
                 Some(e) => {
                     if support.is_some() {
                         e.support = support;
                     }
+                    for p in phrases {
+                        if !e.phrases.contains(p) {
+                            e.phrases.push(p.clone());
+                        }
+                    }
+                    e.container |= container;
                 }
-                None => self.scene.entities.push(pb::SceneEntity {
-                    r#ref: o.r#ref.clone(),
-                    category: o.category.clone(),
-                    phrases: vec![o.phrase.clone()],
-                    support,
-                    container,
-                }),
+                None => {
+                    let mut list: Vec<String> = Vec::new();
+                    for p in phrases {
+                        if !list.contains(p) {
+                            list.push(p.clone());
+                        }
+                    }
+                    self.scene.entities.push(pb::SceneEntity {
+                        r#ref: o.r#ref.clone(),
+                        category: o.category.clone(),
+                        phrases: list,
+                        support,
+                        container,
+                    })
+                }
             }
         }
     }
@@ -377,8 +400,18 @@ impl Episode<'_> {
         Ok(resp)
     }
 
-    /// A command that keeps the body still (base stopped, arms held).
-    async fn hold_command(&mut self, reason: &str) -> Result<pb::BodyCommand, EpisodeError> {
+    /// A command that keeps the body still during a subtask: the base
+    /// stops; arm, hand and head targets are left as they are (the body
+    /// holds its last setpoints). The subtask stays begun in execution.
+    async fn hold_command(&mut self, _reason: &str) -> Result<pb::BodyCommand, EpisodeError> {
+        Ok(pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2::default()), gait_id: 0 }),
+            ..Default::default()
+        })
+    }
+
+    /// Ends whatever execution is doing and brings the body to rest.
+    async fn halt_command(&mut self, reason: &str) -> Result<pb::BodyCommand, EpisodeError> {
         let resp = self
             .clients
             .execution
@@ -433,11 +466,18 @@ impl Episode<'_> {
             .collect();
         let pitches = self.opts.survey_pitches.clone();
         for pitch in pitches {
-            let obs = self.look(pitch).await?;
+            let mut obs = self.look(pitch).await?;
             if self.last_image.is_none() {
                 self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
             }
-            self.ground(&obs, &queries).await?;
+            for frame in 0..self.opts.survey_frames.max(1) {
+                if frame > 0 {
+                    let cmd = self.hold_command("survey").await?;
+                    self.step_body(cmd).await?;
+                    obs = self.observe().await?;
+                }
+                self.ground(&obs, &queries).await?;
+            }
         }
         self.look(home).await?;
         Ok(())
@@ -497,8 +537,49 @@ impl Episode<'_> {
             .await
             .map_err(upstream("supervisor", "Reset"))?;
 
-        let obs = self.observe().await?;
-        let g = self.ground(&obs, &queries).await?;
+        let mut obs = self.observe().await?;
+        let mut g = self.ground(&obs, &queries).await?;
+        // A subtask with a target needs it grounded before execution can
+        // begin: look for it (head sweep, holding still) for a while.
+        let needs_handle = st.kind != SubtaskType::Perception;
+        let mut looked = 0usize;
+        while needs_handle && g.target.is_none() {
+            let pitches = &self.opts.survey_pitches;
+            if looked >= self.opts.acquire_ticks as usize || pitches.is_empty() {
+                self.report.recoveries += 1;
+                let v = pb::Verdict {
+                    subtask_id: st.subtask_id,
+                    status: pb::SubtaskStatus::Blocked as i32,
+                    reason: format!("the target {:?} is not in view", st.target.phrase),
+                    predicates: vec![pb::PredicateResult {
+                        path: "target".to_owned(),
+                        kind: pb::ConditionKind::Precondition as i32,
+                        predicate: Some(pb::Predicate {
+                            key: "VISIBLE".to_owned(),
+                            args: vec![pb::PredicateArg {
+                                role: "object".to_owned(),
+                                r#ref: st.target.r#ref.clone().unwrap_or_default(),
+                            }],
+                            op: pb::Op::Eq as i32,
+                            value: Some(pb::PredicateValue { kind: Some(pb::predicate_value::Kind::BoolValue(true)) }),
+                            stable_frames: 1,
+                            categories: vec![],
+                        }),
+                        measure: Some(0.0),
+                        ..Default::default()
+                    }],
+                    ..Default::default()
+                };
+                return Ok(SubtaskEnd::Failed(Box::new(feedback_from(&wire, &v))));
+            }
+            let pitch = pitches[looked % pitches.len()];
+            looked += 1;
+            let mut cmd = self.hold_command("look for the target").await?;
+            cmd.head_pitch = Some(pitch);
+            self.step_body(cmd).await?;
+            obs = self.observe().await?;
+            g = self.ground(&obs, &queries).await?;
+        }
         self.clients
             .execution
             .begin(pb::BeginRequest {
@@ -514,8 +595,6 @@ impl Episode<'_> {
         let mut uncertain_ticks = 0u32;
         let mut last_status = pb::SubtaskStatus::Unspecified;
         let mut last_failing: Vec<String> = Vec::new();
-        let mut obs = obs;
-        let mut g = g;
         let mut first = true;
         loop {
             if self.cancel.cancelled() {
@@ -568,7 +647,10 @@ impl Episode<'_> {
                     }
                     _ => {}
                 }
-                if v.uncertain && v.reobserve {
+                // Re-observe (hold still for a better look) while uncertain,
+                // during manipulation; a walk goes on with the tracked
+                // estimate (the supervisor still will not declare done).
+                if v.uncertain && v.reobserve && st.kind == SubtaskType::Manipulation {
                     uncertain_ticks += 1;
                     if uncertain_ticks >= self.opts.reground_after_uncertain {
                         self.report.recoveries += 1;
@@ -724,6 +806,21 @@ impl Episode<'_> {
     async fn initial_plan(&mut self, instruction: &str) -> Result<Plan, EpisodeError> {
         self.emit(pb::TaskEventKind::State, "planning", |e| e.state = pb::TaskState::Planning as i32);
         self.survey().await?;
+        let seen: Vec<String> = self
+            .scene
+            .entities
+            .iter()
+            .map(|e| match &e.support {
+                Some(s) => format!("{} (on {s})", e.r#ref),
+                None => e.r#ref.clone(),
+            })
+            .collect();
+        let msg = if seen.is_empty() {
+            "survey: nothing recognised".to_owned()
+        } else {
+            format!("survey: {}", seen.join(", "))
+        };
+        self.emit(pb::TaskEventKind::Log, msg, |_| {});
         let resp = self
             .clients
             .planner
@@ -853,7 +950,7 @@ pub async fn run_episode(
     };
     let result = ep.run(instruction).await;
     // Whatever happened, leave the body at rest.
-    if let Ok(cmd) = ep.hold_command("task ended").await {
+    if let Ok(cmd) = ep.halt_command("task ended").await {
         let _ = ep.step_body(cmd).await;
     }
     result?;

@@ -151,12 +151,12 @@ impl Execution {
         }
         if !sessions.contains_key(&req.session_id) {
             let executor = Executor::new(self.cfg.clone())?;
-            sessions.insert(
-                req.session_id.clone(),
-                Session { executor, job: None, subtask: None, last_state: None, used },
-            );
+            sessions
+                .insert(req.session_id.clone(), Session { executor, job: None, subtask: None, last_state: None, used });
         }
-        let session = sessions.get_mut(&req.session_id).ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        let session = sessions
+            .get_mut(&req.session_id)
+            .ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
         session.used = used;
         session.last_state = Some(state.clone());
         if subtask.kind == cybo_model::SubtaskType::Perception {
@@ -179,7 +179,8 @@ impl Execution {
             Some(m) if core.kind == SubtaskKind::Manipulation => format!("{:?}", m.action).to_lowercase(),
             _ => "walk".to_owned(),
         };
-        let primitive = if info.approach && core.kind == SubtaskKind::Manipulation { format!("approach+{what}") } else { what };
+        let primitive =
+            if info.approach && core.kind == SubtaskKind::Manipulation { format!("approach+{what}") } else { what };
         Ok(pb::BeginResponse { primitive })
     }
 
@@ -188,17 +189,19 @@ impl Execution {
         let state = robot_from_pb(robot, "robot")?;
         let ws = req.workspace.unwrap_or_default();
         let mut sessions = self.lock();
-        let session =
-            sessions.get_mut(&req.session_id).ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        let session = sessions
+            .get_mut(&req.session_id)
+            .ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
         session.last_state = Some(state.clone());
-        let subtask = session.subtask.clone().ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
+        let subtask =
+            session.subtask.clone().ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
         match &session.job {
             Some(Job::Search { r#ref, phrase }) => {
-                let found = ws
-                    .objects
-                    .iter()
-                    .any(|o| o.visible && o.confidence > 0.5 && ((!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase));
-                let done_by_supervisor = req.verdict.as_ref().is_some_and(|v| v.status == pb::SubtaskStatus::Done as i32);
+                let found = ws.objects.iter().any(|o| {
+                    o.visible && o.confidence > 0.5 && ((!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase)
+                });
+                let done_by_supervisor =
+                    req.verdict.as_ref().is_some_and(|v| v.status == pb::SubtaskStatus::Done as i32);
                 let complete = found || done_by_supervisor;
                 let wz = if complete { 0.0 } else { SEARCH_YAW_RATE };
                 let command = pb::BodyCommand {
@@ -228,7 +231,15 @@ impl Execution {
                     destination: destination.as_ref(),
                     feedback,
                 })?;
-                Ok(tick_to_pb(&out, &state, robot.stamp))
+                let mut resp = tick_to_pb(&out, &state, robot.stamp);
+                // Gaze: keep the object of interest in view (the target, or
+                // the destination while holding something).
+                let holding = state.left_hand.holding == Some(true) || state.right_hand.holding == Some(true);
+                let look_at = if holding { destination.as_ref().or(target.as_ref()) } else { target.as_ref() };
+                if let (Some(c), Some(t)) = (resp.command.as_mut(), look_at) {
+                    c.head_pitch = gaze_pitch(&state, &t.center());
+                }
+                Ok(resp)
             }
             None => Err(ExecutionServiceError::NoSession(req.session_id.clone())),
         }
@@ -326,7 +337,10 @@ pub fn robot_from_pb(r: &pb::RobotState, field: &str) -> Res<RobotState> {
             Ok(pb::HandSide::Right) => 1,
             _ => return Err(invalid(format!("{field}.hands[{i}].side"), "must be LEFT or RIGHT")),
         };
-        hands[slot] = HandState { closure: finite(&format!("{field}.hands[{i}].closure"), h.closure)?, holding: Some(h.has_object) };
+        hands[slot] = HandState {
+            closure: finite(&format!("{field}.hands[{i}].closure"), h.closure)?,
+            holding: Some(h.has_object),
+        };
     }
     let gyro = r.imu.as_ref().and_then(|i| i.gyroscope).map(|g| [g.x, g.y, g.z]).unwrap_or([0.0; 3]);
     let state = RobotState {
@@ -458,6 +472,20 @@ fn subtask_to_core(st: &cybo_model::Subtask) -> Res<Subtask> {
     })
 }
 
+/// Head pitch range the gaze uses, rad (positive looks down).
+pub const GAZE_PITCH_RANGE: (f64, f64) = (-0.3, 1.3);
+
+/// The head pitch (depression of the optical axis, rad) that looks at
+/// `point` from the current camera position; `None` when the camera pose is
+/// unknown.
+pub fn gaze_pitch(state: &RobotState, point: &nalgebra::Vector3<f64>) -> Option<f64> {
+    let cam = cybo_g1::camera_in_pelvis(&state.q).ok()?;
+    let cam_world = state.pelvis() * cam;
+    let d = point - cam_world.translation.vector;
+    let horizontal = d.x.hypot(d.y).max(0.05);
+    Some((-d.z).atan2(horizontal).clamp(GAZE_PITCH_RANGE.0, GAZE_PITCH_RANGE.1))
+}
+
 fn feedback_from_pb(v: Option<&pb::Verdict>) -> Feedback {
     let Some(v) = v else { return Feedback::nominal() };
     let status = match pb::SubtaskStatus::try_from(v.status) {
@@ -466,23 +494,18 @@ fn feedback_from_pb(v: Option<&pb::Verdict>) -> Feedback {
         Ok(pb::SubtaskStatus::Failed) => VerdictStatus::Failed,
         _ => VerdictStatus::InProgress,
     };
-    let failing = |kind: pb::ConditionKind| v.predicates.iter().any(|p| p.kind == kind as i32 && !p.satisfied && p.measure.is_some());
-    let handed_over = v
-        .predicates
-        .iter()
-        .any(|p| p.holds && p.predicate.as_ref().is_some_and(|k| k.key == "HANDED_OVER"));
+    let failing = |kind: pb::ConditionKind| {
+        v.predicates.iter().any(|p| p.kind == kind as i32 && !p.satisfied && p.measure.is_some())
+    };
+    let handed_over =
+        v.predicates.iter().any(|p| p.holds && p.predicate.as_ref().is_some_and(|k| k.key == "HANDED_OVER"));
     // A precondition counts as unmet for repositioning only when it is a reach problem.
     let reach_fails = v.predicates.iter().any(|p| {
         p.kind == pb::ConditionKind::Precondition as i32
             && !p.satisfied
             && p.predicate.as_ref().is_some_and(|k| k.key == "REACHABLE")
     });
-    Feedback {
-        status,
-        preconditions_met: !reach_fails,
-        safety_ok: !failing(pb::ConditionKind::Invariant),
-        handed_over,
-    }
+    Feedback { status, preconditions_met: !reach_fails, safety_ok: !failing(pb::ConditionKind::Invariant), handed_over }
 }
 
 fn tick_to_pb(out: &TickOutput, state: &RobotState, stamp: Option<pb::Stamp>) -> pb::StepExecutionResponse {

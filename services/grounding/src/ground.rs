@@ -74,6 +74,10 @@ struct EntitySpec {
     attributes: Vec<String>,
     relations: Vec<(RelKind, Option<usize>)>,
     role: pb::EntityRole,
+    /// Survey query: every matching instance becomes its own entity.
+    all_instances: bool,
+    /// A survey instance: only this candidate of the phrase may be chosen.
+    only: Option<usize>,
 }
 
 impl EntitySpec {
@@ -151,6 +155,8 @@ fn parse_queries(queries: &[pb::EntityQuery]) -> Result<Vec<EntitySpec>, FieldEr
             attributes: q.attributes.iter().map(|a| a.trim().to_lowercase()).filter(|a| !a.is_empty()).collect(),
             relations: Vec::new(),
             role,
+            all_instances: q.all_instances,
+            only: None,
         });
     }
     for (i, q) in queries.iter().enumerate() {
@@ -180,6 +186,8 @@ fn parse_queries(queries: &[pb::EntityQuery]) -> Result<Vec<EntitySpec>, FieldEr
                         attributes: Vec::new(),
                         relations: Vec::new(),
                         role: pb::EntityRole::Relation,
+                        all_instances: false,
+                        only: None,
                     });
                     specs.len() - 1
                 }
@@ -199,6 +207,10 @@ struct Session {
     next_track: u64,
     next_internal: u64,
     last_used: u64,
+    /// Survey names handed out per phrase stem.
+    survey_counts: BTreeMap<String, u32>,
+    /// Other phrases each named object answered to.
+    aliases: BTreeMap<String, Vec<String>>,
 }
 
 impl Session {
@@ -366,6 +378,13 @@ impl Grounder {
         phrases: &[String],
         lifted: &[Vec<LiftedCandidate>],
     ) -> pb::GroundResponse {
+        let expanded;
+        let specs = if specs.iter().any(|s| s.all_instances) {
+            expanded = expand_survey(session, specs, phrases, lifted);
+            &expanded[..]
+        } else {
+            specs
+        };
         let keys: Vec<(String, bool)> = specs.iter().map(|s| session.key_of(s)).collect();
         let sel = &self.settings.selection;
         let trk = &self.settings.tracking;
@@ -401,6 +420,9 @@ impl Grounder {
             let track = session.tracks.get(&keys[i].0);
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in cands.iter().enumerate() {
+                if spec.only.is_some_and(|only| only != k) {
+                    continue;
+                }
                 let sem = c.lifted.score * attrs[k];
                 let rel = if spec.relations.is_empty() {
                     1.0
@@ -516,6 +538,7 @@ impl Grounder {
                 position_sigma: t.position_sigma(),
                 inconsistent: t.inconsistent,
                 support_points: t.last.lifted.support_points as u32,
+                aliases: session.aliases.get(key).cloned().unwrap_or_default(),
             });
             let major = est.obb.rotation * Vector3::x();
             boxes.push((key.clone(), est.aabb, t.x, major));
@@ -597,6 +620,134 @@ fn axis_angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
 
 /// The track's estimate as a lift: the last box moved to the filtered
 /// centroid, with the averaged extents.
+/// Survey naming: how close (m) a candidate's centroid must be to a known
+/// track of the same phrase to be taken for it.
+const SURVEY_SAME_OBJECT_M: f64 = 0.2;
+/// Survey detections at least this confident are taken first.
+const SURVEY_STRONG_SCORE: f64 = 0.8;
+/// Survey detections below this score name no new object.
+const SURVEY_MIN_SCORE: f64 = 0.5;
+/// Boxes overlapping this much (IoU) are one object, whatever the phrase.
+const SURVEY_SAME_BOX_IOU: f64 = 0.25;
+/// Centroids this close (m) are one object, whatever the phrase.
+const SURVEY_SAME_CENTROID_M: f64 = 0.06;
+
+fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
+    let lo = a.min.sup(&b.min);
+    let hi = a.max.inf(&b.max);
+    let d = (hi - lo).map(|x| x.max(0.0));
+    let inter = d.x * d.y * d.z;
+    let vol = |x: &Aabb| {
+        let e = x.max - x.min;
+        e.x.max(0.0) * e.y.max(0.0) * e.z.max(0.0)
+    };
+    let union = vol(a) + vol(b) - inter;
+    if union <= 0.0 { 0.0 } else { inter / union }
+}
+
+/// Replaces every survey query (`all_instances`) by one entity per
+/// instance found, each named by a groundable reference `<phrase>_<n>`
+/// (`cup_1`, `coffee_table_1`) that the planner can use and later queries
+/// bind to.
+///
+/// One physical object often answers several prompts (an alias, a
+/// lookalike): candidates are taken in order of segmentation score, and one
+/// whose box overlaps an object already named (in this frame or by a
+/// track) is the same object — it keeps that name if its phrase is the
+/// same, and is dropped otherwise. So looking again from another pitch, or
+/// prompting "cup" and "mug", does not duplicate objects.
+fn expand_survey(
+    session: &mut Session,
+    specs: &[EntitySpec],
+    phrases: &[String],
+    lifted: &[Vec<LiftedCandidate>],
+) -> Vec<EntitySpec> {
+    // Non-survey entities keep their indices (relations refer to them); a
+    // survey entity becomes its best instance in place (or one that can
+    // match nothing), and further instances are appended.
+    let mut out: Vec<EntitySpec> = specs.to_vec();
+    let mut cands: Vec<(usize, usize, f64)> = Vec::new();
+    for (i, spec) in specs.iter().enumerate() {
+        if !spec.all_instances {
+            continue;
+        }
+        out[i].all_instances = false;
+        out[i].only = Some(usize::MAX);
+        let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
+        for (k, c) in lifted[pi].iter().enumerate() {
+            cands.push((i, k, c.lifted.score));
+        }
+    }
+    // Confident detections first, in the order the phrases were asked
+    // (callers put specific names before general ones), then the plain
+    // ones; weak ones (lookalikes, ghosts) are not taken for new objects.
+    let tier = |score: f64| if score >= SURVEY_STRONG_SCORE { 0 } else { 1 };
+    cands.retain(|c| c.2 >= SURVEY_MIN_SCORE);
+    cands.sort_by(|a, b| tier(a.2).cmp(&tier(b.2)).then(a.0.cmp(&b.0)).then(b.2.total_cmp(&a.2)));
+    let same_place = |a: &Lifted, b: &Lifted| {
+        aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
+    };
+    let mut named: Vec<(String, Lifted)> = Vec::new();
+    let mut placed_in_spec = vec![false; specs.len()];
+    for (i, k, _) in cands {
+        let spec = &specs[i];
+        let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
+        let c = &lifted[pi][k].lifted;
+        if let Some((n, _)) = named.iter().find(|(_, l)| same_place(l, c)) {
+            add_alias(&mut session.aliases, n, &spec.phrase);
+            continue;
+        }
+        let known = session.tracks.iter().find(|(_, t)| same_place(&track_estimate(t), c));
+        let name = match known {
+            Some((key, _)) if phrase_from_ref(key).is_some_and(|p| p == spec.phrase) => key.clone(),
+            Some((key, _)) => {
+                let key = key.clone();
+                add_alias(&mut session.aliases, &key, &spec.phrase);
+                continue;
+            }
+            None => {
+                let near = session.tracks.iter().find(|(key, t)| {
+                    phrase_from_ref(key).is_some_and(|p| p == spec.phrase)
+                        && (track_estimate(t).centroid - c.centroid).norm() <= SURVEY_SAME_OBJECT_M
+                        && !named.iter().any(|(n, _)| n == *key)
+                });
+                match near {
+                    Some((key, _)) => key.clone(),
+                    None => {
+                        let stem = spec.phrase.replace(' ', "_");
+                        let n = session.survey_counts.entry(stem.clone()).or_insert(0);
+                        *n += 1;
+                        format!("{stem}_{n}")
+                    }
+                }
+            }
+        };
+        tracing::debug!(phrase = %spec.phrase, score = c.score, name = %name, "survey instance");
+        named.push((name.clone(), c.clone()));
+        let mut one = spec.clone();
+        one.plan_ref = Some(name);
+        one.all_instances = false;
+        one.only = Some(k);
+        if placed_in_spec[i] {
+            out.push(one);
+        } else {
+            out[i] = one;
+            placed_in_spec[i] = true;
+        }
+    }
+    out
+}
+
+fn add_alias(aliases: &mut BTreeMap<String, Vec<String>>, name: &str, phrase: &str) {
+    if phrase_from_ref(name).is_some_and(|p| p == phrase) {
+        return;
+    }
+    let list = aliases.entry(name.to_owned()).or_default();
+    if !list.iter().any(|p| p == phrase) {
+        list.push(phrase.to_owned());
+    }
+}
+
 fn track_estimate(t: &Track) -> Lifted {
     let mut l = t.last.lifted.clone();
     l.obb = Obb::new(t.x, t.half_extents, l.obb.rotation);

@@ -72,8 +72,16 @@ impl PlannerService for Fake {
 
 #[tonic::async_trait]
 impl GroundingService for Fake {
-    async fn ground(&self, _r: Request<pb::GroundRequest>) -> R<pb::GroundResponse> {
-        Ok(Response::new(pb::GroundResponse::default()))
+    async fn ground(&self, r: Request<pb::GroundRequest>) -> R<pb::GroundResponse> {
+        // Every entity is "found" at a fixed place, so the loop keeps ticking.
+        let target = r.into_inner().queries.first().map(|q| pb::TargetHandle {
+            r#ref: q.r#ref.clone(),
+            centroid: Some(pb::Vec3 { x: 1.0, y: 0.0, z: 0.8 }),
+            extent: Some(pb::Vec3 { x: 0.05, y: 0.05, z: 0.1 }),
+            confidence: 0.9,
+            ..Default::default()
+        });
+        Ok(Response::new(pb::GroundResponse { target, ..Default::default() }))
     }
     async fn reset(&self, _r: Request<pb::ResetGroundingRequest>) -> R<pb::ResetGroundingResponse> {
         Ok(Response::new(pb::ResetGroundingResponse::default()))

@@ -11,6 +11,7 @@ mod agent_store;
 mod bridge;
 mod execution;
 mod grounding;
+mod grounding_logic;
 mod planner;
 mod planner_logic;
 mod runtime;
