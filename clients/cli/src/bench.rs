@@ -296,7 +296,7 @@ fn progress(done: usize, total: usize, all: &[(usize, EpisodeResult)], started: 
     let ok = all.iter().filter(|(_, r)| r.success).count();
     let errors = all.iter().filter(|(_, r)| r.error.is_some()).count();
     let width = 30;
-    let filled = if total == 0 { width } else { done * width / total };
+    let filled = (done * width).checked_div(total).unwrap_or(width);
     let elapsed = started.elapsed().as_secs_f64();
     let eta = if done == 0 { 0.0 } else { elapsed / done as f64 * (total - done) as f64 };
     let bar: String = "#".repeat(filled) + &"-".repeat(width - filled);

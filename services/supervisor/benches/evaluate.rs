@@ -29,6 +29,7 @@ fn object(r: &str, min: [f64; 3], max: [f64; 3]) -> ObjectState {
         position_sigma: 0.003,
         inconsistent: false,
         support_points: 400,
+        aliases: vec![],
     }
 }
 

@@ -27,6 +27,7 @@ pub(crate) fn object(r: &str, min: [f64; 3], max: [f64; 3]) -> ObjectState {
         position_sigma: 0.0,
         inconsistent: false,
         support_points: 500,
+        aliases: vec![],
     }
 }
 
