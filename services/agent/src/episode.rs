@@ -192,7 +192,7 @@ impl Default for EpisodeOptions {
             tick_sec: 0.1,
             max_replans: 3,
             max_task_sec: 900.0,
-            reground_after_uncertain: 10,
+            reground_after_uncertain: 30,
             reobserve_ticks: 3,
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
             survey_pitches: vec![0.25, 0.55],
@@ -289,6 +289,7 @@ struct Episode<'a> {
     revision: u32,
     scene: pb::SceneSummary,
     last_image: Option<pb::Image>,
+    last_collision: bool,
 }
 
 impl Episode<'_> {
@@ -397,6 +398,17 @@ impl Episode<'_> {
             .into_inner();
         self.report.ticks += 1;
         self.now_sec = stamp_sec(resp.stamp.as_ref()).max(self.now_sec);
+        for e in &resp.events {
+            // Contacts and grasps are worth a line; collisions repeat while
+            // pushing, so only the first of a run is reported.
+            let kind = pb::BodyEventKind::try_from(e.kind).unwrap_or(pb::BodyEventKind::Unspecified);
+            if kind == pb::BodyEventKind::Collision && self.last_collision {
+                continue;
+            }
+            let msg = format!("body: {}", e.detail);
+            self.emit(pb::TaskEventKind::Log, msg, |_| {});
+        }
+        self.last_collision = resp.events.iter().any(|e| e.kind == pb::BodyEventKind::Collision as i32);
         Ok(resp)
     }
 
@@ -596,6 +608,7 @@ impl Episode<'_> {
         let mut last_status = pb::SubtaskStatus::Unspecified;
         let mut last_failing: Vec<String> = Vec::new();
         let mut first = true;
+        let mut last_phase = String::new();
         loop {
             if self.cancel.cancelled() {
                 return Ok(SubtaskEnd::Cancelled);
@@ -647,10 +660,11 @@ impl Episode<'_> {
                     }
                     _ => {}
                 }
-                // Re-observe (hold still for a better look) while uncertain,
-                // during manipulation; a walk goes on with the tracked
-                // estimate (the supervisor still will not declare done).
-                if v.uncertain && v.reobserve && st.kind == SubtaskType::Manipulation {
+                // Uncertain: pause briefly for a better look (re-observe),
+                // then go on with the tracked estimates (the supervisor will
+                // not declare done while uncertain); after a long run of
+                // uncertain frames, re-ground the subtask's entities.
+                if v.uncertain && v.reobserve {
                     uncertain_ticks += 1;
                     if uncertain_ticks >= self.opts.reground_after_uncertain {
                         self.report.recoveries += 1;
@@ -663,12 +677,16 @@ impl Episode<'_> {
                         self.reground(refs).await?;
                         uncertain_ticks = 0;
                     }
-                    let cmd = self.hold_command("re-observe").await?;
-                    self.step_body(cmd).await?;
-                    continue;
+                    if uncertain_ticks <= self.opts.reobserve_ticks && st.kind == SubtaskType::Manipulation {
+                        let cmd = self.hold_command("re-observe").await?;
+                        self.step_body(cmd).await?;
+                        continue;
+                    }
+                    Some(v)
+                } else {
+                    uncertain_ticks = 0;
+                    Some(v)
                 }
-                uncertain_ticks = 0;
-                Some(v)
             };
             let step = self
                 .clients
@@ -684,6 +702,11 @@ impl Episode<'_> {
                 .await
                 .map_err(upstream("execution", "Step"))?
                 .into_inner();
+            if step.phase != last_phase {
+                let msg = format!("execution: {} ({})", step.phase, step.detail);
+                self.emit(pb::TaskEventKind::Log, msg, |_| {});
+                last_phase = step.phase.clone();
+            }
             if self.opts.no_supervisor {
                 if step.primitive_complete {
                     return Ok(SubtaskEnd::Done);
@@ -947,6 +970,7 @@ pub async fn run_episode(
         revision: 0,
         scene: pb::SceneSummary::default(),
         last_image: None,
+        last_collision: false,
     };
     let result = ep.run(instruction).await;
     // Whatever happened, leave the body at rest.
