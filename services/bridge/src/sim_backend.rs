@@ -581,4 +581,42 @@ mod tests {
         let bad = b.step(&pb::StepBodyRequest { command: Some(pb::BodyCommand::default()), dt: 0.0 });
         assert_eq!(bad.map_err(field).err().as_deref(), Some("dt"));
     }
+
+    #[tokio::test]
+    async fn realtime_watchdog_stops_the_base_without_fresh_commands() {
+        let settings = SimSettings { realtime: true, rate_hz: 50.0, watchdog: Duration::from_millis(100) };
+        let b = SimBackend::new(settings);
+        if let Err(e) = b.reset(&pb::ResetBodyRequest { scene: "fetch-bottle".into(), seed: 2 }) {
+            panic!("reset: {e}");
+        }
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let task = tokio::spawn(b.clone().realtime_loop(stop.clone()));
+        let x = |b: &SimBackend| {
+            b.observe(&pb::ObserveRequest { state_only: true })
+                .ok()
+                .and_then(|o| o.robot)
+                .and_then(|r| r.base_pose)
+                .and_then(|p| p.position)
+                .map(|p| (p.x, p.y))
+                .unwrap_or_default()
+        };
+        let start = x(&b);
+        let walk = pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx: 0.4, vy: 0.0, wz: 0.0 }), gait_id: 0 }),
+            ..Default::default()
+        };
+        // One command, never refreshed: the body moves, then the watchdog
+        // stands it still.
+        assert!(b.step(&pb::StepBodyRequest { command: Some(walk), dt: 0.0 }).is_ok());
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let a = x(&b);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let c = x(&b);
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = task.await;
+        let moved = (a.0 - start.0).hypot(a.1 - start.1);
+        let drift = (c.0 - a.0).hypot(c.1 - a.1);
+        assert!(moved > 0.005, "the command moved the base: {moved} m");
+        assert!(drift < 0.005, "the watchdog stopped it: {drift} m in 0.3 s");
+    }
 }
