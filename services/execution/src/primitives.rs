@@ -119,6 +119,11 @@ pub struct Scene<'a> {
     pub holding: bool,
 }
 
+/// How close (m) the grasp frame must come to the grasp point before the
+/// hand closes: a hand closes around an object from a few centimetres off
+/// its centre (the simulated hand's grasp tolerance is 4 cm to the surface).
+pub const GRASP_APPROACH_TOLERANCE: f64 = 0.03;
+
 /// Grasp point and approach direction of `scene.target`.
 pub fn grasp_point(scene: &Scene<'_>) -> (Vector3<f64>, Vector3<f64>) {
     let c = scene.target.center();
@@ -143,7 +148,7 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
         });
         v.push(Stage {
             phase: Phase::GraspApproach,
-            goal: Goal::HandTo { position: g, tolerance: 0.015 },
+            goal: Goal::HandTo { position: g, tolerance: GRASP_APPROACH_TOLERANCE },
             closure: 0.0,
         });
         v.push(Stage { phase: Phase::Close, goal: Goal::Hand { closure: 1.0, duration: 0.5 }, closure: 1.0 });
