@@ -191,7 +191,7 @@ impl Default for EpisodeOptions {
             seed: 0,
             tick_sec: 0.1,
             max_replans: 3,
-            max_task_sec: 900.0,
+            max_task_sec: 600.0,
             reground_after_uncertain: 30,
             reobserve_ticks: 3,
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
