@@ -96,3 +96,60 @@ mod tests {
         Ok(())
     }
 }
+
+/// Why a single-service binary stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum BinaryError {
+    /// The command line is wrong.
+    #[error("{0}")]
+    Args(#[from] ArgsError),
+    /// The configuration does not load.
+    #[error(transparent)]
+    Config(#[from] crate::ConfigError),
+    /// Logging could not be set up.
+    #[error(transparent)]
+    Telemetry(#[from] crate::telemetry::TelemetryError),
+    /// The listen address could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        /// The address.
+        addr: SocketAddr,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The server failed.
+    #[error(transparent)]
+    Serve(#[from] crate::ServeError),
+}
+
+/// The shutdown future a binary hands its server (SIGTERM/SIGINT).
+pub type ShutdownFuture = std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>>;
+
+/// The whole `main` of a single-service binary: parse `--config`/`--listen`
+/// (printing `--help`), load the configuration from the file and the
+/// process environment, set up logging, bind the service's address
+/// (`listen(&config)` unless `--listen`), and run until SIGTERM/SIGINT.
+pub async fn serve_binary<F, Fut>(
+    bin: &str,
+    about: &str,
+    listen: impl FnOnce(&crate::Config) -> SocketAddr,
+    run: F,
+) -> Result<(), BinaryError>
+where
+    F: FnOnce(crate::Config, tokio::net::TcpListener, ShutdownFuture) -> Fut,
+    Fut: std::future::Future<Output = Result<(), crate::ServeError>>,
+{
+    let args = match parse(bin, about, std::env::args().skip(1))? {
+        Invocation::Help(text) => {
+            println!("{text}");
+            return Ok(());
+        }
+        Invocation::Run(args) => args,
+    };
+    let config = crate::Config::load(args.config.as_deref(), &crate::config::process_env())?;
+    crate::init_tracing(&config.log)?;
+    let addr = args.listen.unwrap_or_else(|| listen(&config));
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| BinaryError::Bind { addr, source })?;
+    run(config, listener, Box::pin(crate::shutdown::signal())).await?;
+    Ok(())
+}

@@ -1,23 +1,13 @@
 //! `cybo-bridge`: the bridge service on its own.
 
-use anyhow::Context;
-use cybo_runtime::args::{self, Invocation};
-use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    let about = "The Cybo-Waiter bridge service (gRPC cybo.v1.BridgeService).";
-    let args = match args::parse("cybo-bridge", about, std::env::args().skip(1))? {
-        Invocation::Help(text) => {
-            println!("{text}");
-            return Ok(());
-        }
-        Invocation::Run(args) => args,
-    };
-    let config = Config::load(args.config.as_deref(), &process_env())?;
-    init_tracing(&config.log)?;
-    let addr = args.listen.unwrap_or(config.bridge.listen);
-    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
-    cybo_bridge::run(config, listener, shutdown::signal()).await?;
+    cybo_runtime::args::serve_binary(
+        "cybo-bridge",
+        "The Cybo-Waiter bridge service (gRPC cybo.v1.BridgeService).",
+        |c| c.bridge.listen,
+        cybo_bridge::run,
+    )
+    .await?;
     Ok(())
 }
