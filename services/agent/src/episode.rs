@@ -326,9 +326,11 @@ impl Episode<'_> {
         Ok(obs)
     }
 
+    /// Grounds `obs`. The RGB-D frame moves into the request (it is not
+    /// copied); the stamp and robot state stay in `obs` for the tick.
     async fn ground(
         &mut self,
-        obs: &pb::Observation,
+        obs: &mut pb::Observation,
         queries: &[pb::EntityQuery],
     ) -> Result<pb::GroundResponse, EpisodeError> {
         let resp = self
@@ -336,7 +338,11 @@ impl Episode<'_> {
             .grounding
             .ground(pb::GroundRequest {
                 session_id: self.task_id.clone(),
-                observation: Some(obs.clone()),
+                observation: Some(pb::Observation {
+                    stamp: obs.stamp,
+                    frame: obs.frame.take(),
+                    robot: obs.robot.clone(),
+                }),
                 queries: queries.to_vec(),
             })
             .await
@@ -488,7 +494,7 @@ impl Episode<'_> {
                     self.step_body(cmd).await?;
                     obs = self.observe().await?;
                 }
-                self.ground(&obs, &queries).await?;
+                self.ground(&mut obs, &queries).await?;
             }
         }
         self.look(home).await?;
@@ -550,7 +556,7 @@ impl Episode<'_> {
             .map_err(upstream("supervisor", "Reset"))?;
 
         let mut obs = self.observe().await?;
-        let mut g = self.ground(&obs, &queries).await?;
+        let mut g = self.ground(&mut obs, &queries).await?;
         // A subtask with a target needs it grounded before execution can
         // begin: look for it (head sweep, holding still) for a while.
         let needs_handle = st.kind != SubtaskType::Perception;
@@ -590,7 +596,7 @@ impl Episode<'_> {
             cmd.head_pitch = Some(pitch);
             self.step_body(cmd).await?;
             obs = self.observe().await?;
-            g = self.ground(&obs, &queries).await?;
+            g = self.ground(&mut obs, &queries).await?;
         }
         self.clients
             .execution
@@ -618,7 +624,7 @@ impl Episode<'_> {
             }
             if !first {
                 obs = self.observe().await?;
-                g = self.ground(&obs, &queries).await?;
+                g = self.ground(&mut obs, &queries).await?;
             }
             first = false;
             let verdict = if self.opts.no_supervisor {

@@ -126,7 +126,7 @@ impl SimBackend {
             return Ok(pb::Observation { stamp: Some(stamp(t)), frame: None, robot: Some(robot_to_pb(&robot, t)) });
         }
         let obs = sim.observe();
-        Ok(observation_to_pb(&obs))
+        Ok(observation_to_pb(obs))
     }
 
     /// `Step(command, dt)`. Lockstep: advance by `dt` following the
@@ -323,9 +323,10 @@ fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
     }
 }
 
-/// The simulator's observation as the wire observation.
-pub fn observation_to_pb(obs: &cybo_sim::Observation) -> pb::Observation {
-    let f = &obs.frame;
+/// The simulator's observation as the wire observation (the RGB buffer
+/// moves; depth and ids are re-encoded as little-endian bytes).
+pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
+    let f = obs.frame;
     let i = &obs.camera.intrinsics;
     let image = |encoding: pb::ImageEncoding, data: Vec<u8>| pb::Image {
         width: f.width,
@@ -344,7 +345,7 @@ pub fn observation_to_pb(obs: &cybo_sim::Observation) -> pb::Observation {
             cy: i.cy,
         }),
         camera_pose: Some(pose_to_pb(&obs.camera.pose)),
-        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb.clone())),
+        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb)),
         depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(&f.depth))),
         instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(&f.ids))),
         labels: obs
