@@ -14,6 +14,9 @@
 # An API reachable beyond loopback needs bearer tokens, so the agent reads
 # them from secrets/agent.toml (mode 0600 on the host, made by the wrapper).
 #
+# Variables read here and by the scripts are CW_* (CW_IMAGE, CW_HTTP_PORT,
+# CW_GRPC_PORT), never CYBO_*: the services refuse unknown CYBO_* variables.
+#
 # Health checks are real gRPC health checks (grpc.health.v1) made by the
 # image's bash probe, `grpc-health 127.0.0.1:PORT SERVICE`. Podman runs
 # them on a timer only where systemd is PID 1; elsewhere
