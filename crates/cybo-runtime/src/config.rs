@@ -309,7 +309,60 @@ impl BridgeBackend {
     }
 }
 
+/// How the `g1` backend drives the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum G1Mode {
+    /// Unitree's built-in walking (the `sport` RPC: FSM and velocity) with
+    /// the waist and arms overlaid on `rt/arm_sdk`.
+    #[default]
+    Loco,
+    /// Full low-level control on `rt/lowcmd` (execution's walking policy);
+    /// the built-in controller is released through `motion_switcher` first.
+    Low,
+}
+
+impl G1Mode {
+    /// The name used in config files.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Loco => "loco",
+            Self::Low => "low",
+        }
+    }
+}
+
+/// Where the `g1` backend's RGB-D frames come from (the head D435 is not on DDS).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraKind {
+    /// No camera: `Observe` answers robot state only.
+    #[default]
+    None,
+    /// Recorded frames from `bridge.camera_replay`.
+    Replay,
+    /// The D435 through librealsense2 (the bridge built with `--features realsense`).
+    Realsense,
+}
+
 /// The bridge service.
+///
+/// ```toml
+/// [bridge]
+/// listen = "127.0.0.1:50056"
+/// backend = "sim"              # or "g1"
+/// realtime = false             # sim: wall-clock stepping instead of lockstep
+/// rate_hz = 50                 # sim real time: loop rate
+/// watchdog_ms = 200            # sim real time: stale command -> stand still
+/// dds_domain = 0               # g1: the robot uses 0, Unitree's simulator 1
+/// dds_interface = ""           # g1: NIC name ("eth0") or its IPv4 address; "" = all
+/// g1_mode = "loco"             # g1: "loco" (Unitree walking + arm_sdk) or "low"
+/// g1_watchdog_ms = 100         # g1: no fresh command this long past its last point -> damping
+/// g1_lowstate_timeout_ms = 100 # g1: no rt/lowstate this long -> stop publishing motion
+/// g1_ramp_ms = 2000            # g1: stiffness ramp from the measured pose
+/// camera = "none"              # g1: "none", "replay" or "realsense"
+/// camera_replay = ""           # g1: folder of recorded frames for camera = "replay"
+/// ```
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BridgeConfig {
@@ -324,11 +377,43 @@ pub struct BridgeConfig {
     pub rate_hz: u32,
     /// Real time: a command older than this is replaced by "stand still", ms.
     pub watchdog_ms: u64,
+    /// `g1`: DDS domain id (0 on the robot, 1 in Unitree's simulator).
+    pub dds_domain: u16,
+    /// `g1`: the network interface DDS uses — an interface name (`eth0`),
+    /// an IPv4 address of this computer, or empty for every interface.
+    pub dds_interface: String,
+    /// `g1`: `loco` or `low`.
+    pub g1_mode: G1Mode,
+    /// `g1`: no fresh command within this long after the command's last
+    /// trajectory point → damping, ms.
+    pub g1_watchdog_ms: u64,
+    /// `g1`: no `rt/lowstate` for this long → stop publishing motion, ms.
+    pub g1_lowstate_timeout_ms: u64,
+    /// `g1`: the stiffness ramp from the measured pose after (re)arming, ms.
+    pub g1_ramp_ms: u64,
+    /// `g1`: the RGB-D source.
+    pub camera: CameraKind,
+    /// `g1`, `camera = "replay"`: folder of recorded frames.
+    pub camera_replay: String,
 }
 
 impl Default for BridgeConfig {
     fn default() -> Self {
-        Self { listen: loopback(50056), backend: BridgeBackend::Sim, realtime: false, rate_hz: 50, watchdog_ms: 200 }
+        Self {
+            listen: loopback(50056),
+            backend: BridgeBackend::Sim,
+            realtime: false,
+            rate_hz: 50,
+            watchdog_ms: 200,
+            dds_domain: 0,
+            dds_interface: String::new(),
+            g1_mode: G1Mode::Loco,
+            g1_watchdog_ms: 100,
+            g1_lowstate_timeout_ms: 100,
+            g1_ramp_ms: 2_000,
+            camera: CameraKind::None,
+            camera_replay: String::new(),
+        }
     }
 }
 
@@ -582,6 +667,44 @@ mod tests {
         let missing = Config::load(Some(&dir.join("absent.toml")), &env(&[]));
         assert!(matches!(missing, Err(ConfigError::Read { .. })));
         std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+
+    #[test]
+    fn bridge_g1_settings_and_their_errors() -> Result<(), ConfigError> {
+        let text = "[bridge]\nbackend = \"g1\"\ndds_domain = 1\ndds_interface = \"lo\"\ng1_mode = \"low\"\n";
+        let c = Config::from_sources("<t>", text, &env(&[("CYBO_BRIDGE__G1_WATCHDOG_MS", "80")]))?;
+        assert_eq!((c.bridge.dds_domain, c.bridge.dds_interface.as_str()), (1, "lo"));
+        assert_eq!(c.bridge.g1_mode, G1Mode::Low);
+        assert_eq!(c.bridge.g1_watchdog_ms, 80);
+        assert_eq!(c.bridge.camera, CameraKind::None);
+        for (text, needle) in [
+            ("[bridge]\ng1_mode = \"fast\"\n", "fast"),
+            ("[bridge]\ndds_domain = 70000\n", "dds_domain"),
+            ("[bridge]\ndds_iface = \"lo\"\n", "dds_iface"),
+        ] {
+            let err = Config::from_sources("<t>", text, &env(&[])).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(err.contains(needle), "{err}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn telemetry_metrics_listen_defaults_and_turns_off() -> Result<(), ConfigError> {
+        assert_eq!(Config::default().telemetry.metrics_listen, Some(loopback(DEFAULT_METRICS_PORT)));
+        let c = Config::from_sources("<t>", "[telemetry]\nmetrics_listen = \"\"\n", &env(&[]))?;
+        assert_eq!(c.telemetry.metrics_listen, None);
+        let c = Config::from_sources("<t>", "", &env(&[("CYBO_TELEMETRY__METRICS_LISTEN", "0.0.0.0:9100")]))?;
+        assert_eq!(c.telemetry.metrics_listen.map(|a| a.port()), Some(9100));
+        for (text, vars, needle) in [
+            ("[telemetry]\nmetrics_port = 1\n", vec![], "metrics_port"),
+            ("[telemetry]\nmetrics_listen = \"here\"\n", vec![], "127.0.0.1:9464"),
+            ("", vec![("CYBO_TELEMETRY__METRICS_LISTEN", "here")], "CYBO_TELEMETRY__METRICS_LISTEN"),
+            ("", vec![("CYBO_TELEMETRY__ENDPOINT", "x")], "unknown field `endpoint`"),
+        ] {
+            let err = Config::from_sources("<t>", text, &env(&vars)).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(err.contains(needle), "{err}");
+        }
         Ok(())
     }
 

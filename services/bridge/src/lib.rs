@@ -7,13 +7,19 @@
 //! - `sim` ([`sim_backend`]): the embedded simulated body of `cybo-sim`,
 //!   lockstep by default (time advances only in `Step`), or real time with a
 //!   command watchdog;
-//! - `g1`: a Unitree G1 over DDS — not built yet (issue 9): its RPCs answer
-//!   `UNIMPLEMENTED` saying so. `GroundTruth` with `g1` is
-//!   `FAILED_PRECONDITION`: ground truth exists only in simulation.
+//! - `g1` ([`g1`]): a Unitree G1 over DDS (rustdds): `rt/lowstate` in,
+//!   `rt/lowcmd` or `rt/arm_sdk` out at 500 Hz through the safety core
+//!   [`g1::control`], Unitree's walking through the `sport` RPC, a
+//!   [`camera::CameraSource`] for the head camera. `GroundTruth` with `g1`
+//!   is `FAILED_PRECONDITION`: ground truth exists only in simulation. If the
+//!   backend cannot start (bad `bridge.dds_interface`, ...), every RPC
+//!   answers `UNAVAILABLE` with the reason.
 //!
 //! On shutdown [`run`] first brings the body to a safe state
 //! ([`Bridge::safe_stop`]), then stops serving.
 
+pub mod camera;
+pub mod g1;
 pub mod sim_backend;
 
 use cybo_proto::v1::bridge_service_server::{BridgeService, BridgeServiceServer};
@@ -48,6 +54,12 @@ pub enum BridgeError {
     /// The simulated body refused the request.
     #[error(transparent)]
     Sim(#[from] sim_backend::SimBackendError),
+    /// The real G1 refused the request.
+    #[error(transparent)]
+    G1(#[from] g1::G1Error),
+    /// The `g1` backend could not start.
+    #[error("the g1 backend is not running: {0}")]
+    G1Down(String),
 }
 
 impl ServiceError for BridgeError {
@@ -61,6 +73,12 @@ impl ServiceError for BridgeError {
                 | sim_backend::SimBackendError::Scene(_)
                 | sim_backend::SimBackendError::Sim(_) => Code::InvalidArgument,
             },
+            Self::G1(e) => match e {
+                g1::G1Error::Invalid { .. } => Code::InvalidArgument,
+                g1::G1Error::NotReady(_) => Code::FailedPrecondition,
+                g1::G1Error::Unavailable(_) | g1::G1Error::Dds(_) | g1::G1Error::Camera(_) => Code::Unavailable,
+            },
+            Self::G1Down(_) => Code::Unavailable,
         }
     }
 }
@@ -76,6 +94,8 @@ impl From<BridgeError> for Status {
 pub struct Bridge {
     backend: BridgeBackend,
     sim: sim_backend::SimBackend,
+    /// The `g1` backend, or why it did not start.
+    g1: Option<Result<g1::G1Backend, String>>,
 }
 
 impl Bridge {
@@ -86,7 +106,26 @@ impl Bridge {
             rate_hz: f64::from(config.bridge.rate_hz),
             watchdog: std::time::Duration::from_millis(config.bridge.watchdog_ms),
         };
-        Self { backend: config.bridge.backend, sim: sim_backend::SimBackend::new(settings) }
+        let g1 = (config.bridge.backend == BridgeBackend::G1).then(|| {
+            start_g1(&config.bridge).map_err(|e| {
+                tracing::error!(error = %e, "the g1 backend did not start");
+                e.to_string()
+            })
+        });
+        Self { backend: config.bridge.backend, sim: sim_backend::SimBackend::new(settings), g1 }
+    }
+
+    /// The `g1` backend (with the `g1` backend configured and started).
+    pub fn g1(&self) -> Option<&g1::G1Backend> {
+        self.g1.as_ref().and_then(|r| r.as_ref().ok())
+    }
+
+    fn g1_or_down(&self) -> Result<&g1::G1Backend, Status> {
+        match &self.g1 {
+            Some(Ok(b)) => Ok(b),
+            Some(Err(reason)) => Err(BridgeError::G1Down(reason.clone()).into()),
+            None => Err(BridgeError::G1Down("the bridge was not configured with backend = \"g1\"".to_owned()).into()),
+        }
     }
 
     /// The simulated body (meaningful with the `sim` backend).
@@ -99,61 +138,117 @@ impl Bridge {
         self.backend
     }
 
-    fn missing(&self, rpc: &'static str) -> BridgeError {
-        let (missing, issue) = match self.backend {
-            BridgeBackend::Sim => (
-                "the `sim` backend (the simulated body of cybo-sim: scenes, physics, RGB-D rendering, ground truth)",
-                3,
-            ),
-            BridgeBackend::G1 => ("the `g1` backend (a Unitree G1 over DDS with its safety limits and watchdog)", 9),
-        };
-        BridgeError::NotYet(NotYet { rpc, missing, issue })
-    }
-
     /// Brings the body to a safe state before the server stops: the
-    /// simulated body is e-stopped (no real body is attached before issue 9).
+    /// simulated body is e-stopped; the G1 is damped, then its loops stop.
     pub async fn safe_stop(&self) {
         match self.backend {
             BridgeBackend::Sim => {
                 self.sim.safe_stop();
                 tracing::info!(backend = "sim", "body brought to rest");
             }
-            BridgeBackend::G1 => tracing::info!(backend = "g1", "no body attached, nothing to bring to rest"),
+            BridgeBackend::G1 => {
+                if let Some(b) = self.g1().cloned() {
+                    let _ = tokio::task::spawn_blocking(move || b.safe_stop()).await;
+                    tracing::info!(backend = "g1", "body damped, control loop stopped");
+                }
+            }
         }
     }
+}
 
-    fn sim_only(&self, rpc: &'static str) -> Result<&sim_backend::SimBackend, Status> {
-        match self.backend {
-            BridgeBackend::Sim => Ok(&self.sim),
-            BridgeBackend::G1 => Err(self.missing(rpc).into()),
+fn start_g1(c: &cybo_runtime::config::BridgeConfig) -> Result<g1::G1Backend, BridgeError> {
+    use cybo_runtime::config::CameraKind;
+    let settings = g1::G1Settings::from_config(c)?;
+    let camera: Option<Box<dyn camera::CameraSource>> = match c.camera {
+        CameraKind::None => None,
+        CameraKind::Replay => {
+            if c.camera_replay.trim().is_empty() {
+                return Err(g1::G1Error::Invalid {
+                    field: "bridge.camera_replay".to_owned(),
+                    message: "camera = \"replay\" needs the folder of recorded frames".to_owned(),
+                }
+                .into());
+            }
+            Some(Box::new(camera::ReplayCamera::open(&c.camera_replay).map_err(g1::G1Error::from)?))
         }
-    }
+        #[cfg(feature = "realsense")]
+        CameraKind::Realsense => Some(Box::new(camera::realsense::RealsenseCamera::open().map_err(g1::G1Error::from)?)),
+        #[cfg(not(feature = "realsense"))]
+        CameraKind::Realsense => {
+            return Err(g1::G1Error::Invalid {
+                field: "bridge.camera".to_owned(),
+                message: "\"realsense\" needs the bridge built with `--features realsense` (and librealsense2)"
+                    .to_owned(),
+            }
+            .into());
+        }
+    };
+    Ok(g1::G1Backend::start(settings, camera)?)
 }
 
 fn sim_status(e: sim_backend::SimBackendError) -> Status {
     BridgeError::Sim(e).into()
 }
 
+fn g1_status(e: g1::G1Error) -> Status {
+    BridgeError::G1(e).into()
+}
+
+/// Runs a blocking `g1` call off the async runtime.
+async fn g1_call<T, F>(b: &g1::G1Backend, f: F) -> Result<Response<T>, Status>
+where
+    T: Send + 'static,
+    F: FnOnce(&g1::G1Backend) -> Result<T, g1::G1Error> + Send + 'static,
+{
+    let b = b.clone();
+    match tokio::task::spawn_blocking(move || f(&b)).await {
+        Ok(r) => r.map(Response::new).map_err(g1_status),
+        Err(e) => Err(Status::internal(format!("g1 call failed: {e}"))),
+    }
+}
+
 #[tonic::async_trait]
 impl BridgeService for Bridge {
     async fn reset(&self, request: Request<ResetBodyRequest>) -> Result<Response<ResetBodyResponse>, Status> {
-        let sim = self.sim_only("BridgeService.Reset")?;
-        sim.reset(request.get_ref()).map(Response::new).map_err(sim_status)
+        match self.backend {
+            BridgeBackend::Sim => self.sim.reset(request.get_ref()).map(Response::new).map_err(sim_status),
+            BridgeBackend::G1 => {
+                let req = request.into_inner();
+                g1_call(self.g1_or_down()?, move |b| b.reset(&req)).await
+            }
+        }
     }
 
     async fn observe(&self, request: Request<ObserveRequest>) -> Result<Response<Observation>, Status> {
-        let sim = self.sim_only("BridgeService.Observe")?;
-        sim.observe(request.get_ref()).map(Response::new).map_err(sim_status)
+        match self.backend {
+            BridgeBackend::Sim => self.sim.observe(request.get_ref()).map(Response::new).map_err(sim_status),
+            BridgeBackend::G1 => {
+                let req = request.into_inner();
+                g1_call(self.g1_or_down()?, move |b| b.observe(&req)).await
+            }
+        }
     }
 
     async fn step(&self, request: Request<StepBodyRequest>) -> Result<Response<StepBodyResponse>, Status> {
-        let sim = self.sim_only("BridgeService.Step")?;
-        sim.step(request.get_ref()).map(Response::new).map_err(sim_status)
+        match self.backend {
+            BridgeBackend::Sim => self.sim.step(request.get_ref()).map(Response::new).map_err(sim_status),
+            BridgeBackend::G1 => {
+                let req = request.into_inner();
+                g1_call(self.g1_or_down()?, move |b| b.step(&req)).await
+            }
+        }
     }
 
     async fn e_stop(&self, request: Request<EStopRequest>) -> Result<Response<EStopResponse>, Status> {
-        let sim = self.sim_only("BridgeService.EStop")?;
-        sim.estop(&request.get_ref().reason).map(|()| Response::new(EStopResponse {})).map_err(sim_status)
+        match self.backend {
+            BridgeBackend::Sim => {
+                self.sim.estop(&request.get_ref().reason).map(|()| Response::new(EStopResponse {})).map_err(sim_status)
+            }
+            BridgeBackend::G1 => {
+                let reason = request.into_inner().reason;
+                g1_call(self.g1_or_down()?, move |b| b.estop(&reason).map(|()| EStopResponse {})).await
+            }
+        }
     }
 
     async fn ground_truth(
