@@ -31,6 +31,12 @@ data:
   CYBO_BRIDGE__BACKEND: sim
   CYBO_BRIDGE__REALTIME: "false"
   CYBO_BRIDGE__WATCHDOG_MS: "200"
+  # A real G1 (docs/deploy.md): the bridge on the onboard computer, DDS on
+  # the robot's internal network (the bridge then needs hostNetwork: true).
+  # CYBO_BRIDGE__BACKEND: g1
+  # CYBO_BRIDGE__DDS_INTERFACE: eth0
+  # CYBO_BRIDGE__G1_MODE: loco
+  # CYBO_BRIDGE__CAMERA: realsense
 ---
 # The Agent API listens beyond loopback, so it needs bearer tokens; the agent
 # reads this file as its configuration (CYBO_CONFIG). Replace the token
@@ -352,7 +358,8 @@ spec:
           effect: NoSchedule
       # On a real G1 the bridge speaks DDS on the robot's own network
       # interface: set hostNetwork: true (and dnsPolicy:
-      # ClusterFirstWithHostNet) and CYBO_BRIDGE__BACKEND=g1 in its ConfigMap.
+      # ClusterFirstWithHostNet), and CYBO_BRIDGE__BACKEND=g1 and
+      # CYBO_BRIDGE__DDS_INTERFACE in the robot's ConfigMap.
       hostNetwork: false
       containers:
         - name: bridge
