@@ -15,7 +15,7 @@
 # them from secrets/agent.toml (mode 0600 on the host, made by the wrapper).
 #
 # Variables read here and by the scripts are CW_* (CW_IMAGE, CW_HTTP_PORT,
-# CW_GRPC_PORT), never CYBO_*: the services refuse unknown CYBO_* variables.
+# CW_GRPC_PORT, CW_EXECUTION, CW_BRIDGE), never CYBO_*: the services refuse unknown CYBO_* variables.
 #
 # Health checks are real gRPC health checks (grpc.health.v1) made by the
 # image's bash probe, `grpc-health 127.0.0.1:PORT SERVICE`. Podman runs
@@ -100,7 +100,12 @@ services:
   agent:
     <<: *service
     command: ["agent", "--listen", "0.0.0.0:50051"]
-    depends_on: [planner, grounding, supervisor, execution, bridge]
+    # Start order only (the agent connects to the others when a task starts).
+    # execution and bridge are left out so that the workstation half of a
+    # real robot can run without them (docs/deploy.md):
+    #   CW_EXECUTION=<robot-ip>:50055 CW_BRIDGE=<robot-ip>:50056 \
+    #     deploy/compose/compose up -d planner grounding supervisor agent
+    depends_on: [planner, grounding, supervisor]
     environment:
       <<: *env
       CYBO_CONFIG: /etc/cybo/agent.toml
@@ -108,8 +113,8 @@ services:
       CYBO_AGENT__PLANNER: planner:50052
       CYBO_AGENT__GROUNDING: grounding:50053
       CYBO_AGENT__SUPERVISOR: supervisor:50054
-      CYBO_AGENT__EXECUTION: execution:50055
-      CYBO_AGENT__BRIDGE: bridge:50056
+      CYBO_AGENT__EXECUTION: ${CW_EXECUTION:-execution:50055}
+      CYBO_AGENT__BRIDGE: ${CW_BRIDGE:-bridge:50056}
     volumes:
       - ./secrets/agent.toml:/etc/cybo/agent.toml:ro
       - agent-data:/var/lib/cybo
