@@ -20,8 +20,11 @@ CycloneDDS config; it refuses any other interface) and:
 Protocol: prints `{"ready": true, ...}` on one stdout line when its entities
 exist; then runs until a line `stop` arrives on stdin, stdin closes, or
 `--max-seconds` pass; then prints one JSON line with the report and exits 0.
-With `--lowstate-off-after S` it stops publishing `rt/lowstate` after S
-seconds (to test the bridge's lost-state behaviour).
+A line `lowstate-off` on stdin stops publishing `rt/lowstate` (the time is
+reported as `lowstate_off_at`), to test the bridge's lost-state behaviour.
+`--light` records only each command's arrival time and crc verdict (for
+the jitter benchmark). Times are wall-clock seconds (`time.time()`), so a
+process on the same machine can compare them with its own clock.
 
 Usage: python3 tests/peers/fake_g1.py --domain 37 [--mode-machine 5]
 """
@@ -49,7 +52,7 @@ def main() -> int:
     ap.add_argument("--mode-machine", type=int, default=5)
     ap.add_argument("--rate", type=float, default=500.0)
     ap.add_argument("--max-seconds", type=float, default=120.0)
-    ap.add_argument("--lowstate-off-after", type=float, default=None)
+    ap.add_argument("--light", action="store_true")
     ap.add_argument("--release-steps", type=int, default=1,
                     help="ReleaseMode calls needed before CheckMode reports an empty mode name")
     args = ap.parse_args()
@@ -84,24 +87,29 @@ def main() -> int:
         "lowstate_published": 0,
         "mode_machine": args.mode_machine,
         "t0": t0,
+        "lowstate_off_at": None,
     }
+    lowstate_off = threading.Event()
 
     def record_lowcmd(section: str, msg) -> None:
         now = time.time()
         ok = crc.Crc(msg) == msg.crc
         m = msg.motor_cmd
-        rec = {
+        if args.light:
+            rec = {"t": now, "crc_ok": ok}
+        else:
+            rec = {
             "t": now,
-            "mode_machine": msg.mode_machine,
-            "mode_pr": msg.mode_pr,
-            "mode": [m[i].mode for i in range(35)],
-            "q": [round(m[i].q, 6) for i in range(35)],
-            "dq": [round(m[i].dq, 6) for i in range(NUM_JOINTS)],
-            "tau": [round(m[i].tau, 6) for i in range(NUM_JOINTS)],
-            "kp": [round(m[i].kp, 6) for i in range(NUM_JOINTS)],
-            "kd": [round(m[i].kd, 6) for i in range(NUM_JOINTS)],
-            "crc_ok": ok,
-        }
+                "mode_machine": msg.mode_machine,
+                "mode_pr": msg.mode_pr,
+                "mode": [m[i].mode for i in range(35)],
+                "q": [round(m[i].q, 6) for i in range(35)],
+                "dq": [round(m[i].dq, 6) for i in range(NUM_JOINTS)],
+                "tau": [round(m[i].tau, 6) for i in range(NUM_JOINTS)],
+                "kp": [round(m[i].kp, 6) for i in range(NUM_JOINTS)],
+                "kd": [round(m[i].kd, 6) for i in range(NUM_JOINTS)],
+                "crc_ok": ok,
+            }
         with lock:
             s = report[section]
             s["received"] += 1
@@ -213,8 +221,7 @@ def main() -> int:
         start = time.monotonic()
         n = 0
         while not stop.is_set():
-            elapsed = time.monotonic() - start
-            if args.lowstate_off_after is not None and elapsed > args.lowstate_off_after:
+            if lowstate_off.is_set():
                 time.sleep(0.01)
                 continue
             state.tick = n
@@ -246,8 +253,13 @@ def main() -> int:
 
     def wait_stdin():
         for line in sys.stdin:
-            if line.strip() == "stop":
+            cmd = line.strip()
+            if cmd == "stop":
                 break
+            if cmd == "lowstate-off":
+                with lock:
+                    report["lowstate_off_at"] = time.time()
+                lowstate_off.set()
         stop.set()
 
     threading.Thread(target=wait_stdin, daemon=True).start()

@@ -8,7 +8,6 @@ use cybo_proto::v1::{
     BaseCommand, BodyCommand, BodyEventKind, EStopRequest, GroundTruthRequest, ObserveRequest, ResetBodyRequest,
     StepBodyRequest, Twist2,
 };
-use cybo_runtime::config::BridgeBackend;
 
 #[tokio::test]
 async fn health_and_reflection() -> anyhow::Result<()> {
@@ -113,19 +112,4 @@ async fn sim_rejects_bad_commands_naming_the_field() -> anyhow::Result<()> {
     server.stop().await
 }
 
-#[tokio::test]
-async fn g1_backend_is_unimplemented_until_issue_9_and_has_no_ground_truth() -> anyhow::Result<()> {
-    let mut config = test_config();
-    config.bridge.backend = BridgeBackend::G1;
-    let server = start_with(ServiceKind::Bridge, config).await?;
-    let mut client = BridgeServiceClient::new(server.channel.clone());
-    let reset = ResetBodyRequest { scene: "tidy-desk".to_owned(), seed: 7 };
-    assert_unimplemented(client.reset(reset).await, "BridgeService.Reset", 9);
-    assert_unimplemented(client.observe(ObserveRequest::default()).await, "BridgeService.Observe", 9);
-    assert_unimplemented(client.step(StepBodyRequest::default()).await, "BridgeService.Step", 9);
-    assert_unimplemented(client.e_stop(EStopRequest::default()).await, "BridgeService.EStop", 9);
-    let status = client.ground_truth(GroundTruthRequest::default()).await.expect_err("sim only");
-    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
-    assert!(status.message().contains("only with the `sim` backend"), "{}", status.message());
-    server.stop().await
-}
+// The `g1` backend's contract (against a fake G1 on Unitree's SDK) is in `bridge_g1`.

@@ -9,6 +9,7 @@ mod agent_fakes;
 mod agent_http;
 mod agent_store;
 mod bridge;
+mod bridge_g1;
 mod execution;
 mod grounding;
 mod grounding_logic;

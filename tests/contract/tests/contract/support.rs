@@ -141,6 +141,8 @@ pub(crate) async fn assert_reflected(channel: &Channel, services: &[&str]) -> an
 }
 
 /// Asserts `result` is UNIMPLEMENTED naming `rpc` and `issue N`.
+// Unused while every RPC is built (the g1 bridge was the last); kept for the next one that is not.
+#[allow(dead_code)]
 pub(crate) fn assert_unimplemented<T: std::fmt::Debug>(result: Result<T, tonic::Status>, rpc: &str, issue: u32) {
     let status = result.expect_err("the RPC must not answer yet");
     assert_eq!(status.code(), tonic::Code::Unimplemented, "{rpc}: {status:?}");
