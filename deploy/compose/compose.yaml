@@ -30,7 +30,8 @@ x-service: &service
   restart: unless-stopped
   networks: [cybo]
   stop_signal: SIGTERM
-  # Longer than server.drain_timeout_ms (5 s) plus the agent's 2 s task stop.
+  # Longer than the agent's worst case: its running tasks stop within
+  # server.drain_timeout_ms (5 s), then its servers drain within the same.
   stop_grace_period: 15s
 
 x-env: &env
