@@ -177,9 +177,32 @@ pub struct ServeArgs {
     /// Address to listen on (default: the service's `listen` setting).
     #[arg(long, value_name = "ADDR")]
     pub listen: Option<SocketAddr>,
+    /// The bridge only: the body to drive, `sim` or `g1` (overrides `bridge.backend`;
+    /// see docs/real-robot.md).
+    #[arg(long, value_name = "sim|g1")]
+    pub backend: Option<String>,
     #[command(flatten)]
     /// The configuration.
     pub config: ConfigArgs,
+}
+
+impl ServeArgs {
+    /// `config` with `--backend` applied (an error for a service other than the bridge).
+    pub fn with_backend(&self, mut config: cybo_runtime::Config) -> anyhow::Result<cybo_runtime::Config> {
+        use cybo_runtime::config::BridgeBackend;
+        let Some(backend) = self.backend.as_deref() else {
+            return Ok(config);
+        };
+        if self.service != ServiceKind::Bridge {
+            anyhow::bail!("--backend applies to the bridge only, not to {}", self.service);
+        }
+        config.bridge.backend = match backend {
+            "sim" => BridgeBackend::Sim,
+            "g1" => BridgeBackend::G1,
+            other => anyhow::bail!("--backend {other:?}: expected sim or g1"),
+        };
+        Ok(config)
+    }
 }
 
 /// `cybo validate`.

@@ -68,6 +68,7 @@ async fn up(args: UpArgs) -> anyhow::Result<()> {
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = load(&args.config)?;
+    let config = args.with_backend(config)?;
     let addr = args.listen.unwrap_or_else(|| args.service.listen(&config));
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
     let local = listener.local_addr().context("listener has no local address")?;

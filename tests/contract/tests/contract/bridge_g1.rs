@@ -333,8 +333,7 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     // Unitree's gains in the protocol order (knees kp 100).
     let late = recs
         .iter()
-        .filter(|r| f(&r["t"]) > t_tracking && f(&r["t"]) < last_send && tracking(r))
-        .last()
+        .rfind(|r| f(&r["t"]) > t_tracking && f(&r["t"]) < last_send && tracking(r))
         .context("no tracking command")?;
     for i in 0..29 {
         let q = f(&late["q"][i]);
@@ -433,7 +432,7 @@ async fn g1_loco_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     assert!(arm["received"].as_u64().unwrap_or(0) > 200, "{}", arm["received"]);
     assert_eq!(arm["crc_failures"].as_u64(), Some(0));
     let recs = records(&report, "arm_sdk");
-    let late = recs.iter().filter(|r| f(&r["t"]) > t0 + 0.8 && f(&r["t"]) < t_estop).last().context("no arm_sdk")?;
+    let late = recs.iter().rfind(|r| f(&r["t"]) > t0 + 0.8 && f(&r["t"]) < t_estop).context("no arm_sdk")?;
     assert!((0..12).all(|i| late["mode"][i].as_u64() == Some(0)), "legs left to Unitree's walking");
     assert!((f(&late["q"][18]) - 0.3).abs() < 2e-3, "left elbow target: {}", late["q"][18]);
     assert!(f(&late["q"][29]) > 0.5, "blend weight rising: {}", late["q"][29]);
