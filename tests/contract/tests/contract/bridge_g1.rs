@@ -196,17 +196,24 @@ fn hold_command(elbow: f64) -> BodyCommand {
     }
 }
 
-/// Steps `cmd` at 50 Hz for `secs`; returns the wall time just before the last send.
-async fn stream(c: &mut BridgeServiceClient<Channel>, cmd: &BodyCommand, secs: f64) -> anyhow::Result<f64> {
+/// Steps `cmd` at 50 Hz for `secs`; returns the wall times just before the
+/// last send and just after its answer (the bridge took the command between
+/// the two).
+async fn stream(c: &mut BridgeServiceClient<Channel>, cmd: &BodyCommand, secs: f64) -> anyhow::Result<(f64, f64)> {
     let n = (secs * 50.0) as usize;
-    let mut last = now_s();
+    let mut last = (now_s(), now_s());
     for _ in 0..n {
-        last = now_s();
+        let sent = now_s();
         c.step(StepBodyRequest { command: Some(cmd.clone()), dt: 0.02 }).await?;
+        last = (sent, now_s());
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     Ok(last)
 }
+
+/// Delivery slack on top of the bridge's own timing (one 2 ms period, DDS on
+/// loopback, the Python listener, a shared 2-core machine), ms.
+const SLACK_MS: f64 = 30.0;
 
 fn records(report: &Value, section: &str) -> Vec<Value> {
     report[section]["records"].as_array().cloned().unwrap_or_default()
@@ -283,9 +290,22 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
         assert!((j.position - 0.01 * i as f64).abs() < 1e-6, "joint {i} at {}", j.position);
     }
 
+    // Both Dex3 hands' states arrive (50 Hz).
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let robot = c.observe(ObserveRequest { state_only: true }).await?.into_inner().robot.unwrap_or_default();
+        if robot.hands.len() == 2 {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("no rt/dex3 state: {} hands", robot.hands.len());
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
     // Track, lose the commands (watchdog), track again, e-stop.
     let t_tracking = now_s();
-    let last_send = stream(&mut c, &hold_command(0.3), 1.5).await?;
+    let (last_send, last_answer) = stream(&mut c, &hold_command(0.3), 1.5).await?;
     tokio::time::sleep(Duration::from_millis(400)).await;
     let watchdog_step = c.step(StepBodyRequest { command: Some(hold_command(0.3)), dt: 0.0 }).await?.into_inner();
     assert!(
@@ -296,6 +316,7 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     stream(&mut c, &hold_command(0.3), 0.5).await?;
     let t_estop = now_s();
     c.e_stop(EStopRequest { reason: "contract test".to_owned() }).await?;
+    let t_estop_answer = now_s();
     let after = c.step(StepBodyRequest { command: Some(hold_command(0.3)), dt: 0.0 }).await?.into_inner();
     assert!(after.events.iter().any(|e| e.kind == BodyEventKind::Estop as i32), "{:?}", after.events);
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -347,17 +368,21 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     assert!(kp[12..].iter().all(|k| *k == 60.0 || *k == 40.0));
     assert_eq!(late["mode"][29].as_u64(), Some(0), "unused slots disabled");
 
-    // Watchdog: damping within 100 ms of the last command (+ one 2 ms period
-    // and delivery slack on a shared 2-core machine).
+    // Watchdog: damping within 100 ms of the last command (measured from
+    // the latest moment the bridge can have taken it: the Step's answer;
+    // plus the delivery slack), and not before 100 ms (measured from the
+    // earliest: the send).
     let wd = first_damping_after(&recs, last_send).context("no damping after the commands stopped")?;
-    eprintln!("watchdog: damping {wd:.1} ms after the last command was sent");
-    assert!(wd <= 125.0, "watchdog damped after {wd:.1} ms");
-    assert!(wd >= 95.0, "not before the watchdog's 100 ms: {wd:.1} ms");
+    let rtt = (last_answer - last_send) * 1000.0;
+    eprintln!("watchdog: damping {:.1} ms after the last Step answered ({wd:.1} ms after it was sent)", wd - rtt);
+    assert!(wd - rtt <= 100.0 + SLACK_MS, "watchdog damped {:.1} ms after the last command", wd - rtt);
+    assert!(wd >= 98.0, "not before the watchdog's 100 ms: {wd:.1} ms");
 
     // E-stop: damping at once, and nothing but damping until Reset.
     let es = first_damping_after(&recs, t_estop).context("no damping after the e-stop")?;
-    eprintln!("e-stop: damping {es:.1} ms after EStop was sent");
-    assert!(es <= 50.0, "e-stop damped after {es:.1} ms");
+    let es_answer = es - (t_estop_answer - t_estop) * 1000.0;
+    eprintln!("e-stop: damping {es_answer:.1} ms after EStop answered ({es:.1} ms after it was sent)");
+    assert!(es_answer <= SLACK_MS, "e-stop damped {es_answer:.1} ms after it answered");
     let during: Vec<&Value> =
         recs.iter().filter(|r| f(&r["t"]) > t_estop + es / 1000.0 + 0.005 && f(&r["t"]) < t_estop_end).collect();
     assert!(!during.is_empty() && during.iter().all(|r| damping(r)), "damping while e-stopped");
