@@ -43,20 +43,24 @@ fn run_async<T, F: std::future::Future<Output = anyhow::Result<T>>>(f: F) -> any
     let runtime =
         tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the tokio runtime")?;
     let result = runtime.block_on(f);
+    // Flush exported traces while the runtime (the exporter's channel) still runs.
+    cybo_runtime::telemetry::shutdown();
     // The servers have drained (or hit their drain timeout) by now; anything
     // still running is an abandoned connection and must not delay the exit.
     runtime.shutdown_timeout(std::time::Duration::from_millis(100));
     result
 }
 
-fn load(args: &ConfigArgs) -> anyhow::Result<Config> {
+fn load(args: &ConfigArgs, service: &str) -> anyhow::Result<Config> {
     let config = Config::load(args.config.as_deref(), &process_env())?;
-    init_tracing(&config.log)?;
+    cybo_runtime::telemetry::init(&config.log, service)?;
     Ok(config)
 }
 
 async fn up(args: UpArgs) -> anyhow::Result<()> {
-    let config = load(&args.config)?;
+    let config = load(&args.config, "cybo")?;
+    // One /metrics for the whole process (all six services).
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
     let up = cybo_cli::up::start(&config).await?;
     print!("{}", up.table());
     println!("all six services up; ctrl-c or SIGTERM stops them (drain timeout {} ms)", config.server.drain_timeout_ms);
@@ -67,8 +71,9 @@ async fn up(args: UpArgs) -> anyhow::Result<()> {
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let config = load(&args.config)?;
+    let config = load(&args.config, &format!("cybo-{}", args.service))?;
     let config = args.with_backend(config)?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
     let addr = args.listen.unwrap_or_else(|| args.service.listen(&config));
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
     let local = listener.local_addr().context("listener has no local address")?;

@@ -200,7 +200,8 @@ pub async fn run_task(
             println!("{line}");
         }
     };
-    episode::run_episode(&mut clients, task_id, instruction, opts, &mut sink, &cancel).await
+    let run = episode::run_episode(&mut clients, task_id, instruction, opts, &mut sink, &cancel);
+    tracing::Instrument::instrument(run, cybo_runtime::telemetry::task_span(task_id, "sim")).await
 }
 
 #[cfg(test)]

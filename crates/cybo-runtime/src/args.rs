@@ -40,7 +40,8 @@ pub fn usage(bin: &str, about: &str) -> String {
          --config FILE  TOML config file (default: $CYBO_CONFIG, else built-in defaults)\n  \
          --listen ADDR  address to listen on (default: the service's `listen` setting)\n  \
          -h, --help     print this help\n\nEnvironment: CYBO_LOG, CYBO_LOG_FORMAT=json|plain, \
-         CYBO_<SECTION>__<FIELD> overrides any setting."
+         CYBO_<SECTION>__<FIELD> overrides any setting; OTEL_EXPORTER_OTLP_ENDPOINT (and the other \
+         OTEL_* variables) exports traces over OTLP."
     )
 }
 
@@ -109,6 +110,9 @@ pub enum BinaryError {
     /// Logging could not be set up.
     #[error(transparent)]
     Telemetry(#[from] crate::telemetry::TelemetryError),
+    /// The `/metrics` endpoint could not be bound.
+    #[error(transparent)]
+    Metrics(#[from] crate::metrics::MetricsError),
     /// The listen address could not be bound.
     #[error("cannot listen on {addr}: {source}")]
     Bind {
@@ -127,8 +131,10 @@ pub type ShutdownFuture = std::pin::Pin<Box<dyn std::future::Future<Output = ()>
 
 /// The whole `main` of a single-service binary: parse `--config`/`--listen`
 /// (printing `--help`), load the configuration from the file and the
-/// process environment, set up logging, bind the service's address
-/// (`listen(&config)` unless `--listen`), and run until SIGTERM/SIGINT.
+/// process environment, set up logging and tracing (as service `bin`),
+/// serve `/metrics` (`telemetry.metrics_listen`), bind the service's address
+/// (`listen(&config)` unless `--listen`), run until SIGTERM/SIGINT, and
+/// flush the traces.
 pub async fn serve_binary<F, Fut>(
     bin: &str,
     about: &str,
@@ -147,9 +153,12 @@ where
         Invocation::Run(args) => args,
     };
     let config = crate::Config::load(args.config.as_deref(), &crate::config::process_env())?;
-    crate::init_tracing(&config.log)?;
+    crate::telemetry::init(&config.log, bin)?;
+    let _metrics = crate::metrics::start(&config.telemetry).await?;
     let addr = args.listen.unwrap_or_else(|| listen(&config));
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| BinaryError::Bind { addr, source })?;
-    run(config, listener, Box::pin(crate::shutdown::signal())).await?;
+    let served = run(config, listener, Box::pin(crate::shutdown::signal())).await;
+    crate::telemetry::shutdown();
+    served?;
     Ok(())
 }

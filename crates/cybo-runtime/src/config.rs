@@ -13,6 +13,9 @@
 //! filter = "info"                # tracing-subscriber EnvFilter syntax
 //! format = "plain"               # or "json"
 //!
+//! [telemetry]
+//! metrics_listen = "127.0.0.1:9464"  # Prometheus GET /metrics of this process; "" serves none
+//!
 //! [agent]                        # more settings: see `AgentConfig`
 //! listen = "127.0.0.1:50051"
 //! http_listen = "127.0.0.1:8051"
@@ -37,6 +40,9 @@
 //! | `CYBO_LOG` | `log.filter` |
 //! | `CYBO_LOG_FORMAT` | `log.format` |
 //! | `CYBO_<SECTION>__<FIELD>` | `<section>.<field>`, e.g. `CYBO_PLANNER__LISTEN=0.0.0.0:50052`, `CYBO_SERVER__DRAIN_TIMEOUT_MS=2000` |
+//!
+//! Traces are not configured here: the standard `OTEL_*` variables turn
+//! OTLP export on (see [`crate::telemetry`]).
 //!
 //! Any other `CYBO_*` variable is an error naming it. The environment is a
 //! parameter ([`Config::load`]), never read behind the caller's back, so tests
@@ -65,6 +71,8 @@ pub struct Config {
     pub server: ServerConfig,
     /// Logging.
     pub log: LogConfig,
+    /// Metrics (traces are set by the `OTEL_*` variables).
+    pub telemetry: TelemetryConfig,
     /// The agent service.
     pub agent: AgentConfig,
     /// The planner service.
@@ -133,6 +141,53 @@ pub struct LogConfig {
 impl Default for LogConfig {
     fn default() -> Self {
         Self { filter: "info".to_owned(), format: LogFormat::Plain }
+    }
+}
+
+/// Telemetry of one process: where its Prometheus endpoint listens.
+///
+/// The endpoint is the process's, not a service's: `cybo up` serves one for
+/// all six services; each `cybo serve <service>` or single-service binary
+/// serves its own, so processes sharing one host (and network namespace)
+/// need distinct addresses (`CYBO_TELEMETRY__METRICS_LISTEN`). Library
+/// entry points (`run(config, listener, shutdown)`, as tests use them)
+/// never bind it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TelemetryConfig {
+    /// Address of `GET /metrics`; `""` (none) turns the endpoint off.
+    #[serde(with = "empty_is_none")]
+    pub metrics_listen: Option<SocketAddr>,
+}
+
+/// The default metrics port (the one OpenTelemetry's Prometheus exporters use).
+pub const DEFAULT_METRICS_PORT: u16 = 9464;
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self { metrics_listen: Some(loopback(DEFAULT_METRICS_PORT)) }
+    }
+}
+
+/// An optional socket address written as a string, `""` for none (so the
+/// setting exists in every encoding and `CYBO_*` variables can override it).
+mod empty_is_none {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use std::net::SocketAddr;
+
+    pub(super) fn serialize<S: Serializer>(addr: &Option<SocketAddr>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&addr.map(|a| a.to_string()).unwrap_or_default())
+    }
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<SocketAddr>, D::Error> {
+        let text = String::deserialize(d)?;
+        let text = text.trim();
+        if text.is_empty() {
+            return Ok(None);
+        }
+        text.parse().map(Some).map_err(|e| {
+            serde::de::Error::custom(format!("expected an address such as \"127.0.0.1:9464\", or \"\" for none: {e}"))
+        })
     }
 }
 

@@ -2,7 +2,9 @@
 //!
 //! - [`config`]: the typed configuration, a TOML file plus `CYBO_*` variables
 //!   (the environment is a parameter, so tests are hermetic);
-//! - [`telemetry`]: tracing set up from `CYBO_LOG` / `CYBO_LOG_FORMAT`;
+//! - [`telemetry`]: tracing set up from `CYBO_LOG` / `CYBO_LOG_FORMAT`, OTLP
+//!   trace export opt-in by the `OTEL_*` variables, W3C trace context on gRPC;
+//! - [`metrics`]: the Prometheus registry and its `/metrics` endpoint;
 //! - [`shutdown`]: SIGTERM/SIGINT and an in-process trigger;
 //! - [`serve`]: the gRPC serve helper (health, reflection, the tower stack,
 //!   bounded drain);
@@ -12,11 +14,12 @@
 pub mod args;
 pub mod config;
 pub mod error;
+pub mod metrics;
 pub mod serve;
 pub mod shutdown;
 pub mod telemetry;
 
-pub use config::{Config, ConfigError, ServerConfig};
+pub use config::{Config, ConfigError, ServerConfig, TelemetryConfig};
 pub use error::{NotYet, ServiceError, to_status};
 pub use serve::{ServeError, ServeOptions, serve};
-pub use telemetry::init_tracing;
+pub use telemetry::{TracedChannel, init_tracing};

@@ -11,12 +11,16 @@
 //!   1. **request id**: keeps an incoming `x-request-id` or makes one, and
 //!      echoes it on the response;
 //!   2. **trace**: one `grpc` span per request with `method` and `request_id`
-//!      fields; gRPC error statuses count as failures;
-//!   3. **timeout**: `request_timeout` until the response headers, answered
+//!      fields; gRPC error statuses count as failures; while traces are
+//!      exported ([`crate::telemetry`]) the caller's W3C `traceparent` makes
+//!      it a child of the caller's span;
+//!   3. **metrics**: request count and latency by method and status code
+//!      ([`crate::metrics`]);
+//!   4. **timeout**: `request_timeout` until the response headers, answered
 //!      as `DEADLINE_EXCEEDED` (streams, once started, are not cut);
-//!   4. **concurrency limit**: at most `concurrency_limit` requests in
+//!   5. **concurrency limit**: at most `concurrency_limit` requests in
 //!      flight per server; the rest wait (inside the timeout);
-//!   5. the handler.
+//!   6. the handler.
 //!
 //! On shutdown: every health status turns NOT_SERVING, the listener closes,
 //! in-flight requests drain for at most `drain_timeout`, then [`serve`]
@@ -26,8 +30,10 @@
 use crate::config::ServerConfig;
 use http::{HeaderValue, Request};
 use std::future::Future;
+use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Duration;
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tonic::service::Routes;
 use tonic::transport::server::TcpIncoming;
@@ -107,14 +113,86 @@ impl MakeRequestId for NextRequestId {
     }
 }
 
-/// One `grpc` span per request, with the method path and the request id.
+/// One `grpc` span per request, with the method path and the request id;
+/// while traces are exported, a child of the caller's `traceparent`.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GrpcSpan;
 
 impl<B> MakeSpan<B> for GrpcSpan {
     fn make_span(&mut self, request: &Request<B>) -> tracing::Span {
         let request_id = request.headers().get(REQUEST_ID_HEADER).and_then(|v| v.to_str().ok()).unwrap_or("");
-        tracing::info_span!("grpc", method = %request.uri().path(), request_id = %request_id)
+        let path = request.uri().path();
+        let (service, method) = crate::telemetry::rpc_parts(path);
+        let span = tracing::info_span!(
+            "grpc",
+            method = %path,
+            request_id = %request_id,
+            otel.name = %format_args!("{service}/{method}"),
+            otel.kind = "server",
+            rpc.system = "grpc",
+            rpc.service = %service,
+            rpc.method = %method,
+        );
+        crate::telemetry::adopt_remote_parent(&span, request.headers());
+        span
+    }
+}
+
+/// Counts requests and their latency by method and status code
+/// ([`crate::metrics::record_rpc`]). The code is the `grpc-status` of the
+/// response headers (a trailers-only error), else `OK`; an error from the
+/// layers below (the timeout) is read from its status.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RpcMetricsLayer;
+
+impl<S> tower::Layer<S> for RpcMetricsLayer {
+    type Service = RpcMetrics<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        RpcMetrics { inner }
+    }
+}
+
+/// The service of [`RpcMetricsLayer`].
+#[derive(Debug, Clone)]
+pub struct RpcMetrics<S> {
+    inner: S,
+}
+
+fn status_of_headers(headers: &http::HeaderMap) -> tonic::Code {
+    headers
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<i32>().ok())
+        .map_or(tonic::Code::Ok, tonic::Code::from_i32)
+}
+
+impl<S, B, ResB> tower::Service<Request<B>> for RpcMetrics<S>
+where
+    S: tower::Service<Request<B>, Response = http::Response<ResB>, Error = BoxError>,
+    S::Future: Send + 'static,
+{
+    type Response = S::Response;
+    type Error = BoxError;
+    type Future = Pin<Box<dyn Future<Output = Result<S::Response, BoxError>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: Request<B>) -> Self::Future {
+        let method = request.uri().path().to_owned();
+        let started = Instant::now();
+        let response = self.inner.call(request);
+        Box::pin(async move {
+            let result = response.await;
+            let code = match &result {
+                Ok(r) => status_of_headers(r.headers()),
+                Err(e) => e.downcast_ref::<tonic::Status>().map_or(tonic::Code::Unknown, tonic::Status::code),
+            };
+            crate::metrics::record_rpc(&method, code, started.elapsed());
+            result
+        })
     }
 }
 
@@ -136,21 +214,25 @@ pub type CyboStack = Stack<
         Stack<
             MapErrLayer<fn(BoxError) -> BoxError>,
             Stack<
-                TraceLayer<SharedClassifier<GrpcErrorsAsFailures>, GrpcSpan>,
-                Stack<PropagateRequestIdLayer, Stack<SetRequestIdLayer<NextRequestId>, Identity>>,
+                RpcMetricsLayer,
+                Stack<
+                    TraceLayer<SharedClassifier<GrpcErrorsAsFailures>, GrpcSpan>,
+                    Stack<PropagateRequestIdLayer, Stack<SetRequestIdLayer<NextRequestId>, Identity>>,
+                >,
             >,
         >,
     >,
 >;
 
-/// The tower stack shared by the gRPC servers (and later the HTTP API):
-/// request id → trace → timeout → concurrency limit → handler.
+/// The tower stack shared by the gRPC servers:
+/// request id → trace → metrics → timeout → concurrency limit → handler.
 pub fn layer(options: &ServeOptions) -> ServiceBuilder<CyboStack> {
     let to_status: fn(BoxError) -> BoxError = timeout_to_status;
     ServiceBuilder::new()
         .layer(SetRequestIdLayer::x_request_id(NextRequestId))
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(TraceLayer::new_for_grpc().make_span_with(GrpcSpan))
+        .layer(RpcMetricsLayer)
         .layer(MapErrLayer::new(to_status))
         .layer(TimeoutLayer::new(options.request_timeout))
         .layer(ConcurrencyLimitLayer::new(options.concurrency_limit.max(1)))
@@ -245,9 +327,28 @@ mod tests {
             tokio::time::sleep(Duration::from_secs(30)).await;
             Ok::<_, Infallible>(ok())
         }));
-        let status =
-            svc.oneshot(Request::new(String::new())).await.err().and_then(|e| e.downcast::<tonic::Status>().ok());
+        let mut request = Request::new(String::new());
+        *request.uri_mut() = http::Uri::from_static("/test.Slow/Call");
+        let status = svc.oneshot(request).await.err().and_then(|e| e.downcast::<tonic::Status>().ok());
         assert_eq!(status.map(|s| s.code()), Some(tonic::Code::DeadlineExceeded));
+        // The metrics layer counted it with its code.
+        let labels = ["/test.Slow/Call", "DEADLINE_EXCEEDED"];
+        assert_eq!(crate::metrics::RPC_REQUESTS.get(&labels), 1);
+        assert_eq!(crate::metrics::RPC_DURATION.count(&labels), 1);
+    }
+
+    #[tokio::test]
+    async fn error_statuses_in_the_headers_are_counted_by_code() -> Result<(), BoxError> {
+        let svc = layer(&ServeOptions::default()).service(service_fn(|_req: Request<String>| async {
+            let mut response = ok();
+            response.headers_mut().insert("grpc-status", HeaderValue::from_static("5"));
+            Ok::<_, Infallible>(response)
+        }));
+        let mut request = Request::new(String::new());
+        *request.uri_mut() = http::Uri::from_static("/test.Missing/Get");
+        svc.oneshot(request).await?;
+        assert_eq!(crate::metrics::RPC_REQUESTS.get(&["/test.Missing/Get", "NOT_FOUND"]), 1);
+        Ok(())
     }
 
     #[tokio::test]

@@ -12,6 +12,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use cybo_model::{Plan, RecoveryAction, Subtask, SubtaskType, Trigger};
 use cybo_proto::v1 as pb;
+use cybo_runtime::TracedChannel;
 use pb::bridge_service_client::BridgeServiceClient;
 use pb::execution_service_client::ExecutionServiceClient;
 use pb::grounding_service_client::GroundingServiceClient;
@@ -56,14 +57,14 @@ pub struct Endpoints {
 /// gRPC clients of the five services.
 #[derive(Debug, Clone)]
 pub struct Clients {
-    pub planner: PlannerServiceClient<Channel>,
-    pub grounding: GroundingServiceClient<Channel>,
-    pub supervisor: SupervisorServiceClient<Channel>,
-    pub execution: ExecutionServiceClient<Channel>,
-    pub bridge: BridgeServiceClient<Channel>,
+    pub planner: PlannerServiceClient<TracedChannel>,
+    pub grounding: GroundingServiceClient<TracedChannel>,
+    pub supervisor: SupervisorServiceClient<TracedChannel>,
+    pub execution: ExecutionServiceClient<TracedChannel>,
+    pub bridge: BridgeServiceClient<TracedChannel>,
 }
 
-async fn channel(service: &'static str, endpoint: &str) -> Result<Channel, EpisodeError> {
+async fn channel(service: &'static str, endpoint: &str) -> Result<TracedChannel, EpisodeError> {
     let uri = if endpoint.contains("://") { endpoint.to_owned() } else { format!("http://{endpoint}") };
     let connect_err = |source| EpisodeError::Connect { service, endpoint: endpoint.to_owned(), source };
     Channel::from_shared(uri)
@@ -76,6 +77,7 @@ async fn channel(service: &'static str, endpoint: &str) -> Result<Channel, Episo
         .tcp_nodelay(true)
         .connect()
         .await
+        .map(TracedChannel::new)
         .map_err(connect_err)
 }
 
@@ -403,6 +405,7 @@ impl Episode<'_> {
             .map_err(upstream("bridge", "Step"))?
             .into_inner();
         self.report.ticks += 1;
+        cybo_runtime::metrics::agent_tick();
         self.now_sec = stamp_sec(resp.stamp.as_ref()).max(self.now_sec);
         for e in &resp.events {
             // Contacts and grasps are worth a line; collisions repeat while
@@ -876,7 +879,8 @@ impl Episode<'_> {
             for st in pending {
                 loop {
                     self.set_status(&st, pb::SubtaskStatus::InProgress);
-                    match self.attempt(&st).await? {
+                    let span = cybo_runtime::telemetry::subtask_span(st.subtask_id, &st.name);
+                    match tracing::Instrument::instrument(self.attempt(&st), span).await? {
                         SubtaskEnd::Done => {
                             self.completed.insert(st.subtask_id);
                             self.set_status(&st, pb::SubtaskStatus::Done);

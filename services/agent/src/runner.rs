@@ -277,8 +277,10 @@ impl Manager {
         let p = publisher.clone();
         let robot = task.robot.clone();
         let task_id = task.task_id.clone();
+        // One trace per task: its root span, made here, linked to the request's.
+        let span = cybo_runtime::telemetry::task_span(&task.task_id, &task.robot);
         tokio::spawn(async move {
-            manager.run_task(p, cancel, cancel_now).await;
+            tracing::Instrument::instrument(manager.run_task(p, cancel, cancel_now), span).await;
             let mut active = lock(&manager.active);
             if active.get(&robot).is_some_and(|a| a.task_id == task_id) {
                 active.remove(&robot);

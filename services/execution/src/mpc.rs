@@ -688,6 +688,7 @@ impl UpperBodyMpc {
         }
         let solver = self.solver.as_ref().ok_or_else(|| ExecError::Solver("solver missing after setup".into()))?;
         solve_time = clock.elapsed().as_secs_f64();
+        cybo_runtime::metrics::mpc_solve(solve_time);
         iterations = solver.info.iterations;
         let st = solver.solution.status;
         let x = &solver.solution.x;

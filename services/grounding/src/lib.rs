@@ -131,6 +131,7 @@ impl Grounding {
 impl GroundingService for Grounding {
     async fn ground(&self, request: Request<GroundRequest>) -> Result<Response<GroundResponse>, Status> {
         let req = request.into_inner();
+        let _timer = cybo_runtime::metrics::GROUNDING.start_timer();
         let resp = self.core.ground(&req).await.map_err(GroundingError::from)?;
         Ok(Response::new(resp))
     }

@@ -7,7 +7,7 @@
 use anyhow::Context;
 use cybo_grounding::GroundingSettings;
 use cybo_runtime::args::{self, Invocation};
-use cybo_runtime::{Config, config::process_env, init_tracing, shutdown};
+use cybo_runtime::{Config, config::process_env, shutdown};
 
 /// Names the grounding settings file (read here, not by the shared config).
 const SETTINGS_ENV: &str = "CYBO_GROUNDING_SETTINGS";
@@ -25,7 +25,8 @@ async fn main() -> anyhow::Result<()> {
     let mut env = process_env();
     let settings_file = env.remove(SETTINGS_ENV);
     let config = Config::load(args.config.as_deref(), &env)?;
-    init_tracing(&config.log)?;
+    cybo_runtime::telemetry::init(&config.log, "cybo-grounding")?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
     let settings = match settings_file {
         Some(path) => {
             let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {SETTINGS_ENV}={path}"))?;
@@ -35,6 +36,8 @@ async fn main() -> anyhow::Result<()> {
     };
     let addr = args.listen.unwrap_or(config.grounding.listen);
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
-    cybo_grounding::run_with(config, settings, listener, shutdown::signal()).await?;
+    let served = cybo_grounding::run_with(config, settings, listener, shutdown::signal()).await;
+    cybo_runtime::telemetry::shutdown();
+    served?;
     Ok(())
 }

@@ -499,7 +499,7 @@ impl Segmenter for SimSegmenter {
 /// A `SegmenterService` reached over gRPC.
 #[derive(Debug, Clone)]
 pub struct RemoteSegmenter {
-    client: pb::segmenter_service_client::SegmenterServiceClient<tonic::transport::Channel>,
+    client: pb::segmenter_service_client::SegmenterServiceClient<cybo_runtime::TracedChannel>,
     timeout: Duration,
 }
 
@@ -510,8 +510,10 @@ impl RemoteSegmenter {
             .map_err(|e| SegmentError::Unavailable(format!("bad endpoint {:?}: {e}", settings.endpoint)))?
             .connect_timeout(Duration::from_millis(settings.timeout_ms.max(1)));
         Ok(Self {
-            client: pb::segmenter_service_client::SegmenterServiceClient::new(endpoint.connect_lazy())
-                .max_decoding_message_size(256 << 20),
+            client: pb::segmenter_service_client::SegmenterServiceClient::new(cybo_runtime::TracedChannel::new(
+                endpoint.connect_lazy(),
+            ))
+            .max_decoding_message_size(256 << 20),
             timeout: Duration::from_millis(settings.timeout_ms.max(1)),
         })
     }

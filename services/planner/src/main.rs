@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use cybo_runtime::args::{self, Invocation};
-use cybo_runtime::{init_tracing, shutdown};
+use cybo_runtime::shutdown;
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
@@ -16,11 +16,14 @@ async fn main() -> anyhow::Result<()> {
     };
     let env: std::collections::BTreeMap<String, String> = std::env::vars().collect();
     let (config, settings) = cybo_planner::settings::load(args.config.as_deref(), &env)?;
-    init_tracing(&config.log)?;
+    cybo_runtime::telemetry::init(&config.log, "cybo-planner")?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
     let planner = cybo_planner::Planner::with_settings(&config, &settings, &env)?;
     tracing::info!(backend = planner.backend(), "planner backend");
     let addr = args.listen.unwrap_or(config.planner.listen);
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
-    cybo_planner::run_with(config, planner, listener, shutdown::signal()).await?;
+    let served = cybo_planner::run_with(config, planner, listener, shutdown::signal()).await;
+    cybo_runtime::telemetry::shutdown();
+    served?;
     Ok(())
 }

@@ -224,6 +224,7 @@ impl SupervisorService for Supervisor {
             }
         }
         let feedback = feedback::feedback(&subtask, &verdict, &workspace, 0);
+        cybo_runtime::metrics::supervisor_verdict(verdict.status.as_str());
         Ok(Response::new(EvaluateResponse {
             verdict: Some((&verdict).into()),
             feedback: feedback.as_ref().map(Into::into),

@@ -12,8 +12,9 @@ use std::time::Duration;
 use cybo_model::{ConditionKind, Diagnostic, Subtask, SubtaskStatus, Verdict};
 use cybo_proto::v1 as pb;
 use cybo_proto::v1::planner_service_client::PlannerServiceClient;
+use cybo_runtime::TracedChannel;
 use serde::{Deserialize, Serialize};
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Endpoint;
 
 /// Settings of the VLM verification.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -70,7 +71,7 @@ pub fn apply(verdict: &mut Verdict, completed: bool, rationale: &str) {
 /// A lazily connected client of the planner's Verify.
 #[derive(Debug, Clone)]
 pub struct Verifier {
-    client: PlannerServiceClient<Channel>,
+    client: PlannerServiceClient<TracedChannel>,
     timeout: Duration,
 }
 
@@ -92,7 +93,7 @@ impl Verifier {
         let endpoint =
             Endpoint::from_shared(config.planner.clone()).map_err(|_| VerifyError::Address(config.planner.clone()))?;
         let timeout = Duration::from_millis(config.timeout_ms.max(1));
-        Ok(Verifier { client: PlannerServiceClient::new(endpoint.connect_lazy()), timeout })
+        Ok(Verifier { client: PlannerServiceClient::new(TracedChannel::new(endpoint.connect_lazy())), timeout })
     }
 
     /// Asks the planner whether the subtask is completed.

@@ -18,4 +18,5 @@ mod planner_logic;
 mod runtime;
 mod supervisor;
 mod supervisor_eval;
+mod telemetry;
 mod up;
