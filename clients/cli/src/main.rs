@@ -60,9 +60,12 @@ fn load(args: &ConfigArgs, service: &str) -> anyhow::Result<Config> {
 async fn up(args: UpArgs) -> anyhow::Result<()> {
     let config = load(&args.config, "cybo")?;
     // One /metrics for the whole process (all six services).
-    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
+    let metrics = cybo_runtime::metrics::start(&config.telemetry).await;
     let up = cybo_cli::up::start(&config).await?;
     print!("{}", up.table());
+    if let Some(m) = &metrics {
+        println!("{:<12} {:<22} Prometheus: http://{}/metrics", "metrics", m.addr(), m.addr());
+    }
     println!("all six services up; ctrl-c or SIGTERM stops them (drain timeout {} ms)", config.server.drain_timeout_ms);
     shutdown::signal().await;
     up.shutdown().await?;
@@ -73,7 +76,7 @@ async fn up(args: UpArgs) -> anyhow::Result<()> {
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = load(&args.config, &format!("cybo-{}", args.service))?;
     let config = args.with_backend(config)?;
-    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await;
     let addr = args.listen.unwrap_or_else(|| args.service.listen(&config));
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
     let local = listener.local_addr().context("listener has no local address")?;

@@ -110,9 +110,6 @@ pub enum BinaryError {
     /// Logging could not be set up.
     #[error(transparent)]
     Telemetry(#[from] crate::telemetry::TelemetryError),
-    /// The `/metrics` endpoint could not be bound.
-    #[error(transparent)]
-    Metrics(#[from] crate::metrics::MetricsError),
     /// The listen address could not be bound.
     #[error("cannot listen on {addr}: {source}")]
     Bind {
@@ -154,7 +151,7 @@ where
     };
     let config = crate::Config::load(args.config.as_deref(), &crate::config::process_env())?;
     crate::telemetry::init(&config.log, bin)?;
-    let _metrics = crate::metrics::start(&config.telemetry).await?;
+    let _metrics = crate::metrics::start(&config.telemetry).await;
     let addr = args.listen.unwrap_or_else(|| listen(&config));
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| BinaryError::Bind { addr, source })?;
     let served = run(config, listener, Box::pin(crate::shutdown::signal())).await;

@@ -149,7 +149,8 @@ impl Default for LogConfig {
 /// The endpoint is the process's, not a service's: `cybo up` serves one for
 /// all six services; each `cybo serve <service>` or single-service binary
 /// serves its own, so processes sharing one host (and network namespace)
-/// need distinct addresses (`CYBO_TELEMETRY__METRICS_LISTEN`). Library
+/// need distinct addresses (`CYBO_TELEMETRY__METRICS_LISTEN`): one that
+/// finds its address taken runs on without `/metrics`, with a warning. Library
 /// entry points (`run(config, listener, shutdown)`, as tests use them)
 /// never bind it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -343,17 +343,29 @@ pub struct MetricsError {
     pub source: std::io::Error,
 }
 
-/// Binds `telemetry.metrics_listen` and serves `/metrics` there until the
-/// returned server is dropped; `None` when the setting is empty.
-pub async fn start(config: &crate::config::TelemetryConfig) -> Result<Option<MetricsServer>, MetricsError> {
-    let Some(addr) = config.metrics_listen else {
-        return Ok(None);
-    };
+/// Binds `addr` and serves `/metrics` there until the returned server is dropped.
+pub async fn bind(addr: SocketAddr) -> Result<MetricsServer, MetricsError> {
     let listener = TcpListener::bind(addr).await.map_err(|source| MetricsError { addr, source })?;
     let addr = listener.local_addr().map_err(|source| MetricsError { addr, source })?;
     let task = tokio::spawn(serve(listener, std::future::pending()));
     tracing::info!(%addr, "serving /metrics");
-    Ok(Some(MetricsServer { addr, task }))
+    Ok(MetricsServer { addr, task })
+}
+
+/// What binaries call: serves `/metrics` on `telemetry.metrics_listen`
+/// until the returned server is dropped; `None` when the setting is empty,
+/// or when the address cannot be bound — metrics never stop a service, so
+/// that is a logged warning (two processes on one host with the default
+/// address, say).
+pub async fn start(config: &crate::config::TelemetryConfig) -> Option<MetricsServer> {
+    let addr = config.metrics_listen?;
+    match bind(addr).await {
+        Ok(server) => Some(server),
+        Err(error) => {
+            tracing::warn!(%error, "running without /metrics");
+            None
+        }
+    }
 }
 
 #[cfg(test)]
@@ -397,6 +409,25 @@ mod tests {
         }
         assert_eq!(MANY.get(&["other"]), 10);
         assert_eq!(lock(&MANY.series).len(), MAX_SERIES + 1);
+    }
+
+    #[tokio::test]
+    async fn the_endpoint_serves_the_text_format_and_a_taken_address_is_no_error() -> std::io::Result<()> {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let off = crate::config::TelemetryConfig { metrics_listen: None };
+        assert!(start(&off).await.is_none());
+        let server = bind(crate::config::loopback(0)).await.map_err(|e| e.source)?;
+        let taken = crate::config::TelemetryConfig { metrics_listen: Some(server.addr()) };
+        assert!(start(&taken).await.is_none(), "a busy address leaves the process without /metrics");
+        agent_tick();
+        let mut stream = tokio::net::TcpStream::connect(server.addr()).await?;
+        stream.write_all(b"GET /metrics HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").await?;
+        let mut response = String::new();
+        stream.read_to_string(&mut response).await?;
+        assert!(response.starts_with("HTTP/1.1 200"), "{response}");
+        assert!(response.contains(CONTENT_TYPE), "{response}");
+        assert!(response.contains("# TYPE cybo_agent_ticks_total counter\ncybo_agent_ticks_total "), "{response}");
+        Ok(())
     }
 
     #[test]

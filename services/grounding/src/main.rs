@@ -26,7 +26,7 @@ async fn main() -> anyhow::Result<()> {
     let settings_file = env.remove(SETTINGS_ENV);
     let config = Config::load(args.config.as_deref(), &env)?;
     cybo_runtime::telemetry::init(&config.log, "cybo-grounding")?;
-    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await;
     let settings = match settings_file {
         Some(path) => {
             let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {SETTINGS_ENV}={path}"))?;

@@ -17,7 +17,7 @@ async fn main() -> anyhow::Result<()> {
     let env: std::collections::BTreeMap<String, String> = std::env::vars().collect();
     let (config, settings) = cybo_planner::settings::load(args.config.as_deref(), &env)?;
     cybo_runtime::telemetry::init(&config.log, "cybo-planner")?;
-    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await?;
+    let _metrics = cybo_runtime::metrics::start(&config.telemetry).await;
     let planner = cybo_planner::Planner::with_settings(&config, &settings, &env)?;
     tracing::info!(backend = planner.backend(), "planner backend");
     let addr = args.listen.unwrap_or(config.planner.listen);
