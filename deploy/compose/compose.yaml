@@ -38,10 +38,14 @@ x-env: &env
   CYBO_LOG: ${CYBO_LOG:-info}
   CYBO_LOG_FORMAT: ${CYBO_LOG_FORMAT:-plain}
   CYBO_SERVER__DRAIN_TIMEOUT_MS: "5000"
-  # OpenTelemetry export (opt-in, once the services support it): uncomment and
-  # point at a collector reachable from the containers.
+  # Prometheus GET /metrics: by default on each container's own loopback
+  # (127.0.0.1:9464; .ci/containers reads it with podman exec). For a
+  # Prometheus container on this network, listen on every interface:
+  # CYBO_TELEMETRY__METRICS_LISTEN: 0.0.0.0:9464
+  # OpenTelemetry trace export over OTLP/gRPC, opt-in: uncomment and point at
+  # a collector reachable from the containers (service names default to
+  # cybo-<service>).
   # OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
-  # OTEL_SERVICE_NAME: cybo-planner
 
 x-health: &health
   interval: 10s

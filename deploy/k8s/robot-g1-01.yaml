@@ -96,6 +96,10 @@ spec:
         app.kubernetes.io/name: agent-g1-01
         app.kubernetes.io/part-of: cybo-waiter
         cybo-waiter/robot: g1-01
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -131,6 +135,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50051
+            - name: metrics
+              containerPort: 9464
             - name: http
               containerPort: 8051
           readinessProbe:
@@ -226,6 +232,10 @@ spec:
         app.kubernetes.io/name: execution-g1-01
         app.kubernetes.io/part-of: cybo-waiter
         cybo-waiter/robot: g1-01
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -257,6 +267,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50055
+            - name: metrics
+              containerPort: 9464
 
           readinessProbe:
             grpc:
@@ -338,6 +350,10 @@ spec:
         app.kubernetes.io/name: bridge-g1-01
         app.kubernetes.io/part-of: cybo-waiter
         cybo-waiter/robot: g1-01
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -374,6 +390,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50056
+            - name: metrics
+              containerPort: 9464
 
           readinessProbe:
             grpc:

@@ -29,8 +29,14 @@ data:
   CYBO_SERVER__DRAIN_TIMEOUT_MS: "5000"
   CYBO_SERVER__REQUEST_TIMEOUT_MS: "30000"
   CYBO_SERVER__CONCURRENCY_LIMIT: "64"
-  # OpenTelemetry export (opt-in, where the services support it):
+  # Prometheus GET /metrics on every pod's port "metrics" (the default,
+  # 127.0.0.1:9464, is unreachable from outside the pod; "" turns it off).
+  CYBO_TELEMETRY__METRICS_LISTEN: 0.0.0.0:9464
+  # OpenTelemetry trace export over OTLP/gRPC, opt-in (one trace per task;
+  # the service name defaults to cybo-<service>):
   # OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector.observability:4317
+  # OTEL_TRACES_SAMPLER: parentbased_traceidratio
+  # OTEL_TRACES_SAMPLER_ARG: "0.1"
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -51,6 +57,10 @@ spec:
       labels:
         app.kubernetes.io/name: planner
         app.kubernetes.io/part-of: cybo-waiter
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -82,6 +92,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50052
+            - name: metrics
+              containerPort: 9464
 
           readinessProbe:
             grpc:
@@ -158,6 +170,10 @@ spec:
       labels:
         app.kubernetes.io/name: grounding
         app.kubernetes.io/part-of: cybo-waiter
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -189,6 +205,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50053
+            - name: metrics
+              containerPort: 9464
 
           readinessProbe:
             grpc:
@@ -265,6 +283,10 @@ spec:
       labels:
         app.kubernetes.io/name: supervisor
         app.kubernetes.io/part-of: cybo-waiter
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       enableServiceLinks: false
       terminationGracePeriodSeconds: 30
@@ -296,6 +318,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50054
+            - name: metrics
+              containerPort: 9464
 
           readinessProbe:
             grpc:
