@@ -10,7 +10,8 @@
 //! `tests/peers/g1-peer-setup.sh`). Without it (or without its packages) the
 //! peer tests print `SKIPPED` and why, and pass — unless
 //! `CYBO_REQUIRE_G1_PEER=1` (set by `.ci/python` after it made the venv),
-//! which turns the skip into a failure.
+//! which turns the skip into a failure (and tightens the timing slack, see
+//! `slack_ms`).
 
 use crate::support::*;
 use anyhow::{Context, bail};
@@ -69,7 +70,7 @@ fn python_or_skip(test: &str) -> anyhow::Result<Option<PathBuf>> {
     match peer_python() {
         Ok(p) => Ok(Some(p)),
         Err(why) => {
-            if std::env::var("CYBO_REQUIRE_G1_PEER").is_ok_and(|v| v == "1") {
+            if peer_required() {
                 bail!("{test}: the fake G1 is required (CYBO_REQUIRE_G1_PEER=1) but {why}");
             }
             eprintln!("SKIPPED {test}: the fake G1 peer is not installed: {why}");
@@ -211,9 +212,19 @@ async fn stream(c: &mut BridgeServiceClient<Channel>, cmd: &BodyCommand, secs: f
     Ok(last)
 }
 
+fn peer_required() -> bool {
+    std::env::var("CYBO_REQUIRE_G1_PEER").is_ok_and(|v| v == "1")
+}
+
 /// Delivery slack on top of the bridge's own timing (one 2 ms period, DDS on
-/// loopback, the Python listener, a shared 2-core machine), ms.
-const SLACK_MS: f64 = 30.0;
+/// loopback, the Python listener), ms: 30 ms in the serialized run that
+/// `.ci/python` makes (`CYBO_REQUIRE_G1_PEER=1`, `--test-threads=1`); 250 ms
+/// when these tests share a 2-core machine with the whole parallel suite,
+/// where the 500 Hz thread itself is preempted for tens of ms. The measured
+/// figures are printed either way.
+fn slack_ms() -> f64 {
+    if peer_required() { 30.0 } else { 250.0 }
+}
 
 fn records(report: &Value, section: &str) -> Vec<Value> {
     report[section]["records"].as_array().cloned().unwrap_or_default()
@@ -375,21 +386,22 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     let wd = first_damping_after(&recs, last_send).context("no damping after the commands stopped")?;
     let rtt = (last_answer - last_send) * 1000.0;
     eprintln!("watchdog: damping {:.1} ms after the last Step answered ({wd:.1} ms after it was sent)", wd - rtt);
-    assert!(wd - rtt <= 100.0 + SLACK_MS, "watchdog damped {:.1} ms after the last command", wd - rtt);
+    assert!(wd - rtt <= 100.0 + slack_ms(), "watchdog damped {:.1} ms after the last command", wd - rtt);
     assert!(wd >= 98.0, "not before the watchdog's 100 ms: {wd:.1} ms");
 
     // E-stop: damping at once, and nothing but damping until Reset.
     let es = first_damping_after(&recs, t_estop).context("no damping after the e-stop")?;
     let es_answer = es - (t_estop_answer - t_estop) * 1000.0;
     eprintln!("e-stop: damping {es_answer:.1} ms after EStop answered ({es:.1} ms after it was sent)");
-    assert!(es_answer <= SLACK_MS, "e-stop damped {es_answer:.1} ms after it answered");
+    assert!(es_answer <= slack_ms(), "e-stop damped {es_answer:.1} ms after it answered");
     let during: Vec<&Value> =
         recs.iter().filter(|r| f(&r["t"]) > t_estop + es / 1000.0 + 0.005 && f(&r["t"]) < t_estop_end).collect();
     assert!(!during.is_empty() && during.iter().all(|r| damping(r)), "damping while e-stopped");
 
     // Lost state: no command more than 100 ms (+ slack) after the peer stopped rt/lowstate.
     let off = f(&report["lowstate_off_at"]);
-    let after_off: Vec<f64> = recs.iter().map(|r| f(&r["t"])).filter(|t| *t > off + 0.15).collect();
+    let cutoff = off + (100.0 + slack_ms()) / 1000.0;
+    let after_off: Vec<f64> = recs.iter().map(|r| f(&r["t"])).filter(|t| *t > cutoff).collect();
     assert!(after_off.is_empty(), "{} commands after rt/lowstate stopped", after_off.len());
 
     // Hands: the left hand got commands at 50 Hz.
