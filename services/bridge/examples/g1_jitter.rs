@@ -103,6 +103,7 @@ fn main() -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(20));
     }
     let sent = backend.publish_times();
+    let state_crc = backend.lowstate_crc_mismatches();
     backend.shutdown();
     let stdin = child.stdin.as_mut().context("stdin")?;
     writeln!(stdin, "stop")?;
@@ -128,5 +129,6 @@ fn main() -> anyhow::Result<()> {
     let sent: Vec<Instant> = sent.into_iter().filter(|t| *t >= cut).collect();
     summary("sent by the bridge", sent.windows(2).map(|w| (w[1] - w[0]).as_secs_f64() * 1e3).collect());
     println!("crc failures: {} of {} received", report["lowcmd"]["crc_failures"], report["lowcmd"]["received"]);
+    println!("rt/lowstate crc mismatches seen by the bridge: {state_crc}");
     Ok(())
 }

@@ -196,6 +196,7 @@ struct Shared {
     base: [f64; 3],
     published: VecDeque<Instant>,
     published_total: u64,
+    lowstate_crc_mismatches: u64,
 }
 
 #[derive(Debug)]
@@ -241,6 +242,7 @@ impl G1Backend {
             base: [0.0; 3],
             published: VecDeque::with_capacity(PUBLISH_LOG),
             published_total: 0,
+            lowstate_crc_mismatches: 0,
         };
         let inner = Arc::new(Inner {
             settings,
@@ -292,6 +294,11 @@ impl G1Backend {
     /// The instants of the latest published commands (at most [`PUBLISH_LOG`]).
     pub fn publish_times(&self) -> Vec<Instant> {
         lock(&self.inner.shared).published.iter().copied().collect()
+    }
+
+    /// How many `rt/lowstate` samples carried a wrong crc.
+    pub fn lowstate_crc_mismatches(&self) -> u64 {
+        lock(&self.inner.shared).lowstate_crc_mismatches
     }
 
     /// Whether `low` mode's release is done (always true in `loco`).
@@ -358,6 +365,17 @@ impl G1Backend {
             let hands = [BodyLink::latest(&mut link.hand_state[0]), BodyLink::latest(&mut link.hand_state[1])];
             let mut sh = lock(&self.inner.shared);
             if let Some(s) = state {
+                // The real robot fills the crc; Unitree's simulator leaves it
+                // zero. A mismatch is logged (once), the state still used.
+                if s.crc != s.compute_crc() {
+                    if sh.lowstate_crc_mismatches == 0 {
+                        tracing::warn!(
+                            tick = s.tick,
+                            "rt/lowstate crc mismatch (expected from a simulator, not from a robot)"
+                        );
+                    }
+                    sh.lowstate_crc_mismatches += 1;
+                }
                 sh.state = Some((s, now));
             }
             for (slot, h) in hands.into_iter().enumerate() {

@@ -315,17 +315,27 @@ pub struct Response {
 
 const CRC_POLY: u32 = 0x04C1_1DB7;
 
+/// The byte-at-a-time table of CRC-32/MPEG-2.
+const CRC_TABLE: [u32; 256] = {
+    let mut table = [0u32; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut crc = (i as u32) << 24;
+        let mut k = 0;
+        while k < 8 {
+            crc = if crc & 0x8000_0000 != 0 { (crc << 1) ^ CRC_POLY } else { crc << 1 };
+            k += 1;
+        }
+        table[i] = crc;
+        i += 1;
+    }
+    table
+};
+
 /// CRC-32/MPEG-2 (poly 0x04C11DB7, init 0xFFFFFFFF, no reflection, no final
 /// xor) over a byte string, most significant bit first.
 pub fn crc32_mpeg2(bytes: &[u8]) -> u32 {
-    let mut crc = 0xFFFF_FFFFu32;
-    for &b in bytes {
-        crc ^= u32::from(b) << 24;
-        for _ in 0..8 {
-            crc = if crc & 0x8000_0000 != 0 { (crc << 1) ^ CRC_POLY } else { crc << 1 };
-        }
-    }
-    crc
+    bytes.iter().fold(0xFFFF_FFFFu32, |crc, &b| (crc << 8) ^ CRC_TABLE[((crc >> 24) as u8 ^ b) as usize])
 }
 
 /// Unitree's checksum of a C layout: the little-endian u32 words of
@@ -352,6 +362,31 @@ mod tests {
         assert_eq!(crc32_mpeg2(b"123456789"), 0x0376_E6E7);
         // 250 zero words: the crc runs over the first 249.
         assert_eq!(crc32_words(&[0u8; LOW_CMD_C_BYTES]), 0xFE17_2F9F);
+    }
+
+    /// Checksums that Unitree's own Python SDK (`unitree_sdk2py.utils.crc.CRC`
+    /// of `unitree-sdk2py-dimos` 1.0.3) computes for these two messages:
+    /// every field of both C layouts is in the right place.
+    #[test]
+    fn crcs_match_unitrees_sdk() {
+        let mut s = LowState { version: [1, 2], mode_pr: 1, mode_machine: 5, tick: 7, ..Default::default() };
+        s.imu_state.quaternion = [1.0, 0.0, 0.0, 0.0];
+        s.imu_state.accelerometer = [0.0, 0.0, 9.81];
+        s.imu_state.temperature = 33;
+        for (i, m) in s.motor_state.iter_mut().enumerate() {
+            m.mode = 1;
+            m.q = (0.01 * i as f64) as f32;
+            m.temperature = [30 + i as i16, 31];
+            m.motorstate = i as u32;
+        }
+        s.wireless_remote = std::array::from_fn(|i| i as u8);
+        assert_eq!(s.compute_crc(), 0x5313_9E28);
+        let mut c = LowCmd { mode_pr: 0, mode_machine: 5, reserve: [0, 0, 0, 9], ..Default::default() };
+        for (i, m) in c.motor_cmd.iter_mut().enumerate().take(29) {
+            *m = MotorCmd { mode: 1, q: (0.01 * i as f64) as f32, kp: 40.0, kd: 1.0, ..Default::default() };
+        }
+        c.motor_cmd[29].q = 0.5;
+        assert_eq!(c.compute_crc(), 0x6269_2977);
     }
 
     #[test]
