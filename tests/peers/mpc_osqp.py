@@ -72,6 +72,9 @@ def main():
     h, ticks = read_dump(args.dump)
     n, m, meq, dof = h["n"], h["m"], h["m_eq"], h["dof"]
     eps = args.eps if args.eps is not None else h["tolerance"]
+    # the first `dof` variables are u_0, or q_1 = q_0 + dt·u_0 (then a
+    # difference in them is dt times the first-step velocity difference)
+    first_scale = h["dt"] if h.get("x_first") == "q1" else 1.0
     tiny = 1e-20  # keeps structural zeros in the pattern so `update` can overwrite them
 
     def nz(v):
@@ -112,7 +115,7 @@ def main():
         t_osqp.append(t_upd + t_sol)
         t_clar.append(float(t_ref[0]))
         iters.append(res.info.iter)
-        dv.append(float(np.max(np.abs(res.x[:dof] - x_ref[:dof]))))
+        dv.append(float(np.max(np.abs(res.x[:dof] - x_ref[:dof]))) / first_scale)
     skip = 1  # first tick: Clarabel's includes its setup, OSQP's its factorisation
     to, tc = t_osqp[skip:], t_clar[skip:]
     print(f"{len(ticks)} correlated QPs, n={n}, m={m} ({meq} equalities), tolerance {eps:g} for both")

@@ -4,6 +4,12 @@
 //! (linearisation + update + solve), writes them to
 //! `target/cybo-bench/mpc.json`, and with `CYBO_MPC_DUMP=<file>` dumps every
 //! QP of the loop for the OSQP peer (`tests/peers/mpc_osqp.py`).
+//!
+//! For instruction-count profiling (`valgrind --tool=callgrind`, which does
+//! not care about the machine's load), `CYBO_MPC_TICKS=<n>` shortens the
+//! closed loop, `CYBO_MPC_TIME_LIMIT=<s>` raises the per-solve time limit
+//! (valgrind is ~50× slower) and `CYBO_BENCH_STATS_ONLY=1` skips the
+//! criterion part.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -15,6 +21,14 @@ use std::io::Write;
 use std::time::Instant;
 
 const TICKS: usize = 1000;
+
+fn ticks() -> usize {
+    std::env::var("CYBO_MPC_TICKS").ok().and_then(|v| v.parse().ok()).filter(|&t| t > 0).unwrap_or(TICKS)
+}
+
+fn stats_only() -> bool {
+    std::env::var_os("CYBO_BENCH_STATS_ONLY").is_some()
+}
 
 thread_local! {
     static ITERS: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -71,6 +85,10 @@ impl Loop {
         if let Some(t) = std::env::var("CYBO_MPC_TOL").ok().and_then(|v| v.parse().ok()) {
             cfg.tolerance = t;
         }
+        // valgrind runs ~50x slower: give it room so no solve stops at the limit
+        if let Some(t) = std::env::var("CYBO_MPC_TIME_LIMIT").ok().and_then(|v| v.parse().ok()) {
+            cfg.time_limit = t;
+        }
         let mpc = UpperBodyMpc::new(arm.as_ref(), cfg).unwrap();
         let q = arm.rest_posture();
         let u = vec![0.0; arm.dof()];
@@ -99,14 +117,15 @@ impl Loop {
 }
 
 fn closed_loop_stats() {
+    let ticks = ticks();
     let mut l = Loop::new();
     let dump_path = std::env::var_os("CYBO_MPC_DUMP");
     let mut dump = dump_path.as_ref().map(|p| std::io::BufWriter::new(std::fs::File::create(p).unwrap()));
-    let mut solve = Vec::with_capacity(TICKS);
-    let mut wall = Vec::with_capacity(TICKS);
-    let mut errors = Vec::with_capacity(TICKS);
+    let mut solve = Vec::with_capacity(ticks);
+    let mut wall = Vec::with_capacity(ticks);
+    let mut errors = Vec::with_capacity(ticks);
     let mut not_solved = 0;
-    for k in 0..TICKS {
+    for k in 0..ticks {
         let (s, w, solved) = l.tick();
         solve.push(s);
         wall.push(w);
@@ -118,14 +137,15 @@ fn closed_loop_stats() {
                 let (nx, m, meq) = l.mpc.dimensions();
                 let (pc, pr, ac, ar) = l.mpc.pattern();
                 let header = format!(
-                    "{{\"n\":{nx},\"m\":{m},\"m_eq\":{meq},\"ticks\":{TICKS},\"tolerance\":{},\"p_colptr\":{:?},\"p_rowval\":{:?},\"a_colptr\":{:?},\"a_rowval\":{:?},\"dof\":{},\"horizon\":{}}}\n",
+                    "{{\"n\":{nx},\"m\":{m},\"m_eq\":{meq},\"ticks\":{ticks},\"tolerance\":{},\"p_colptr\":{:?},\"p_rowval\":{:?},\"a_colptr\":{:?},\"a_rowval\":{:?},\"dof\":{},\"horizon\":{},\"dt\":{},\"x_first\":\"q1\"}}\n",
                     l.mpc.config().tolerance,
                     pc,
                     pr,
                     ac,
                     ar,
                     l.arm.dof(),
-                    l.mpc.config().horizon
+                    l.mpc.config().horizon,
+                    l.mpc.config().dt
                 );
                 f.write_all(header.as_bytes()).unwrap();
             }
@@ -151,7 +171,7 @@ fn closed_loop_stats() {
     let med_it = quantile(&mut iters, 0.5);
     let max_it = quantile(&mut iters, 1.0);
     println!(
-        "mpc closed loop, {TICKS} ticks, 7 DoF, N=20: clarabel solve median {:.1} µs, p99 {:.1} µs; whole tick median {:.1} µs, p99 {:.1} µs; median tracking error {:.2} mm; iterations median {med_it} max {max_it}; unsolved {not_solved}",
+        "mpc closed loop, {ticks} ticks, 7 DoF, N=20: clarabel solve median {:.1} µs, p99 {:.1} µs; whole tick median {:.1} µs, p99 {:.1} µs; median tracking error {:.2} mm; iterations median {med_it} max {max_it}; unsolved {not_solved}",
         med_s * 1e6,
         p99_s * 1e6,
         med_w * 1e6,
@@ -161,13 +181,16 @@ fn closed_loop_stats() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/cybo-bench");
     std::fs::create_dir_all(&dir).unwrap();
     let json = format!(
-        "{{\"ticks\":{TICKS},\"solve_median_s\":{med_s},\"solve_p99_s\":{p99_s},\"tick_median_s\":{med_w},\"tick_p99_s\":{p99_w},\"median_error_m\":{med_e}}}\n"
+        "{{\"ticks\":{ticks},\"solve_median_s\":{med_s},\"solve_p99_s\":{p99_s},\"tick_median_s\":{med_w},\"tick_p99_s\":{p99_w},\"median_error_m\":{med_e}}}\n"
     );
     std::fs::write(dir.join("mpc.json"), json).unwrap();
 }
 
 fn bench(c: &mut Criterion) {
     closed_loop_stats();
+    if stats_only() {
+        return;
+    }
     let mut l = Loop::new();
     c.bench_function("mpc_closed_loop_tick_7dof_n20", |b| {
         b.iter(|| {

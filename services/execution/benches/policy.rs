@@ -2,6 +2,8 @@
 //!
 //! Prints median and p99 of both paths, writes them to
 //! `target/cybo-bench/policy.json` for `tests/peers/policy_onnxruntime.py`.
+//! For instruction-count profiling, `CYBO_POLICY_STEPS=<n>` shortens the
+//! timed run and `CYBO_BENCH_STATS_ONLY=1` skips the criterion part.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -36,7 +38,7 @@ fn bench(c: &mut Criterion) {
     let onnx = std::fs::read(root().join("data/g1_motion_policy.onnx")).unwrap();
     let mut native = NativePolicy::from_torchscript_zip(&pt).unwrap();
     let mut tract = TractPolicy::from_onnx_bytes(&onnx).unwrap();
-    let n = 20_000;
+    let n = std::env::var("CYBO_POLICY_STEPS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(20_000);
     let mut tn = Vec::with_capacity(n);
     let mut tt = Vec::with_capacity(n);
     for k in 0..n {
@@ -64,6 +66,9 @@ fn bench(c: &mut Criterion) {
         format!("{{\"steps\":{n},\"native_median_s\":{nm},\"native_p99_s\":{np},\"tract_median_s\":{tm},\"tract_p99_s\":{tp}}}\n"),
     )
     .unwrap();
+    if std::env::var_os("CYBO_BENCH_STATS_ONLY").is_some() {
+        return;
+    }
     // observations precomputed, so only the step is timed
     let inputs: Vec<[f32; OBS_DIM]> = (0..1024).map(obs).collect();
     let mut k = 0usize;

@@ -3,18 +3,29 @@
 //! Sparse formulation over a horizon of `N` stages of `dt` seconds, for the
 //! `n` joints of one arm chain (7, or 8 with the waist yaw):
 //!
-//! * variables `x = [u_0 … u_{N−1} | q_1 … q_N]` (joint velocities and positions);
-//! * dynamics as equalities `q_{k+1} = q_k + dt·u_k`, `q_0` the measured state;
+//! * variables `x = [q_1 … q_N]` (joint positions, stage-major); the joint
+//!   velocities are eliminated through the dynamics `q_{k+1} = q_k + dt·u_k`,
+//!   i.e. `u_k = (q_{k+1} − q_k)/dt` with `q_0` the measured state. This is the
+//!   same QP as with `u` and `q` both as variables and the dynamics as
+//!   equalities (every term and row below is the same function of the
+//!   trajectory), but the KKT system shrinks from 1060 to 780 rows at 7 DoF,
+//!   N = 20, its LDLᵀ factor from 5523 to 3201 nonzeros, and the closed-loop
+//!   bench from 6 to 5 interior-point iterations (median): 46 % fewer
+//!   instructions per tick (callgrind, 100 ticks). Variable ordering alone
+//!   changes nothing here: Clarabel's QDLDL applies AMD (interleaving
+//!   `[u_k | q_{k+1}]` per stage gave 5514 factor nonzeros instead of 5523);
 //! * cost `Σ_k ½ w_k ‖J (q_k − q_0) − e‖²_W` (grasp-frame position, optionally
 //!   orientation, tracking through the arm Jacobian linearised at `q_0`; `w_N`
 //!   is the terminal weight), `½ w_post ‖N (q_k − q_rest)‖²` (posture in the
 //!   task's null space, `N = I − J⁺J`), `½ w_trust ‖q_k − q_0‖²` (keeps the
 //!   linearisation honest), `½ w_vel ‖u_k‖²` and `½ w_smooth ‖u_k − u_{k−1}‖²`
-//!   with `u_{−1}` the previously commanded velocity;
+//!   with `u_{−1}` the previously commanded velocity (in `q`: constant
+//!   banded terms of `P`, and linear terms in `q_0`, `u_{−1}`);
 //! * constraints: joint position limits (with a margin) on every `q_k`,
-//!   velocity limits `|u_k| ≤ min(v_joint, v_cap)`, optional acceleration
-//!   limits, and up to `max_halfspaces` half-spaces `nᵀ p(q_k) ≥ d + margin`
-//!   on the hand or the elbow, linearised with their Jacobians.
+//!   velocity limits `|u_k| ≤ min(v_joint, v_cap)` (rows `±(q_{k+1} − q_k)/dt`,
+//!   so their residuals stay in rad/s), optional acceleration limits, and up
+//!   to `max_halfspaces` half-spaces `nᵀ p(q_k) ≥ d + margin` on the hand or
+//!   the elbow, linearised with their Jacobians.
 //!
 //! The sparsity pattern is fixed when the controller is built: `P` and `A`
 //! are assembled once, and every tick only overwrites their values and
@@ -230,6 +241,38 @@ impl Pattern {
 /// Positions and velocities of a planned trajectory.
 type Plan = (Vec<Vec<f64>>, Vec<Vec<f64>>);
 
+/// An affine expression `Σ cᵢ xᵢ + c_q·q0[j] + c_u·u_prev[j]` of one joint `j`.
+#[derive(Debug, Clone, Default)]
+struct Affine {
+    terms: Vec<(usize, f64)>,
+    cq: f64,
+    cu: f64,
+}
+
+impl Affine {
+    /// `self + s·other`, merging equal variables.
+    fn add(mut self, s: f64, other: &Affine) -> Affine {
+        for &(i, c) in &other.terms {
+            match self.terms.iter_mut().find(|t| t.0 == i) {
+                Some(t) => t.1 += s * c,
+                None => self.terms.push((i, s * c)),
+            }
+        }
+        self.cq += s * other.cq;
+        self.cu += s * other.cu;
+        self
+    }
+}
+
+/// A constraint row `s·(expression) ≤ limit` of one joint: `b = limit − s·(c_q q0 + c_u u_prev)`.
+#[derive(Debug, Clone, Copy)]
+struct AffineRow {
+    joint: usize,
+    limit: f64,
+    cq: f64,
+    cu: f64,
+}
+
 /// The upper-body MPC of one arm chain; build once, call [`UpperBodyMpc::solve`] every tick.
 pub struct UpperBodyMpc {
     cfg: MpcConfig,
@@ -237,15 +280,17 @@ pub struct UpperBodyMpc {
     vmax: Vec<f64>,
     lower: Vec<f64>,
     upper: Vec<f64>,
-    // P layout: slots of u diagonal, u off-diagonal, and q upper blocks
     p_csc: CscMatrix<f64>,
-    p_udiag: Vec<usize>,
-    p_uoff: Vec<usize>,
     p_qblk: Vec<usize>, // per stage, per (i ≤ j) in row-major upper order
+    p_base: Vec<f64>,   // the velocity and smoothness terms (constant)
+    q_cq: Vec<f64>,     // linear cost: coefficient of q0[joint] per variable
+    q_cu: Vec<f64>,     // linear cost: coefficient of u_prev[joint] per variable
     a_csc: CscMatrix<f64>,
     a_hs: Vec<usize>, // per slot, per stage, per joint
+    pos_row0: usize,
+    affine_rows: Vec<AffineRow>, // velocity (and acceleration) rows, from `affine_row0`
+    affine_row0: usize,
     hs_row0: usize,
-    m_eq: usize,
     m: usize,
     p_vals: Vec<f64>,
     a_vals: Vec<f64>,
@@ -253,7 +298,6 @@ pub struct UpperBodyMpc {
     b_vec: Vec<f64>,
     solver: Option<DefaultSolver<f64>>,
     previous: Option<Plan>,
-    a_static: Vec<f64>,
 }
 
 impl std::fmt::Debug for UpperBodyMpc {
@@ -261,7 +305,7 @@ impl std::fmt::Debug for UpperBodyMpc {
         f.debug_struct("UpperBodyMpc")
             .field("dof", &self.n)
             .field("horizon", &self.cfg.horizon)
-            .field("variables", &(2 * self.n * self.cfg.horizon))
+            .field("variables", &(self.n * self.cfg.horizon))
             .field("constraints", &self.m)
             .finish()
     }
@@ -285,6 +329,7 @@ impl UpperBodyMpc {
         }
         let n = arm.dof();
         let nn = cfg.horizon;
+        let dt = cfg.dt;
         let bounds = arm.bounds();
         if bounds.len() != n {
             return Err(ExecError::invalid("arm.bounds", "one bound per joint"));
@@ -292,53 +337,85 @@ impl UpperBodyMpc {
         let vmax: Vec<f64> = bounds.iter().map(|b| b.velocity.min(cfg.max_joint_speed)).collect();
         let lower: Vec<f64> = bounds.iter().map(|b| b.lower + cfg.joint_margin).collect();
         let upper: Vec<f64> = bounds.iter().map(|b| b.upper - cfg.joint_margin).collect();
-        let nu = n * nn;
-        let nx = 2 * nu;
-        let ui = |k: usize, j: usize| k * n + j;
-        let qi = |k: usize, j: usize| nu + (k - 1) * n + j; // k = 1..=N
+        let nx = n * nn;
+        let qi = |k: usize, j: usize| (k - 1) * n + j; // k = 1..=N
+        // u_k[j] = (q_{k+1}[j] − q_k[j]) / dt, q_0 the measured posture
+        let u = |k: usize, j: usize| -> Affine {
+            let mut a = Affine { terms: vec![(qi(k + 1, j), 1.0 / dt)], cq: 0.0, cu: 0.0 };
+            if k == 0 {
+                a.cq = -1.0 / dt;
+            } else {
+                a.terms.push((qi(k, j), -1.0 / dt));
+            }
+            a
+        };
+        // u_k − u_{k−1}, with u_{−1} the previously commanded velocity
+        let du = |k: usize, j: usize| -> Affine {
+            if k == 0 {
+                let mut a = u(0, j);
+                a.cu = -1.0;
+                a
+            } else {
+                u(k, j).add(-1.0, &u(k - 1, j))
+            }
+        };
 
-        // ---- P (upper triangle)
-        let mut pp = Pattern::default();
-        let mut p_udiag = Vec::with_capacity(nu);
-        let mut p_uoff = Vec::with_capacity(nu);
+        // ---- P (upper triangle): the velocity and smoothness terms ½ w e², then the q blocks
+        let mut p_map: std::collections::BTreeMap<(usize, usize), f64> = std::collections::BTreeMap::new();
+        let mut q_cq = vec![0.0; nx];
+        let mut q_cu = vec![0.0; nx];
+        let mut square = |w: f64, e: &Affine| {
+            for &(a, ca) in &e.terms {
+                for &(b, cb) in &e.terms {
+                    if a <= b {
+                        *p_map.entry((a, b)).or_insert(0.0) += w * ca * cb;
+                    }
+                }
+                q_cq[a] += w * ca * e.cq;
+                q_cu[a] += w * ca * e.cu;
+            }
+        };
         for k in 0..nn {
             for j in 0..n {
-                p_udiag.push(pp.push(ui(k, j), ui(k, j)));
-                if k >= 1 {
-                    p_uoff.push(pp.push(ui(k - 1, j), ui(k, j)));
+                square(cfg.w_vel, &u(k, j));
+                square(cfg.w_smooth, &du(k, j));
+            }
+        }
+        for k in 1..=nn {
+            for i in 0..n {
+                for j in i..n {
+                    p_map.entry((qi(k, i), qi(k, j))).or_insert(0.0);
                 }
             }
+        }
+        let mut pp = Pattern::default();
+        let mut p_base_e = Vec::with_capacity(p_map.len());
+        let mut p_entry = std::collections::BTreeMap::new();
+        for (&(r, c), &v) in &p_map {
+            let e = pp.push(r, c);
+            p_entry.insert((r, c), e);
+            p_base_e.push((e, v));
+        }
+        let (p_csc, p_slot) = pp.build(nx, nx);
+        let mut p_base = vec![0.0; p_csc.nzval.len()];
+        for (e, v) in p_base_e {
+            p_base[p_slot[e]] = v;
         }
         let mut p_qblk = Vec::with_capacity(nn * n * (n + 1) / 2);
         for k in 1..=nn {
             for i in 0..n {
                 for j in i..n {
-                    p_qblk.push(pp.push(qi(k, i), qi(k, j)));
+                    p_qblk.push(p_slot[p_entry[&(qi(k, i), qi(k, j))]]);
                 }
             }
         }
-        let (p_csc, p_slot) = pp.build(nx, nx);
-        let p_udiag = p_udiag.iter().map(|&e| p_slot[e]).collect();
-        let p_uoff = p_uoff.iter().map(|&e| p_slot[e]).collect();
-        let p_qblk = p_qblk.iter().map(|&e| p_slot[e]).collect();
 
         // ---- A
         let mut ap = Pattern::default();
         let mut a_static_entries: Vec<(usize, f64)> = Vec::new();
         let mut row = 0usize;
-        // dynamics: q_{k+1} − q_k − dt u_k = (k == 0 ? q0 : 0)
-        for k in 0..nn {
-            for j in 0..n {
-                a_static_entries.push((ap.push(row, qi(k + 1, j)), 1.0));
-                if k >= 1 {
-                    a_static_entries.push((ap.push(row, qi(k, j)), -1.0));
-                }
-                a_static_entries.push((ap.push(row, ui(k, j)), -cfg.dt));
-                row += 1;
-            }
-        }
-        let m_eq = row;
         // position limits
+        let pos_row0 = row;
         for k in 1..=nn {
             for j in 0..n {
                 a_static_entries.push((ap.push(row, qi(k, j)), 1.0));
@@ -346,25 +423,27 @@ impl UpperBodyMpc {
                 row += 2;
             }
         }
-        // velocity limits
+        // velocity limits |u_k| ≤ v, and acceleration limits |u_k − u_{k−1}| ≤ a·dt
+        let affine_row0 = row;
+        let mut affine_rows = Vec::new();
+        let mut affine_row = |row: &mut usize, e: &Affine, j: usize, limit: f64| {
+            for s in [1.0, -1.0] {
+                for &(i, c) in &e.terms {
+                    a_static_entries.push((ap.push(*row, i), s * c));
+                }
+                affine_rows.push(AffineRow { joint: j, limit, cq: s * e.cq, cu: s * e.cu });
+                *row += 1;
+            }
+        };
         for k in 0..nn {
             for j in 0..n {
-                a_static_entries.push((ap.push(row, ui(k, j)), 1.0));
-                a_static_entries.push((ap.push(row + 1, ui(k, j)), -1.0));
-                row += 2;
+                affine_row(&mut row, &u(k, j), j, vmax[j]);
             }
         }
-        // acceleration limits
-        if cfg.max_joint_accel.is_some() {
+        if let Some(acc) = cfg.max_joint_accel {
             for k in 0..nn {
                 for j in 0..n {
-                    a_static_entries.push((ap.push(row, ui(k, j)), 1.0));
-                    a_static_entries.push((ap.push(row + 1, ui(k, j)), -1.0));
-                    if k >= 1 {
-                        a_static_entries.push((ap.push(row, ui(k - 1, j)), -1.0));
-                        a_static_entries.push((ap.push(row + 1, ui(k - 1, j)), 1.0));
-                    }
-                    row += 2;
+                    affine_row(&mut row, &du(k, j), j, acc * dt);
                 }
             }
         }
@@ -381,9 +460,9 @@ impl UpperBodyMpc {
         }
         let m = row;
         let (a_csc, a_slot) = ap.build(m, nx);
-        let mut a_static = vec![0.0; a_csc.nzval.len()];
+        let mut a_vals = vec![0.0; a_csc.nzval.len()];
         for (e, v) in a_static_entries {
-            a_static[a_slot[e]] = v;
+            a_vals[a_slot[e]] = v;
         }
         let a_hs = a_hs_e.iter().map(|&e| a_slot[e]).collect();
         Ok(Self {
@@ -391,22 +470,24 @@ impl UpperBodyMpc {
             vmax,
             lower,
             upper,
-            p_vals: vec![0.0; p_csc.nzval.len()],
+            p_vals: p_base.clone(),
             p_csc,
-            p_udiag,
-            p_uoff,
             p_qblk,
-            a_vals: a_static.clone(),
+            p_base,
+            q_cq,
+            q_cu,
+            a_vals,
             a_csc,
             a_hs,
+            pos_row0,
+            affine_rows,
+            affine_row0,
             hs_row0,
-            m_eq,
             m,
             q_vec: vec![0.0; nx],
             b_vec: vec![0.0; m],
             solver: None,
             previous: None,
-            a_static,
             cfg,
         })
     }
@@ -436,7 +517,7 @@ impl UpperBodyMpc {
 
     /// Number of variables and constraints `(n, m)`, and of equality rows.
     pub fn dimensions(&self) -> (usize, usize, usize) {
-        (2 * self.n * self.cfg.horizon, self.m, self.m_eq)
+        (self.n * self.cfg.horizon, self.m, 0)
     }
 
     /// The fixed sparsity pattern `(P colptr, P rowval, A colptr, A rowval)`.
@@ -454,7 +535,7 @@ impl UpperBodyMpc {
         self.solver.as_ref().map(|s| (s.info.linsolver.nnzA, s.info.linsolver.nnzL))
     }
 
-    /// Clarabel's raw primal solution of the last solve (QP variable order).
+    /// Clarabel's raw primal solution of the last solve (QP variable order: `q_1 … q_N`).
     pub fn last_raw_solution(&self) -> Option<&[f64]> {
         self.solver.as_ref().map(|s| s.solution.x.as_slice())
     }
@@ -473,6 +554,10 @@ impl UpperBodyMpc {
             .tol_ktratio(tol.sqrt().clamp(1e-6, 1e-3))
             .iterative_refinement_enable(false)
             .equilibrate_enable(self.cfg.equilibrate)
+            // Clarabel's default is 0.99; going closer to the boundary cuts
+            // the closed-loop bench's instruction count by 6.6 % (callgrind,
+            // 100 ticks) at the same tolerance and iteration median.
+            .max_step_fraction(0.999)
             .build()
             .map_err(|e| ExecError::Solver(e.to_string()))
     }
@@ -547,17 +632,8 @@ impl UpperBodyMpc {
         let rest = DVector::from_vec(arm.rest_posture());
         let g_post = &ntn * &rest;
 
-        // ---- P values
-        let (ws, wv) = (self.cfg.w_smooth, self.cfg.w_vel);
-        for k in 0..nn {
-            for j in 0..n {
-                let smooth = if k + 1 < nn { 2.0 * ws } else { ws };
-                self.p_vals[self.p_udiag[k * n + j]] = wv + smooth;
-            }
-        }
-        for s in &self.p_uoff {
-            self.p_vals[*s] = -ws;
-        }
+        // ---- P values: the constant velocity terms plus the q blocks
+        self.p_vals.copy_from_slice(&self.p_base);
         let mut idx = 0;
         for k in 1..=nn {
             let wk = if k == nn { self.cfg.w_terminal } else { self.cfg.w_pos };
@@ -567,32 +643,24 @@ impl UpperBodyMpc {
                     if i == j {
                         v += self.cfg.w_trust;
                     }
-                    self.p_vals[self.p_qblk[idx]] = v;
+                    self.p_vals[self.p_qblk[idx]] += v;
                     idx += 1;
                 }
             }
         }
         // ---- q
-        self.q_vec.fill(0.0);
-        for j in 0..n {
-            self.q_vec[j] = -ws * u_prev[j];
-        }
-        let nu = n * nn;
         for k in 1..=nn {
             let wk = if k == nn { self.cfg.w_terminal } else { self.cfg.w_pos };
             for j in 0..n {
-                self.q_vec[nu + (k - 1) * n + j] =
-                    -wk * g_task[j] - self.cfg.w_posture * g_post[j] - self.cfg.w_trust * q0[j];
+                let i = (k - 1) * n + j;
+                self.q_vec[i] = self.q_cq[i] * q0[j] + self.q_cu[i] * u_prev[j]
+                    - wk * g_task[j]
+                    - self.cfg.w_posture * g_post[j]
+                    - self.cfg.w_trust * q0[j];
             }
         }
         // ---- b (and the half-space rows of A)
-        let mut r = 0;
-        for k in 0..nn {
-            for j in 0..n {
-                self.b_vec[r] = if k == 0 { q0[j] } else { 0.0 };
-                r += 1;
-            }
-        }
+        let mut r = self.pos_row0;
         for _k in 1..=nn {
             for j in 0..n {
                 // never demand more than the current state satisfies
@@ -601,25 +669,9 @@ impl UpperBodyMpc {
                 r += 2;
             }
         }
-        for _k in 0..nn {
-            for j in 0..n {
-                self.b_vec[r] = self.vmax[j];
-                self.b_vec[r + 1] = self.vmax[j];
-                r += 2;
-            }
+        for (i, ar) in self.affine_rows.iter().enumerate() {
+            self.b_vec[self.affine_row0 + i] = ar.limit - ar.cq * q0[ar.joint] - ar.cu * u_prev[ar.joint];
         }
-        if let Some(acc) = self.cfg.max_joint_accel {
-            for k in 0..nn {
-                for j in 0..n {
-                    let base = if k == 0 { u_prev[j] } else { 0.0 };
-                    self.b_vec[r] = acc * dt + base;
-                    self.b_vec[r + 1] = acc * dt - base;
-                    r += 2;
-                }
-            }
-        }
-        debug_assert_eq!(r, self.hs_row0);
-        self.a_vals.copy_from_slice(&self.a_static);
         let hand_j = jac.fixed_rows::<3>(0).into_owned();
         let mut elbow_cache: Option<(Vector3<f64>, nalgebra::Matrix3xX<f64>)> = None;
         for s in 0..self.cfg.max_halfspaces {
@@ -678,8 +730,7 @@ impl UpperBodyMpc {
                 p.nzval.copy_from_slice(&self.p_vals);
                 let mut a = self.a_csc.clone();
                 a.nzval.copy_from_slice(&self.a_vals);
-                let cones =
-                    [SupportedConeT::ZeroConeT(self.m_eq), SupportedConeT::NonnegativeConeT(self.m - self.m_eq)];
+                let cones = [SupportedConeT::NonnegativeConeT(self.m)];
                 let mut solver = DefaultSolver::new(&p, &self.q_vec, &a, &self.b_vec, &cones, self.settings()?)
                     .map_err(|e| ExecError::Solver(e.to_string()))?;
                 solver.solve();
@@ -700,7 +751,9 @@ impl UpperBodyMpc {
             let mut vel = Vec::with_capacity(nn);
             let mut q = q0.to_vec();
             for k in 0..nn {
-                let mut u = x[k * n..(k + 1) * n].to_vec();
+                // u_k = (q_{k+1} − q_k) / dt from the solver's positions
+                let mut u: Vec<f64> =
+                    (0..n).map(|j| (x[k * n + j] - if k == 0 { q0[j] } else { x[(k - 1) * n + j] }) / dt).collect();
                 for j in 0..n {
                     let lo = self.lower[j].min(q0[j]);
                     let hi = self.upper[j].max(q0[j]);

@@ -147,6 +147,12 @@ fn onnx_err(e: impl std::fmt::Display) -> ExecError {
 /// The model must take `obs` `[1,47]`, `h_in` `[1,64]`, `c_in` `[1,64]` (and, for
 /// a gait-conditioned policy, `gait_id` `[1,1]`) and return `action` `[1,12]`,
 /// `h_out`, `c_out`, in that order.
+///
+/// A step allocates no input tensors: the observation (and gait) tensors are
+/// kept and overwritten in place once tract has dropped its references, and
+/// the `h_out`, `c_out` tensors of one step are fed back as the next step's
+/// `h_in`, `c_in` as they are (copied into [`TractPolicy::state`] only for
+/// reading).
 pub struct TractPolicy {
     plan: Arc<TypedSimplePlan>,
     state: TypedSimpleState,
@@ -154,6 +160,12 @@ pub struct TractPolicy {
     // position of each named input in the model's input list
     order: [usize; 3],
     gait_slot: Option<usize>,
+    n_inputs: usize,
+    obs_t: Arc<Tensor>,
+    gait_t: Arc<Tensor>,
+    // the recurrent state as tensors: last step's outputs, or `rec` made into tensors
+    h_t: Option<TValue>,
+    c_t: Option<TValue>,
 }
 
 impl std::fmt::Debug for TractPolicy {
@@ -176,10 +188,43 @@ impl TractPolicy {
             |n: &str| find(n).ok_or_else(|| ExecError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")));
         let order = [slot("obs")?, slot("h_in")?, slot("c_in")?];
         let gait_slot = find(GAIT_INPUT);
+        let n_inputs = names.len();
         let typed = model.into_optimized().map_err(onnx_err)?;
         let plan = TypedSimplePlan::new(typed).map_err(onnx_err)?;
         let state = TypedSimpleState::new(&plan).map_err(onnx_err)?;
-        Ok(Self { plan, state, rec: LstmState::zeros(), order, gait_slot })
+        let obs_t = Arc::new(Tensor::zero::<f32>(&[1, OBS_DIM]).map_err(onnx_err)?);
+        let gait_t = Arc::new(Tensor::zero::<f32>(&[1, 1]).map_err(onnx_err)?);
+        Ok(Self {
+            plan,
+            state,
+            rec: LstmState::zeros(),
+            order,
+            gait_slot,
+            n_inputs,
+            obs_t,
+            gait_t,
+            h_t: None,
+            c_t: None,
+        })
+    }
+
+    /// Writes `values` into the tensor behind `t`, in place when nobody else
+    /// holds it (every step after the first), else into a fresh tensor.
+    fn fill(t: &mut Arc<Tensor>, values: &[f32]) -> Result<TValue> {
+        if Arc::get_mut(t).is_none() {
+            *t = Arc::new(Tensor::zero::<f32>(t.shape()).map_err(onnx_err)?);
+        }
+        let tensor = Arc::get_mut(t).ok_or_else(|| ExecError::Onnx("input tensor still shared".into()))?;
+        let mut view = tensor.try_as_plain_ram_mut().map_err(onnx_err)?;
+        view.as_slice_mut::<f32>().map_err(onnx_err)?.copy_from_slice(values);
+        Ok(TValue::from_const(Arc::clone(t)))
+    }
+
+    fn state_tensor(slot: &mut Option<TValue>, values: &[f32; HIDDEN]) -> Result<TValue> {
+        match slot.take() {
+            Some(t) => Ok(t),
+            None => Ok(Tensor::from_shape(&[1, HIDDEN], values).map_err(onnx_err)?.into_tvalue()),
+        }
     }
 
     /// The current recurrent state.
@@ -190,19 +235,34 @@ impl TractPolicy {
     /// Overwrites the recurrent state.
     pub fn set_state(&mut self, s: LstmState) {
         self.rec = s;
+        self.h_t = None;
+        self.c_t = None;
     }
 
     /// One step of the model.
     pub fn forward(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
-        let n = self.plan.model().inputs.len();
-        let mut inputs: TVec<TValue> = tvec![TValue::from_const(Arc::new(Tensor::default())); n];
-        inputs[self.order[0]] = Tensor::from_shape(&[1, OBS_DIM], obs).map_err(onnx_err)?.into_tvalue();
-        inputs[self.order[1]] = Tensor::from_shape(&[1, HIDDEN], &self.rec.h).map_err(onnx_err)?.into_tvalue();
-        inputs[self.order[2]] = Tensor::from_shape(&[1, HIDDEN], &self.rec.c).map_err(onnx_err)?.into_tvalue();
-        if let Some(s) = self.gait_slot {
-            let g = gait.map(|g| f32::from(g.get())).unwrap_or(0.0);
-            inputs[s] = Tensor::from_shape(&[1, 1], &[g]).map_err(onnx_err)?.into_tvalue();
+        let obs_v = Self::fill(&mut self.obs_t, obs)?;
+        let h_v = Self::state_tensor(&mut self.h_t, &self.rec.h)?;
+        let c_v = Self::state_tensor(&mut self.c_t, &self.rec.c)?;
+        let gait_v = match self.gait_slot {
+            Some(_) => Some(Self::fill(&mut self.gait_t, &[gait.map(|g| f32::from(g.get())).unwrap_or(0.0)])?),
+            None => None,
+        };
+        // every input is one of the four above (the constructor checked the names)
+        let mut inputs: TVec<TValue> = TVec::with_capacity(self.n_inputs);
+        for i in 0..self.n_inputs {
+            let v = if i == self.order[0] {
+                obs_v.clone()
+            } else if i == self.order[1] {
+                h_v.clone()
+            } else if i == self.order[2] {
+                c_v.clone()
+            } else {
+                gait_v.clone().ok_or_else(|| ExecError::Onnx(format!("unknown model input {i}")))?
+            };
+            inputs.push(v);
         }
+        drop((obs_v, h_v, c_v, gait_v));
         let out = self.state.run(inputs).map_err(onnx_err)?;
         if out.len() < 3 {
             return Err(ExecError::Onnx(format!("expected 3 outputs, got {}", out.len())));
@@ -220,6 +280,9 @@ impl TractPolicy {
         read(&out[0], &mut action)?;
         read(&out[1], &mut self.rec.h)?;
         read(&out[2], &mut self.rec.c)?;
+        let mut out = out.into_iter().skip(1);
+        self.h_t = out.next();
+        self.c_t = out.next();
         Ok(action)
     }
 }
@@ -232,7 +295,7 @@ impl LegPolicy for TractPolicy {
         self.forward(obs, gait)
     }
     fn reset(&mut self) {
-        self.rec = LstmState::zeros();
+        self.set_state(LstmState::zeros());
     }
 }
 

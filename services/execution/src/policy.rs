@@ -204,11 +204,24 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// Logistic function as `½(1 + tanh(x/2))` (one libm call, cheaper than `exp` here).
+/// Logistic function `1 / (1 + e^{−x})`: one `expf`, which glibc implements
+/// much more cheaply than `tanhf`; the absolute error is a few ulp of 1,
+/// far inside the 1e-5 agreement. Large |x| saturate to exactly 0 or 1.
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    0.5 + 0.5 * (0.5 * x).tanh()
+    1.0 / (1.0 + (-x).exp())
 }
+
+/// `tanh x = 2σ(2x) − 1`, through the same `expf` (absolute error a few
+/// ulp of 1; measured with callgrind: about half the instructions of `tanhf`).
+#[inline]
+fn tanh(x: f32) -> f32 {
+    2.0 * sigmoid(2.0 * x) - 1.0
+}
+
+/// Row stride of the fused gate matrix: `FUSED_IN` padded with zero columns
+/// to a multiple of 16, so every row's dot product runs in whole vector chunks.
+const FUSED_STRIDE: usize = FUSED_IN.div_ceil(16) * 16;
 
 /// The policy evaluated natively from the raw weights.
 #[derive(Debug, Clone)]
@@ -221,7 +234,7 @@ pub struct NativePolicy {
     b2: Vec<f32>,
     initial: LstmState,
     state: LstmState,
-    x: [f32; FUSED_IN],
+    x: [f32; FUSED_STRIDE],
     gates: [f32; GATES],
 }
 
@@ -231,8 +244,13 @@ impl NativePolicy {
         let mut initial = LstmState::zeros();
         initial.h.copy_from_slice(&w.h0);
         initial.c.copy_from_slice(&w.c0);
+        let fused = w.fused_gate_matrix();
+        let mut w_gate = vec![0.0f32; GATES * FUSED_STRIDE];
+        for (dst, src) in w_gate.chunks_exact_mut(FUSED_STRIDE).zip(fused.chunks_exact(FUSED_IN)) {
+            dst[..FUSED_IN].copy_from_slice(src);
+        }
         Self {
-            w_gate: w.fused_gate_matrix(),
+            w_gate,
             b_gate: w.fused_gate_bias(),
             w1: w.w1.clone(),
             b1: w.b1.clone(),
@@ -240,7 +258,7 @@ impl NativePolicy {
             b2: w.b2.clone(),
             state: initial.clone(),
             initial,
-            x: [0.0; FUSED_IN],
+            x: [0.0; FUSED_STRIDE],
             gates: [0.0; GATES],
         }
     }
@@ -268,18 +286,18 @@ impl NativePolicy {
     /// One step of the network.
     pub fn forward(&mut self, obs: &[f32; OBS_DIM]) -> [f32; ACTIONS] {
         self.x[..OBS_DIM].copy_from_slice(obs);
-        self.x[OBS_DIM..].copy_from_slice(&self.state.h);
-        for (r, g) in self.gates.iter_mut().enumerate() {
-            *g = dot(&self.w_gate[r * FUSED_IN..(r + 1) * FUSED_IN], &self.x) + self.b_gate[r];
+        self.x[OBS_DIM..FUSED_IN].copy_from_slice(&self.state.h);
+        for ((g, row), b) in self.gates.iter_mut().zip(self.w_gate.chunks_exact(FUSED_STRIDE)).zip(&self.b_gate) {
+            *g = dot(row, &self.x) + b;
         }
         for j in 0..HIDDEN {
             let i = sigmoid(self.gates[j]);
             let f = sigmoid(self.gates[HIDDEN + j]);
-            let g = self.gates[2 * HIDDEN + j].tanh();
+            let g = tanh(self.gates[2 * HIDDEN + j]);
             let o = sigmoid(self.gates[3 * HIDDEN + j]);
             let c = f * self.state.c[j] + i * g;
             self.state.c[j] = c;
-            self.state.h[j] = o * c.tanh();
+            self.state.h[j] = o * tanh(c);
         }
         let mut z = [0.0f32; MLP_HIDDEN];
         for (r, zr) in z.iter_mut().enumerate() {
