@@ -9,9 +9,11 @@
 //!   same QP as with `u` and `q` both as variables and the dynamics as
 //!   equalities (every term and row below is the same function of the
 //!   trajectory), but the KKT system shrinks from 1060 to 780 rows at 7 DoF,
-//!   N = 20, its LDLᵀ factor from 5523 to 3201 nonzeros, and the closed-loop
-//!   bench from 6 to 5 interior-point iterations (median): 46 % fewer
-//!   instructions per tick (callgrind, 100 ticks). Variable ordering alone
+//!   N = 20, its LDLᵀ factor from 5523 to 3201 nonzeros: at the tolerance
+//!   that keeps the solution as accurate as before (see
+//!   [`MpcConfig::tolerance`]) the closed-loop bench needs 41 % fewer
+//!   instructions per tick (callgrind, 100 ticks; 6 interior-point
+//!   iterations median either way). Variable ordering alone
 //!   changes nothing here: Clarabel's QDLDL applies AMD (interleaving
 //!   `[u_k | q_{k+1}]` per stage gave 5514 factor nonzeros instead of 5523);
 //! * cost `Σ_k ½ w_k ‖J (q_k − q_0) − e‖²_W` (grasp-frame position, optionally
@@ -82,7 +84,13 @@ pub struct MpcConfig {
     pub max_halfspaces: usize,
     /// Extra clearance added to every half-space, m.
     pub halfspace_margin: f64,
-    /// Solver tolerance (gap and feasibility).
+    /// Solver tolerance (gap and feasibility). The default 3e-7 is chosen for
+    /// accuracy, not speed: in the positions-only formulation (module docs) it
+    /// gives the first-step velocities at least as accurately as 1e-5 did
+    /// with velocities and positions as variables. Measured on the
+    /// closed-loop bench against OSQP at 1e-10, every 10th of 1000 ticks,
+    /// |u₀ − u₀*|: median 1.0e-7 rad/s (was 1.3e-7), p90 5.2e-5 (1.1e-4),
+    /// max 7.7e-4 (8.8e-4); at 1e-5 it would be median 4.7e-6, p90 1.8e-3.
     pub tolerance: f64,
     /// Wall-clock limit of one solve, s.
     pub time_limit: f64,
@@ -92,7 +100,8 @@ pub struct MpcConfig {
     /// from the first tick's data, and stays frozen while `update_*` change
     /// the values, so later ticks would be scaled for the wrong problem; the
     /// problem is well scaled by construction (rad, rad/s, m). Measured on
-    /// the closed-loop bench: 7 → 6 interior-point iterations and about 15 %
+    /// the closed-loop bench (with velocities and positions as variables,
+    /// tolerance 1e-5): 7 → 6 interior-point iterations and about 15 %
     /// faster with it off.
     pub equilibrate: bool,
 }
@@ -114,7 +123,7 @@ impl Default for MpcConfig {
             joint_margin: 0.02,
             max_halfspaces: 4,
             halfspace_margin: 0.01,
-            tolerance: 1e-5,
+            tolerance: 3e-7,
             time_limit: 0.01,
             max_iter: 50,
             equilibrate: false,
@@ -554,9 +563,10 @@ impl UpperBodyMpc {
             .tol_ktratio(tol.sqrt().clamp(1e-6, 1e-3))
             .iterative_refinement_enable(false)
             .equilibrate_enable(self.cfg.equilibrate)
-            // Clarabel's default is 0.99; going closer to the boundary cuts
+            // Clarabel's default is 0.99; going closer to the boundary cut
             // the closed-loop bench's instruction count by 6.6 % (callgrind,
-            // 100 ticks) at the same tolerance and iteration median.
+            // 100 ticks, u-and-q formulation) at the same tolerance and
+            // iteration median; the solution accuracy is set by the tolerance.
             .max_step_fraction(0.999)
             .build()
             .map_err(|e| ExecError::Solver(e.to_string()))
