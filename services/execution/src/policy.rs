@@ -204,19 +204,13 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// Logistic function `1 / (1 + e^{−x})`: one `expf`, which glibc implements
-/// much more cheaply than `tanhf`; the absolute error is a few ulp of 1,
-/// far inside the 1e-5 agreement. Large |x| saturate to exactly 0 or 1.
+/// Logistic function as `½(1 + tanh(x/2))` (one libm call). Tried and
+/// dropped: `1/(1 + expf(−x))` and `tanh x = 2σ(2x) − 1` through glibc's
+/// `expf` took 25 % fewer instructions per step (callgrind) but the step was
+/// 5× slower in wall time on this machine (10.7 → 52 µs median).
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// `tanh x = 2σ(2x) − 1`, through the same `expf` (absolute error a few
-/// ulp of 1; measured with callgrind: about half the instructions of `tanhf`).
-#[inline]
-fn tanh(x: f32) -> f32 {
-    2.0 * sigmoid(2.0 * x) - 1.0
+    0.5 + 0.5 * (0.5 * x).tanh()
 }
 
 /// Row stride of the fused gate matrix: `FUSED_IN` padded with zero columns
@@ -293,11 +287,11 @@ impl NativePolicy {
         for j in 0..HIDDEN {
             let i = sigmoid(self.gates[j]);
             let f = sigmoid(self.gates[HIDDEN + j]);
-            let g = tanh(self.gates[2 * HIDDEN + j]);
+            let g = self.gates[2 * HIDDEN + j].tanh();
             let o = sigmoid(self.gates[3 * HIDDEN + j]);
             let c = f * self.state.c[j] + i * g;
             self.state.c[j] = c;
-            self.state.h[j] = o * tanh(c);
+            self.state.h[j] = o * c.tanh();
         }
         let mut z = [0.0f32; MLP_HIDDEN];
         for (r, zr) in z.iter_mut().enumerate() {
