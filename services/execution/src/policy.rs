@@ -204,13 +204,35 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// Logistic function as `½(1 + tanh(x/2))` (one libm call). Tried and
-/// dropped: `1/(1 + expf(−x))` and `tanh x = 2σ(2x) − 1` through glibc's
-/// `expf` took 25 % fewer instructions per step (callgrind) but the step was
-/// 5× slower in wall time on this machine (10.7 → 52 µs median).
+/// `e^x` in plain f32 arithmetic, so a loop of it vectorises (no libm call):
+/// `x = k·ln 2 + r` with `|r| ≤ ln 2 / 2`, `e^r` by its Taylor series to
+/// `r⁶/6!` (relative error below 1.3e-7), `2^k` put into the exponent bits.
+/// Valid for `x ∈ [−87, 88]` (callers clamp).
+#[inline]
+fn exp_f32(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer
+    let t = x * std::f32::consts::LOG2_E + ROUND;
+    let k = t - ROUND;
+    let r = x - k * std::f32::consts::LN_2;
+    let p =
+        1.0 + r * (1.0 + r * (1.0 / 2.0 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// Logistic function `1 / (1 + e^{−x})` with [`exp_f32`]; exactly 0 below
+/// −17 (the true value is under 4.2e-8), as `½(1 + tanh(x/2))` gives in f32,
+/// so tiny gate values never drive the state into subnormal floats.
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    0.5 + 0.5 * (0.5 * x).tanh()
+    let s = 1.0 / (1.0 + exp_f32(-x.clamp(-17.5, 30.0)));
+    if x < -17.0 { 0.0 } else { s }
+}
+
+/// `tanh x = 2σ(2x) − 1` (exactly ±1 beyond |x| = 8.5).
+#[inline]
+fn tanh(x: f32) -> f32 {
+    2.0 * sigmoid(2.0 * x) - 1.0
 }
 
 /// Row stride of the fused gate matrix: `FUSED_IN` padded with zero columns
@@ -284,14 +306,21 @@ impl NativePolicy {
         for ((g, row), b) in self.gates.iter_mut().zip(self.w_gate.chunks_exact(FUSED_STRIDE)).zip(&self.b_gate) {
             *g = dot(row, &self.x) + b;
         }
+        // activations in place, one branch-free loop per gate so each vectorises
+        let (ifg, o) = self.gates.split_at_mut(3 * HIDDEN);
+        let (if_, g) = ifg.split_at_mut(2 * HIDDEN);
+        for v in if_.iter_mut().chain(o.iter_mut()) {
+            *v = sigmoid(*v);
+        }
+        for v in g.iter_mut() {
+            *v = tanh(*v);
+        }
         for j in 0..HIDDEN {
-            let i = sigmoid(self.gates[j]);
-            let f = sigmoid(self.gates[HIDDEN + j]);
-            let g = self.gates[2 * HIDDEN + j].tanh();
-            let o = sigmoid(self.gates[3 * HIDDEN + j]);
-            let c = f * self.state.c[j] + i * g;
+            let c = if_[HIDDEN + j] * self.state.c[j] + if_[j] * g[j];
             self.state.c[j] = c;
-            self.state.h[j] = o * c.tanh();
+        }
+        for j in 0..HIDDEN {
+            self.state.h[j] = o[j] * tanh(self.state.c[j]);
         }
         let mut z = [0.0f32; MLP_HIDDEN];
         for (r, zr) in z.iter_mut().enumerate() {
