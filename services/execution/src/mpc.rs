@@ -981,6 +981,34 @@ mod tests {
     }
 
     #[test]
+    fn acceleration_limits_hold_along_the_plan() {
+        let arm = SerialChain::g1_like(Side::Right, false);
+        let acc = 4.0;
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { max_joint_accel: Some(acc), ..cfg() }).unwrap();
+        let mut q = arm.rest_posture();
+        let target = MpcTarget { position: Vector3::new(0.35, -0.25, 0.05), orientation: None };
+        let mut u = vec![0.0; 7];
+        let dt = mpc.config().dt;
+        let mut largest = 0.0f64;
+        for _ in 0..20 {
+            let sol = mpc.solve(&arm, &q, &u, &target, &[]).unwrap();
+            assert!(matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved), "{:?}", sol.status);
+            let mut prev = u.clone();
+            for v in &sol.velocities {
+                for j in 0..7 {
+                    let du = (v[j] - prev[j]).abs();
+                    assert!(du <= acc * dt + 1e-4, "accel {du} > {}", acc * dt);
+                    largest = largest.max(du);
+                }
+                prev.clone_from(v);
+            }
+            q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+        }
+        assert!(largest > 0.9 * acc * dt, "the limit never binds: {largest}");
+    }
+
+    #[test]
     fn bad_input_names_the_field() {
         let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25], 2.0);
         let mut mpc = UpperBodyMpc::new(&arm, cfg()).unwrap();
