@@ -63,6 +63,8 @@ pub const JOINT_NAMES: [&str; NUM_MOTORS] = [
 
 /// Index of the first waist joint (yaw); roll and pitch follow.
 pub const WAIST_YAW: usize = 12;
+/// Index of the waist pitch joint (positive leans the torso forward).
+pub const WAIST_PITCH: usize = 14;
 /// Index of the first left-arm joint (shoulder pitch); 7 joints follow.
 pub const LEFT_ARM_START: usize = 15;
 /// Index of the first right-arm joint (shoulder pitch); 7 joints follow.

@@ -292,6 +292,21 @@ struct Episode<'a> {
     scene: pb::SceneSummary,
     last_image: Option<pb::Image>,
     last_collision: bool,
+    /// Chained digest of the body commands sent so far (`None` before the first).
+    command_digest: Option<u64>,
+}
+
+/// FNV-1a (64-bit) over `bytes`, continuing from `state`.
+fn fnv1a(state: u64, bytes: &[u8]) -> u64 {
+    bytes.iter().fold(state, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
+/// The next link of the command digest chain: the previous digest's bytes,
+/// then the command's protobuf encoding.
+pub fn chain_command_digest(previous: Option<u64>, command: &pb::BodyCommand) -> u64 {
+    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+    let h = previous.map_or(OFFSET, |p| fnv1a(OFFSET, &p.to_le_bytes()));
+    fnv1a(h, &prost::Message::encode_to_vec(command))
 }
 
 impl Episode<'_> {
@@ -303,6 +318,7 @@ impl Episode<'_> {
             stamp: Some(pb::Stamp { nanos: (self.now_sec * 1e9) as i64 }),
             kind: kind as i32,
             message: message.into(),
+            command_digest: self.command_digest.map(|d| format!("{d:016x}")).unwrap_or_default(),
             ..Default::default()
         };
         fill(&mut ev);
@@ -397,6 +413,7 @@ impl Episode<'_> {
     }
 
     async fn step_body(&mut self, command: pb::BodyCommand) -> Result<pb::StepBodyResponse, EpisodeError> {
+        self.command_digest = Some(chain_command_digest(self.command_digest, &command));
         let resp = self
             .clients
             .bridge
@@ -551,7 +568,8 @@ impl Episode<'_> {
     /// Runs one attempt at a subtask until done, failed, cancelled or out of time.
     async fn attempt(&mut self, st: &Subtask) -> Result<SubtaskEnd, EpisodeError> {
         let wire = pb::Subtask::from(st);
-        let queries = entity_queries(st);
+        let mut queries = entity_queries(st);
+        add_supports(&mut queries, &self.scene);
         self.clients
             .supervisor
             .reset(pb::ResetSupervisorRequest { session_id: self.task_id.clone(), subtask_id: Some(st.subtask_id) })
@@ -897,7 +915,9 @@ impl Episode<'_> {
                                 format!("out of time after {:.1} s of observation time", self.elapsed());
                             return Ok(());
                         }
-                        SubtaskEnd::Failed(fb) => {
+                        SubtaskEnd::Failed(mut fb) => {
+                            // F_t carries the retries this subtask has used so far
+                            fb.retries = self.retries.get(&st.subtask_id).copied().unwrap_or(0);
                             self.set_status(&st, pb::SubtaskStatus::Failed);
                             if self.opts.no_supervisor {
                                 // The ablation has no recovery.
@@ -981,6 +1001,7 @@ pub async fn run_episode(
         scene: pb::SceneSummary::default(),
         last_image: None,
         last_collision: false,
+        command_digest: None,
     };
     let result = ep.run(instruction).await;
     // Whatever happened, leave the body at rest.
@@ -1056,6 +1077,30 @@ pub fn entity_queries(st: &Subtask) -> Vec<pb::EntityQuery> {
     out
 }
 
+/// Adds, for every queried entity the survey saw resting on something, a
+/// query for that support (the desk under the cup and under the basket):
+/// execution needs the furniture around a target to choose a stance and a
+/// path clear of it, even when no predicate of the subtask names it.
+pub fn add_supports(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary) {
+    let mut i = 0;
+    while i < queries.len() {
+        let support = scene.entities.iter().find(|e| e.r#ref == queries[i].r#ref).and_then(|e| e.support.clone());
+        if let Some(s) = support
+            && !queries.iter().any(|q| q.r#ref == s)
+            && let Some(e) = scene.entities.iter().find(|e| e.r#ref == s)
+        {
+            queries.push(pb::EntityQuery {
+                r#ref: s.clone(),
+                phrase: e.phrases.first().cloned().unwrap_or_else(|| e.category.replace('_', " ")),
+                category: (!e.category.is_empty()).then(|| e.category.clone()),
+                role: pb::EntityRole::Relation as i32,
+                ..Default::default()
+            });
+        }
+        i += 1;
+    }
+}
+
 /// Inserts a LOCOMOTION subtask that approaches `st`'s target right before it.
 fn insert_reposition(plan: &mut Plan, st: &Subtask) {
     let Some(pos) = plan.subtasks.iter().position(|s| s.subtask_id == st.subtask_id) else {
@@ -1112,6 +1157,7 @@ fn feedback_from(st: &pb::Subtask, v: &pb::Verdict) -> pb::Feedback {
         diagnostics: v.diagnostics.clone(),
         uncertain: v.uncertain,
         stamp: v.stamp,
+        // filled in by the loop, which counts retries
         retries: 0,
     }
 }
@@ -1171,4 +1217,62 @@ fn support_of(o: &pb::ObjectState, ws: &pb::WorkspaceState) -> Option<String> {
 
 fn is_container(category: &str) -> bool {
     matches!(category, "tray" | "basket" | "bin" | "box" | "container")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn command(vx: f64) -> pb::BodyCommand {
+        pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx, ..Default::default() }), gait_id: 0 }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn supports_of_queried_entities_are_queried_too() {
+        let entity = |r: &str, category: &str, support: Option<&str>| pb::SceneEntity {
+            r#ref: r.to_owned(),
+            category: category.to_owned(),
+            phrases: vec![category.replace('_', " ")],
+            support: support.map(str::to_owned),
+            container: false,
+        };
+        let scene = pb::SceneSummary {
+            entities: vec![
+                entity("cup_1", "cup", Some("desk_1")),
+                entity("basket_1", "basket", Some("desk_1")),
+                entity("desk_1", "desk", None),
+                entity("book_1", "book", Some("shelf_1")),
+            ],
+        };
+        let query = |r: &str| pb::EntityQuery { r#ref: r.to_owned(), ..Default::default() };
+        let mut q = vec![query("cup_1"), query("basket_1")];
+        add_supports(&mut q, &scene);
+        let refs: Vec<&str> = q.iter().map(|q| q.r#ref.as_str()).collect();
+        assert_eq!(refs, ["cup_1", "basket_1", "desk_1"], "the desk once, nothing unrelated");
+        assert_eq!(q[2].phrase, "desk");
+        assert_eq!(q[2].role, pb::EntityRole::Relation as i32);
+        // an entity the survey never saw adds nothing
+        let mut q = vec![query("vase_1")];
+        add_supports(&mut q, &scene);
+        assert_eq!(q.len(), 1);
+    }
+
+    #[test]
+    fn the_command_digest_chains_and_is_order_sensitive() {
+        let (a, b) = (command(0.1), command(0.2));
+        let ab = chain_command_digest(Some(chain_command_digest(None, &a)), &b);
+        let ba = chain_command_digest(Some(chain_command_digest(None, &b)), &a);
+        assert_eq!(ab, chain_command_digest(Some(chain_command_digest(None, &a)), &b), "deterministic");
+        assert_ne!(ab, ba, "order matters");
+        assert_ne!(chain_command_digest(None, &a), chain_command_digest(None, &b));
+        // one command vs the same command twice
+        let a1 = chain_command_digest(None, &a);
+        assert_ne!(a1, chain_command_digest(Some(a1), &a));
+        // FNV-1a 64 of the empty input is its offset basis
+        assert_eq!(fnv1a(0xcbf2_9ce4_8422_2325, b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a(0xcbf2_9ce4_8422_2325, b"a"), 0xaf63_dc4c_8601_ec8c);
+    }
 }

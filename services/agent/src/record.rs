@@ -6,8 +6,10 @@
 //! (`"type": "event"`): seq, observation stamp, kind, state, message, the
 //! subtask and its status, the failing predicates (path, key, measure,
 //! margin) and the verdict's status, and the plan revision for PLAN events.
-//! `command_digest` is reserved for the body command of the tick (the loop
-//! does not report it yet) and is `null`.
+//! `command_digest` is the chained digest of every body command the loop had
+//! sent when the event was emitted (see `TaskEvent.command_digest`), `null`
+//! before the first command: two records of the same scene and seed can be
+//! compared command stream against command stream.
 //!
 //! [`replay`] folds a record back into the task it describes with the same
 //! reducer the runner uses, so a record can be checked against the store or
@@ -74,7 +76,7 @@ pub struct Line {
     pub uncertain: Option<bool>,
     /// The predicates not satisfied (VERDICT events).
     pub failing: Vec<Failing>,
-    /// Reserved: digest of the tick's body command.
+    /// Chained digest of the body commands sent before this event.
     pub command_digest: Option<String>,
     /// The full event, protobuf-encoded as base-16, so replay is lossless.
     pub raw: String,
@@ -174,7 +176,7 @@ pub fn line_of(e: &pb::TaskEvent) -> Line {
         retries,
         uncertain: e.verdict.as_ref().map(|v| v.uncertain),
         failing,
-        command_digest: None,
+        command_digest: (!e.command_digest.is_empty()).then(|| e.command_digest.clone()),
         raw: hex(&prost::Message::encode_to_vec(e)),
     }
 }

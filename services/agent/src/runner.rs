@@ -220,7 +220,7 @@ impl Manager {
             ..Default::default()
         };
         let (task, queued) = self.store.create(record, |n| format!("{now:x}-{n}"))?;
-        self.start(&mut active, &task, 0, |p| {
+        self.start(&mut active, &task, 0, None, |p| {
             // Already stored with the task: only the episode record lacks it.
             if let Some(rec) = p.recorder.as_mut()
                 && let Err(error) = rec.event(&queued)
@@ -240,6 +240,7 @@ impl Manager {
         active: &mut HashMap<String, Active>,
         task: &pb::Task,
         revision_offset: u32,
+        resume: Option<episode::Resume>,
         before: impl FnOnce(&mut Publisher),
     ) -> pb::Task {
         let (events, _) = broadcast::channel(LIVE_BUFFER);
@@ -280,7 +281,7 @@ impl Manager {
         // One trace per task: its root span, made here, linked to the request's.
         let span = cybo_runtime::telemetry::task_span(&task.task_id, &task.robot);
         tokio::spawn(async move {
-            tracing::Instrument::instrument(manager.run_task(p, cancel, cancel_now), span).await;
+            tracing::Instrument::instrument(manager.run_task(p, cancel, cancel_now, resume), span).await;
             let mut active = lock(&manager.active);
             if active.get(&robot).is_some_and(|a| a.task_id == task_id) {
                 active.remove(&robot);
@@ -302,12 +303,19 @@ impl Manager {
         }
     }
 
-    async fn run_task(&self, publisher: Arc<Mutex<Publisher>>, cancel: Arc<AtomicBool>, cancel_now: Arc<Notify>) {
+    async fn run_task(
+        &self,
+        publisher: Arc<Mutex<Publisher>>,
+        cancel: Arc<AtomicBool>,
+        cancel_now: Arc<Notify>,
+        resume: Option<episode::Resume>,
+    ) {
         let (task_id, instruction, options) = {
             let p = lock(&publisher);
             (p.task.task_id.clone(), p.task.instruction.clone(), p.task.options.clone().unwrap_or_default())
         };
-        let opts = Self::episode_options(&options);
+        let mut opts = Self::episode_options(&options);
+        opts.resume = resume;
         let mut shutdown = self.shutdown.subscribe();
         let connected = tokio::select! {
             c = Clients::connect(&self.endpoints) => Some(c),
@@ -438,15 +446,32 @@ impl Manager {
         }
         let point = self.store.resume_point(task_id)?;
         let offset = t.plans.iter().map(|p| p.revision).max().unwrap_or(0);
-        let note = format!(
-            "resume point: revision {}, completed subtasks {:?}; the loop restarts from a fresh plan",
-            point.revision.as_ref().map(|r| r.revision).unwrap_or(0),
-            point.completed_subtask_ids
-        );
-        let task = self.start(&mut active, &t, offset, |p| {
+        // The loop continues the stored plan past its completed subtasks;
+        // a task interrupted before its first plan plans afresh.
+        let plan = point.revision.as_ref().and_then(|r| r.plan.clone()).map(cybo_model::Plan::try_from).transpose();
+        let resume = match plan {
+            Ok(Some(plan)) => Some(episode::Resume {
+                plan,
+                // the loop's own revision numbers restart at 1, after `offset`
+                revision: 1,
+                completed_subtask_ids: point.completed_subtask_ids.iter().copied().collect(),
+                retries: point.retries.iter().copied().collect(),
+            }),
+            Ok(None) => None,
+            Err(e) => {
+                return Err(AgentError::Internal(format!("the stored plan of task {task_id} does not convert: {e}")));
+            }
+        };
+        let note = match &resume {
+            Some(r) => format!(
+                "resume point: revision {}, completed subtasks {:?}; continuing that plan",
+                point.revision.as_ref().map(|r| r.revision).unwrap_or(0),
+                r.completed_subtask_ids
+            ),
+            None => "resume point: no plan yet; planning afresh".to_owned(),
+        };
+        let task = self.start(&mut active, &t, offset, resume, |p| {
             p.publish(task::state_event(task_id, pb::TaskState::Queued, "resumed"));
-            // The loop has no resume hook yet (see docs/api.md): it plans
-            // again and starts from the first subtask of the new plan.
             p.publish(task::log_event(task_id, note));
         });
         drop(active);

@@ -32,7 +32,7 @@ use crate::types::{
     Action, ArmCommand, ArmRequest, BaseCommand, Feedback, HandCommand, Obstacle, RobotState, SetPoint, Subtask,
     SubtaskKind, TargetHandle, Telemetry, VerdictStatus, Workspace,
 };
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Executor parameters.
@@ -72,6 +72,17 @@ pub struct ExecutorConfig {
     pub hand_clearance: f64,
     /// Clearance of the elbow above the support surface, m.
     pub elbow_clearance: f64,
+    /// Largest forward lean of the torso (waist pitch), rad, that a one-arm
+    /// primitive may use to reach a hand goal beyond the upright arm's
+    /// comfortable reach; 0 disables leaning. Applies to arm models that
+    /// declare a lean joint (the arm-only G1 chains) and only without
+    /// `include_waist`.
+    pub max_lean: f64,
+    /// Fraction of the arm's reach that counts as comfortable: a hand goal
+    /// farther than this from the shoulder makes the torso lean.
+    pub lean_reach_fraction: f64,
+    /// Speed of the lean, rad/s.
+    pub lean_speed: f64,
 }
 
 impl Default for ExecutorConfig {
@@ -92,6 +103,10 @@ impl Default for ExecutorConfig {
             reach_fraction: 0.85,
             hand_clearance: 0.015,
             elbow_clearance: 0.03,
+            // the G1's waist pitch reaches 0.52 rad
+            max_lean: 0.5,
+            lean_reach_fraction: 0.75,
+            lean_speed: 0.8,
         }
     }
 }
@@ -217,6 +232,8 @@ struct Active {
     repositions: u32,
     holding: bool,
     closure: f64,
+    /// Torso lean (waist pitch) the primitive holds, rad.
+    lean: f64,
 }
 
 /// The execution core. Build once per robot; `begin` a subtask, `step` every tick.
@@ -314,6 +331,8 @@ impl Executor {
             repositions: 0,
             holding: holding_side.is_some(),
             closure: if holding_side.is_some() { 1.0 } else { 0.0 },
+            // a lean held from the previous primitive (grasp → lift) is kept
+            lean: self.arms[0].lean_joint().and_then(|j| state.q.get(j).copied()).unwrap_or(0.0),
         };
         let mut info = BeginInfo { arms: Vec::new(), approach: false, gait };
         match subtask.kind {
@@ -371,7 +390,8 @@ impl Executor {
                 active.stages = stages(m.action, &scene).ok_or_else(|| ExecError::invalid("destination", "missing"))?;
                 // reposition first when the first goal is out of reach
                 let first = first_reach_point(m.action, &scene);
-                let reachable = sides.iter().all(|s| self.reachable(*s, state, &first));
+                let lean = sides.len() == 1;
+                let reachable = sides.iter().all(|s| self.reachable(*s, state, &first, lean));
                 if !reachable && !matches!(m.action, Action::Retract | Action::Release | Action::Lift) {
                     if self.cfg.max_repositions == 0 {
                         active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::Unreachable));
@@ -539,11 +559,31 @@ impl Executor {
         let mut mpc_status = None;
         let mut fault = false;
         let dt = self.cfg.mpc.dt;
+        // A one-arm primitive leans the torso for hand goals beyond the
+        // upright arm's comfortable reach, and straightens up to rest.
+        let lean_joint = match a.arms.as_slice() {
+            [only] => self.lean_joint(self.arms[side_index(only.side)].as_ref()),
+            _ => None,
+        };
+        if let (Some(_), [only]) = (lean_joint, a.arms.as_slice()) {
+            let arm = self.arms[side_index(only.side)].as_ref();
+            match stage.goal {
+                Goal::HandTo { position, .. } => a.lean = self.lean_for(arm, state, &position),
+                Goal::Rest => a.lean = 0.0,
+                Goal::Raise { .. } | Goal::Hand { .. } | Goal::WaitTake => {}
+            }
+        }
+        let lean_now = lean_joint.and_then(|j| state.q.get(j).copied()).unwrap_or(0.0);
+        let lean_target = if lean_joint.is_some() { a.lean } else { lean_now };
+        let lean_speed = self.cfg.lean_speed;
+        let lean_at = |t: f64| ramp_toward(lean_now, lean_target, lean_speed, t - state.stamp);
         for run in &mut a.arms {
             let i = side_index(run.side);
             let arm = self.arms[i].as_ref();
             let q: Vec<f64> = arm.joint_indices().iter().map(|&j| state.q[j]).collect();
-            let hand_world = state.pelvis_to_world(&arm.fk(&q).translation.vector);
+            // the chain's base at the measured waist (the torso may lean)
+            let base = arm.base_correction(&state.q);
+            let hand_world = state.pelvis_to_world(&(base * Point3::from(arm.fk(&q).translation.vector)).coords);
             // following error against what we commanded for now
             // following error: the decayed sum of (where we sent the hand − where it is)
             if let Some(c) = run.commanded_hand {
@@ -582,8 +622,8 @@ impl Executor {
                 Goal::Hand { .. } | Goal::WaitTake => goal_world = None,
             }
             let (points, err) = if let Some(gw) = goal_world {
-                let goal_p = state.world_to_pelvis(&gw);
-                let hs: Vec<HalfSpace> = hs_world.iter().map(|h| h.to_pelvis(state)).collect();
+                let goal_p = base.inverse_transform_point(&Point3::from(state.world_to_pelvis(&gw))).coords;
+                let hs: Vec<HalfSpace> = hs_world.iter().map(|h| h.to_chain(state, &base)).collect();
                 let t = MpcTarget { position: goal_p, orientation: None };
                 let (positions, velocities) = if use_mpc {
                     let sol = self.mpc[i].solve(arm, &q, &run.u_prev, &t, &hs)?;
@@ -611,7 +651,8 @@ impl Executor {
                 let r = arm.rest_posture();
                 let (positions, velocities) =
                     joint_ramp(&q, &r, arm, self.cfg.mpc.max_joint_speed, dt, self.cfg.setpoints_ahead);
-                let err = q.iter().zip(&r).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                // at rest when the arm is and the torso has straightened up
+                let err = q.iter().zip(&r).map(|(a, b)| (a - b).abs()).fold((lean_now - lean_target).abs(), f64::max);
                 (setpoints(state.stamp, dt, self.cfg.setpoints_ahead, &positions, &velocities), err)
             } else {
                 (vec![SetPoint { t: state.stamp, q: q.clone(), dq: vec![0.0; q.len()] }], 0.0)
@@ -624,7 +665,19 @@ impl Executor {
                 .min_by(|x, y| (x.t - next_t).abs().total_cmp(&(y.t - next_t).abs()))
                 .map(|p| p.q.clone())
                 .unwrap_or(q.clone());
-            run.commanded_hand = Some(state.pelvis_to_world(&arm.fk(&next_q).translation.vector));
+            // the base there too: the torso may be leaning meanwhile
+            let next_base = match lean_joint {
+                Some(j) => {
+                    let mut q29 = state.q.clone();
+                    if let Some(v) = q29.get_mut(j) {
+                        *v = lean_at(next_t);
+                    }
+                    arm.base_correction(&q29)
+                }
+                None => base,
+            };
+            run.commanded_hand =
+                Some(state.pelvis_to_world(&(next_base * Point3::from(arm.fk(&next_q).translation.vector)).coords));
             worst_err = worst_err.max(err);
             let done = match stage.goal {
                 Goal::HandTo { .. } | Goal::Raise { .. } => err <= tol,
@@ -637,6 +690,16 @@ impl Executor {
             };
             all_done &= done;
             out.arms.push(ArmCommand { side: run.side, joint_indices: arm.joint_indices().to_vec(), points });
+        }
+        // the lean rides on the arm's command, at the same setpoint times
+        if let (Some(j), Some(cmd)) = (lean_joint, out.arms.first_mut()) {
+            cmd.joint_indices.push(j);
+            for p in &mut cmd.points {
+                let v = lean_at(p.t);
+                let moving = (lean_target - v).abs() > 1e-9;
+                p.q.push(v);
+                p.dq.push(if moving { lean_speed.copysign(lean_target - v) } else { 0.0 });
+            }
         }
         out.telemetry.tracking_error = worst_err;
         out.telemetry.solve_time = solve_time;
@@ -768,14 +831,62 @@ impl Executor {
                     then_manipulate,
                 }
             }
-            Err(_) => Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoPath)),
+            Err(error) => {
+                tracing::warn!(
+                    %error,
+                    start = ?[start.x, start.y],
+                    goal = ?[goal.x, goal.y],
+                    obstacles = ?obstacles.iter().map(|o| (&o.id, o.center, o.half_extents)).collect::<Vec<_>>(),
+                    "no path to the stance"
+                );
+                Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoPath))
+            }
         }
     }
 
-    fn reachable(&self, side: Side, state: &RobotState, p_world: &Vector3<f64>) -> bool {
+    /// Whether `p_world` is within reach of `side`'s arm from where the base
+    /// stands, leaning the torso if `lean` allows it.
+    fn reachable(&self, side: Side, state: &RobotState, p_world: &Vector3<f64>, lean: bool) -> bool {
         let arm = self.arms[side_index(side)].as_ref();
         let p = state.world_to_pelvis(p_world);
-        (p - arm.shoulder()).norm() <= arm.reach() * self.cfg.reach_fraction && p.x > 0.05
+        let pitch = if lean { self.lean_for(arm, state, p_world) } else { 0.0 };
+        let shoulder = self.shoulder_at(arm, state, pitch);
+        (p - shoulder).norm() <= arm.reach() * self.cfg.reach_fraction && p.x > 0.05
+    }
+
+    /// Whether `arm` can lean its torso under this configuration.
+    fn lean_joint(&self, arm: &dyn ArmKinematics) -> Option<usize> {
+        if self.cfg.include_waist || !(self.cfg.max_lean > 0.0) {
+            return None;
+        }
+        arm.lean_joint()
+    }
+
+    /// The shoulder of `arm` (pelvis frame) with the torso leaning `pitch`
+    /// and the other waist joints as measured.
+    fn shoulder_at(&self, arm: &dyn ArmKinematics, state: &RobotState, pitch: f64) -> Vector3<f64> {
+        let Some(j) = self.lean_joint(arm) else { return arm.shoulder() };
+        let mut q = state.q.clone();
+        if let Some(v) = q.get_mut(j) {
+            *v = pitch;
+        }
+        (arm.base_correction(&q) * Point3::from(arm.shoulder())).coords
+    }
+
+    /// The smallest lean (on a grid of `max_lean / 8`) that brings
+    /// `goal_world` within the comfortable reach of `arm`, else `max_lean`;
+    /// 0 when the arm cannot lean.
+    fn lean_for(&self, arm: &dyn ArmKinematics, state: &RobotState, goal_world: &Vector3<f64>) -> f64 {
+        if self.lean_joint(arm).is_none() {
+            return 0.0;
+        }
+        let goal = state.world_to_pelvis(goal_world);
+        let comfortable = arm.reach() * self.cfg.lean_reach_fraction;
+        const STEPS: u32 = 8;
+        (0..=STEPS)
+            .map(|k| self.cfg.max_lean * f64::from(k) / f64::from(STEPS))
+            .find(|&pitch| (goal - self.shoulder_at(arm, state, pitch)).norm() <= comfortable)
+            .unwrap_or(self.cfg.max_lean)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -821,13 +932,13 @@ impl Executor {
         world: &Workspace,
         state: &RobotState,
         target: &TargetHandle,
-        destination: Option<&TargetHandle>,
+        _destination: Option<&TargetHandle>,
     ) -> Option<crate::types::Pose2> {
-        let mut ignore = vec![target.ref_id.as_str()];
-        if let Some(d) = destination {
-            ignore.push(d.ref_id.as_str());
-        }
-        let obstacles = obstacle_refs(world, &ignore);
+        // The destination stays an obstacle when it stands on the floor (a
+        // table, a person): the stance keeps clear of it, and the goal point
+        // on a large one is near its edge (`primitives::place_point`). The
+        // walk there avoids the same set.
+        let obstacles = obstacle_refs(world, &[target.ref_id.as_str()]);
         stance_pose([p.x, p.y], side, state.pose2(), &obstacles, &self.cfg.nav)
     }
 
@@ -899,8 +1010,10 @@ struct WorldHalfSpace {
 }
 
 impl WorldHalfSpace {
-    fn to_pelvis(self, state: &RobotState) -> HalfSpace {
-        let iso = state.pelvis();
+    /// The half-space in the frame the arm chain works in: the pelvis frame
+    /// moved by `base` (the chain's base correction, identity when upright).
+    fn to_chain(self, state: &RobotState, base: &Isometry3<f64>) -> HalfSpace {
+        let iso = state.pelvis() * base;
         let n = iso.rotation.inverse() * self.normal;
         let d = self.offset - self.normal.dot(&iso.translation.vector);
         HalfSpace { point: self.point, normal: [n.x, n.y, n.z], offset: d }
@@ -914,8 +1027,17 @@ fn validate_world(world: &Workspace) -> Result<()> {
     Ok(())
 }
 
+/// Bottom height below which a box stands on the floor, m: only those block
+/// the base (a basket on a desk does not; the desk does).
+pub const FLOOR_OBSTACLE_MAX_BOTTOM: f64 = 0.3;
+
+/// What the base must keep clear of: boxes standing on the floor, less `ignore`.
 fn obstacle_refs<'a>(world: &'a Workspace, ignore: &[&str]) -> Vec<&'a Obstacle> {
-    world.obstacles.iter().filter(|o| !ignore.contains(&o.id.as_str())).collect()
+    world
+        .obstacles
+        .iter()
+        .filter(|o| o.bottom() < FLOOR_OBSTACLE_MAX_BOTTOM && !ignore.contains(&o.id.as_str()))
+        .collect()
 }
 
 /// Top of the furniture under the target (the highest box top not above
@@ -939,6 +1061,12 @@ fn setpoints(t0: f64, dt: f64, count: usize, positions: &[Vec<f64>], velocities:
         .enumerate()
         .map(|(k, (q, dq))| SetPoint { t: t0 + (k + 1) as f64 * dt, q: q.clone(), dq: dq.clone() })
         .collect()
+}
+
+/// `from` moved toward `to` at `speed` for `t` seconds (no overshoot).
+fn ramp_toward(from: f64, to: f64, speed: f64, t: f64) -> f64 {
+    let step = speed.max(0.0) * t.max(0.0);
+    from + (to - from).clamp(-step, step)
 }
 
 fn joint_ramp(

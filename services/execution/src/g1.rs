@@ -15,7 +15,13 @@ pub struct G1Arm {
     elbow: usize,
     shoulder_joint: usize,
     reach: f64,
+    /// For an arm-only chain: the inverse of the torso's pose in the pelvis
+    /// frame with the waist at zero (what the chain's fixed base assumes).
+    torso_at_zero_inv: Option<Isometry3<f64>>,
 }
+
+/// The G1's torso link: the arms' chains hang from it.
+const TORSO_LINK: &str = "torso_link";
 
 impl G1Arm {
     /// The arm of `side`; with `include_waist` the chain has 10 joints
@@ -40,7 +46,13 @@ impl G1Arm {
         let pts: Vec<Vector3<f64>> = frames[w..].iter().map(|f| f.translation.vector).collect();
         let reach = pts.windows(2).map(|p| (p[1] - p[0]).norm()).sum::<f64>()
             + pts.last().map(|p| (tip - p).norm()).unwrap_or(0.0);
-        Self { chain, side, bounds, rest, elbow: w + 3, shoulder_joint: w, reach }
+        // (`None` — no lean — if the URDF lacked the torso link; its tests rule that out)
+        let torso_at_zero_inv = if include_waist {
+            None
+        } else {
+            cybo_g1::model().link_pose(TORSO_LINK, &[0.0; cybo_g1::NUM_MOTORS]).ok().map(|t| t.inverse())
+        };
+        Self { chain, side, bounds, rest, elbow: w + 3, shoulder_joint: w, reach, torso_at_zero_inv }
     }
 
     /// The wrapped chain.
@@ -94,11 +106,58 @@ impl ArmKinematics for G1Arm {
     fn reach(&self) -> f64 {
         self.reach
     }
+    fn lean_joint(&self) -> Option<usize> {
+        self.torso_at_zero_inv.map(|_| cybo_g1::WAIST_PITCH)
+    }
+    /// The torso's pose at the measured waist joints relative to the
+    /// waist-at-zero pose the arm-only chain assumes (identity for a chain that
+    /// includes the waist). Only the three waist joints are read.
+    fn base_correction(&self, q29: &[f64]) -> Isometry3<f64> {
+        let Some(zero_inv) = self.torso_at_zero_inv else { return Isometry3::identity() };
+        let mut q = [0.0; cybo_g1::NUM_MOTORS];
+        for j in cybo_g1::WAIST_YAW..cybo_g1::WAIST_YAW + 3 {
+            q[j] = q29.get(j).copied().filter(|v| v.is_finite()).unwrap_or(0.0);
+        }
+        match cybo_g1::model().link_pose(TORSO_LINK, &q) {
+            Ok(torso) => torso * zero_inv,
+            Err(_) => Isometry3::identity(),
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_base_correction_puts_the_arm_on_the_leaning_torso() {
+        for side in [Side::Left, Side::Right] {
+            let arm = G1Arm::new(side, false);
+            let full = G1Arm::new(side, true);
+            assert_eq!(arm.lean_joint(), Some(cybo_g1::WAIST_PITCH));
+            assert_eq!(full.lean_joint(), None);
+            let mut q29 = vec![0.0; cybo_g1::NUM_MOTORS];
+            let q_arm = [0.3, 0.2 * side.sign(), -0.1, 0.6, 0.1, -0.2, 0.05];
+            for (i, v) in arm.joint_indices().iter().zip(q_arm) {
+                q29[*i] = v;
+            }
+            assert!((arm.base_correction(&q29).translation.vector.norm()) < 1e-12, "identity at a zero waist");
+            q29[12] = 0.2;
+            q29[13] = -0.1;
+            q29[14] = 0.35;
+            let q_full: Vec<f64> = full.joint_indices().iter().map(|&j| q29[j]).collect();
+            let expected = full.fk(&q_full).translation.vector;
+            let got = (arm.base_correction(&q29) * arm.fk(&q_arm)).translation.vector;
+            assert!((expected - got).norm() < 1e-12, "{side:?}: {expected:?} vs {got:?}");
+            // a pure forward lean moves the shoulder forward and a little down
+            let mut lean = vec![0.0; cybo_g1::NUM_MOTORS];
+            lean[cybo_g1::WAIST_PITCH] = 0.3;
+            let s0 = arm.shoulder();
+            let s1 = arm.base_correction(&lean) * nalgebra::Point3::from(s0);
+            assert!(s1.x > s0.x + 0.07 && s1.z < s0.z, "{s0:?} -> {s1:?}");
+            assert_eq!(full.base_correction(&q29), Isometry3::identity());
+        }
+    }
 
     #[test]
     fn elbow_jacobian_matches_finite_differences() {

@@ -83,6 +83,18 @@ pub trait ArmKinematics: std::fmt::Debug + Send + Sync {
     fn shoulder(&self) -> Vector3<f64>;
     /// Radius of the reachable sphere around [`ArmKinematics::shoulder`], m.
     fn reach(&self) -> f64;
+    /// The joint (index in the G1's 29-joint order) that leans the chain's
+    /// base forward — the waist pitch for an arm-only G1 chain — when the
+    /// chain itself does not include it; `None` for models without one.
+    fn lean_joint(&self) -> Option<usize> {
+        None
+    }
+    /// Pose, in the pelvis frame, of the frame [`ArmKinematics::fk`] works in,
+    /// given all 29 measured joints: identity unless joints outside the chain
+    /// (the waist, for an arm-only G1 chain) move the chain's base.
+    fn base_correction(&self, _q29: &[f64]) -> Isometry3<f64> {
+        Isometry3::identity()
+    }
 }
 
 /// One revolute joint of a [`SerialChain`].

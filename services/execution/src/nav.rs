@@ -41,10 +41,13 @@ impl Default for NavConfig {
     fn default() -> Self {
         Self {
             reach_distance: 0.30,
-            reach_range: [0.22, 0.42],
+            // the far end is for goals the torso leans toward
+            reach_range: [0.22, 0.46],
             lateral_offset: 0.18,
-            robot_radius: 0.18,
-            clearance: 0.03,
+            // about half the G1's shoulder width (and the simulated body's footprint)
+            robot_radius: 0.22,
+            // perceived footprints are a few cm off: paths and stances keep this much more
+            clearance: 0.04,
             candidates: 48,
             resolution: 0.05,
             max_cells: 400,
@@ -130,14 +133,16 @@ impl Path {
 }
 
 /// Grid A* from `start` to `goal` around obstacle footprints inflated by the
-/// robot radius. Cells within `clearance` more are allowed at a cost. A start
-/// inside an inflated footprint may only move outward until it is free.
+/// robot radius plus `clearance` (perceived footprints are a few centimetres
+/// off; a path that grazes one gets the base stopped). A start inside an
+/// inflated footprint may only move outward until it is free; the goal only
+/// needs the robot radius.
 pub fn plan_path(start: [f64; 2], goal: [f64; 2], obstacles: &[&Obstacle], cfg: &NavConfig) -> Result<Path> {
     for (f, p) in [("start", start), ("goal", goal)] {
         crate::error::all_finite(f, &p)?;
     }
-    let r = cfg.robot_radius;
-    if footprint_clearance(obstacles, goal) < r {
+    let r = cfg.robot_radius + cfg.clearance.max(0.0);
+    if footprint_clearance(obstacles, goal) < cfg.robot_radius {
         return Err(ExecError::FailedPrecondition("path goal lies inside an obstacle".into()));
     }
     let res = cfg.resolution.max(0.01);
@@ -162,6 +167,7 @@ pub fn plan_path(start: [f64; 2], goal: [f64; 2], obstacles: &[&Obstacle], cfg: 
         _ => return Err(ExecError::FailedPrecondition("path area exceeds the planning grid".into())),
     };
     let clear: Vec<f64> = (0..nx * ny).map(|c| footprint_clearance(obstacles, center(c))).collect();
+    let near_goal = |p: [f64; 2]| (p[0] - goal[0]).hypot(p[1] - goal[1]) <= 1.5 * res;
     let mut gcost = vec![f64::INFINITY; nx * ny];
     let mut parent = vec![usize::MAX; nx * ny];
     let mut heap = BinaryHeap::new();
@@ -188,14 +194,15 @@ pub fn plan_path(start: [f64; 2], goal: [f64; 2], obstacles: &[&Obstacle], cfg: 
                 continue;
             }
             let n = y as usize * nx + x as usize;
-            let blocked = clear[n] < r;
+            // the goal needs only the robot radius (checked exactly above):
+            // cells right around it may be that close too
+            let blocked = clear[n] < r && !(near_goal(center(n)) && clear[n] >= cfg.robot_radius);
             // inside an inflated footprint: only moves that do not get closer
             if blocked && !(clear[cell] < r && clear[n] >= clear[cell]) {
                 continue;
             }
             let step = if dx != 0 && dy != 0 { std::f64::consts::SQRT_2 } else { 1.0 } * res;
-            let penalty = if clear[n] < r + cfg.clearance { 4.0 * step } else { 0.0 };
-            let cand = gc + step + penalty;
+            let cand = gc + step;
             if cand < gcost[n] {
                 gcost[n] = cand;
                 parent[n] = cell;
@@ -232,7 +239,7 @@ pub fn plan_path(start: [f64; 2], goal: [f64; 2], obstacles: &[&Obstacle], cfg: 
             let t = k as f64 / n as f64;
             let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
             let c = footprint_clearance(obstacles, p);
-            c >= r || (start_clear < r && c >= start_clear - 1e-9)
+            c >= r || (start_clear < r && c >= start_clear - 1e-9) || (near_goal(p) && c >= cfg.robot_radius)
         })
     };
     let mut points = vec![raw[0]];
@@ -481,6 +488,21 @@ mod tests {
             }
         }
         assert!(plan_path([0.0, 0.0], [2.0, 0.0], &obs, &cfg).is_err());
+    }
+
+    #[test]
+    fn a_goal_just_clear_of_a_footprint_is_reached_whatever_the_grid() {
+        // stances sit just outside the inflated footprint; the grid cell
+        // holding one may be centred a little inside it
+        let t = table();
+        let obs = [&t];
+        let cfg = NavConfig::default();
+        let edge = t.center[0] - t.half_extents[0];
+        for k in 0..20 {
+            let x = edge - cfg.robot_radius - 0.001 - 0.0025 * f64::from(k);
+            let path = plan_path([x - 1.3, 0.4], [x, 0.1], &obs, &cfg).unwrap_or_else(|e| panic!("goal x {x}: {e}"));
+            assert_eq!(path.points.last(), Some(&[x, 0.1]));
+        }
     }
 
     #[test]

@@ -159,7 +159,18 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
         Action::Reach => {
             v.push(Stage { phase: Phase::Reach, goal: Goal::HandTo { position: g, tolerance: 0.02 }, closure: 0.0 })
         }
-        Action::Grasp => grasp(&mut v),
+        // a hand already holding is not opened again (that would drop it)
+        Action::Grasp => {
+            if !scene.holding {
+                grasp(&mut v);
+            }
+        }
+        Action::Pick => {
+            if !scene.holding {
+                grasp(&mut v);
+            }
+            v.push(lift);
+        }
         Action::Lift => v.push(lift),
         Action::Place => {
             let d = scene.destination?;
@@ -169,7 +180,8 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
             }
             let top = d.centroid[2] + 0.5 * d.extent[2];
             let above_bottom = g.z - scene.target.bottom();
-            let contact = Vector3::new(d.centroid[0], d.centroid[1], top + above_bottom + 0.01);
+            let [x, y] = place_point(d, &scene.pelvis);
+            let contact = Vector3::new(x, y, top + above_bottom + 0.01);
             v.push(Stage {
                 phase: Phase::OverDestination,
                 goal: Goal::HandTo { position: contact + up * 0.10, tolerance: 0.03 },
@@ -219,9 +231,31 @@ fn scene_closure(scene: &Scene<'_>) -> f64 {
 pub fn first_reach_point(action: Action, scene: &Scene<'_>) -> Vector3<f64> {
     let (g, _) = grasp_point(scene);
     match (action, scene.holding, scene.destination) {
-        (Action::Place | Action::Handover, true, Some(d)) => d.center(),
+        (Action::Place, true, Some(d)) => {
+            let [x, y] = place_point(d, &scene.pelvis);
+            Vector3::new(x, y, d.centroid[2])
+        }
+        (Action::Handover, true, Some(d)) => d.center(),
         _ => g,
     }
+}
+
+/// How far inside the edge of a destination's top an object is put down, m.
+pub const PLACE_INSET: f64 = 0.12;
+
+/// Where on `dest`'s top (x, y) an object is put down: the point of the top
+/// inset by [`PLACE_INSET`] nearest to the pelvis — the centre of a small
+/// container, the near part of a large table (whose centre may be out of
+/// reach from any stance beside it).
+pub fn place_point(dest: &TargetHandle, pelvis: &Vector3<f64>) -> [f64; 2] {
+    let (s, c) = dest.yaw.sin_cos();
+    let (dx, dy) = (pelvis.x - dest.centroid[0], pelvis.y - dest.centroid[1]);
+    // the pelvis in the destination's frame, clamped to the inset top
+    let (lx, ly) = (c * dx + s * dy, -s * dx + c * dy);
+    let hx = (0.5 * dest.extent[0] - PLACE_INSET).max(0.0);
+    let hy = (0.5 * dest.extent[1] - PLACE_INSET).max(0.0);
+    let (px, py) = (lx.clamp(-hx, hx), ly.clamp(-hy, hy));
+    [dest.centroid[0] + c * px - s * py, dest.centroid[1] + s * px + c * py]
 }
 
 /// Per-arm lateral offset of a BOTH-arm goal: half the object's width toward
@@ -259,6 +293,10 @@ mod tests {
         let phases = |a: Action| stages(a, &scene).unwrap().iter().map(|s| s.phase).collect::<Vec<_>>();
         assert_eq!(phases(Action::Grasp), vec![Phase::Open, Phase::PreGrasp, Phase::GraspApproach, Phase::Close]);
         assert_eq!(
+            phases(Action::Pick),
+            vec![Phase::Open, Phase::PreGrasp, Phase::GraspApproach, Phase::Close, Phase::Lift]
+        );
+        assert_eq!(
             phases(Action::Place)[4..],
             [Phase::Lift, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat]
         );
@@ -266,6 +304,15 @@ mod tests {
         assert_eq!(phases(Action::Reach), vec![Phase::Reach]);
         assert_eq!(phases(Action::Retract), vec![Phase::Retract]);
         let no_dest = Scene { destination: None, ..scene.clone() };
+        // a small container is filled at its centre, a large table near its edge
+        let p = place_point(&bin, &scene.pelvis);
+        assert!((p[0] - 1.0).abs() < 1e-12 && (p[1] + 0.3).abs() < 1e-12, "{p:?}");
+        let table = TargetHandle { centroid: [1.6, 0.0, 0.375], extent: [0.8, 1.2, 0.75], yaw: 0.3, ..cup() };
+        let p = place_point(&table, &scene.pelvis);
+        let (s, c) = table.yaw.sin_cos();
+        let (lx, ly) = (c * (p[0] - 1.6) + s * p[1], -s * (p[0] - 1.6) + c * p[1]);
+        assert!((lx + (0.4 - PLACE_INSET)).abs() < 1e-9, "on the near edge's inset line: {lx}");
+        assert!(ly.abs() <= 0.6 - PLACE_INSET + 1e-9);
         assert!(stages(Action::Place, &no_dest).is_none());
         // the pre-grasp is behind and above the grasp point
         let s = stages(Action::Grasp, &scene).unwrap();

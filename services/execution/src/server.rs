@@ -444,7 +444,8 @@ fn subtask_to_core(st: &cybo_model::Subtask) -> Res<Subtask> {
             action: match a {
                 cybo_model::Action::Reach => Action::Reach,
                 // PICK is GRASP then LIFT; the core's GRASP ends lifted clear of the support.
-                cybo_model::Action::Grasp | cybo_model::Action::Pick => Action::Grasp,
+                cybo_model::Action::Grasp => Action::Grasp,
+                cybo_model::Action::Pick => Action::Pick,
                 cybo_model::Action::Lift => Action::Lift,
                 cybo_model::Action::Place => Action::Place,
                 cybo_model::Action::Release => Action::Release,

@@ -82,6 +82,8 @@ pub enum Action {
     Reach,
     /// Pre-grasp, approach, close.
     Grasp,
+    /// GRASP, then LIFT (the plan's PICK).
+    Pick,
     /// Raise the held object.
     Lift,
     /// Over the destination, lower to contact height, open (grasping first if not holding).

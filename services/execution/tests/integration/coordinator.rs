@@ -337,3 +337,31 @@ fn the_waist_can_join_the_arm_chain() {
     assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
     assert_eq!(r.last.arms[0].joint_indices[..3], [12, 13, 14]);
 }
+
+#[test]
+fn the_torso_leans_to_grasp_far_across_the_table() {
+    // 18 cm behind the table's edge, from the closest stance clear of it:
+    // beyond the upright arm, within reach once the torso leans forward
+    let far = || KinSim::new(standing(0.94, 0.2, 0.0), vec![table()], vec![cup(1.33, 0.02)]);
+    let grasp = manip(1, Action::Grasp, ArmRequest::Right, true);
+
+    let mut upright = cfg();
+    upright.max_lean = 0.0;
+    let mut sim = far();
+    let mut ex = Executor::new(upright).unwrap();
+    let r = run(&mut ex, &mut sim, &grasp, "obj_1", None, nominal, 600);
+    assert_ne!(r.last.status, ExecStatus::Succeeded, "upright: {:?}", r.phases);
+    assert!(sim.state.q[cybo_g1::WAIST_PITCH].abs() < 1e-12, "no lean when disabled");
+
+    let mut sim = far();
+    let mut ex = Executor::new(cfg()).unwrap();
+    let r = run(&mut ex, &mut sim, &grasp, "obj_1", None, nominal, 600);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "leaning: {:?}", r.phases);
+    let lean = sim.state.q[cybo_g1::WAIST_PITCH];
+    assert!(lean > 0.05 && lean <= ex.config().max_lean + 1e-9, "lean {lean}");
+    assert!(sim.objects[0].attached.is_some(), "the cup is in the hand");
+    // RETRACT straightens the torso up again
+    let r = run(&mut ex, &mut sim, &manip(2, Action::Retract, ArmRequest::Right, true), "obj_1", None, nominal, 300);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
+    assert!(sim.state.q[cybo_g1::WAIST_PITCH].abs() < 1e-6, "upright again");
+}

@@ -1,5 +1,5 @@
 //! A kinematic stand-in for the simulated body: the base integrates the
-//! velocity command, the arms take the setpoint due at the next tick, hands
+//! velocity command, the arms (and the waist) take the setpoint due at the next tick, hands
 //! close at once and pick up an object within 5 cm of the grasp point.
 
 use cybo_execution::coordinator::TickOutput;
@@ -76,7 +76,9 @@ impl KinSim {
     pub(crate) fn hand_world(&self, side: Side) -> Vector3<f64> {
         let arm = &self.arms[usize::from(side == Side::Right)];
         let q: Vec<f64> = arm.joint_indices().iter().map(|&j| self.state.q[j]).collect();
-        self.state.pelvis_to_world(&arm.fk(&q).translation.vector)
+        // the arm hangs from the torso, which leans with the waist joints
+        let p = arm.base_correction(&self.state.q) * nalgebra::Point3::from(arm.fk(&q).translation.vector);
+        self.state.pelvis_to_world(&p.coords)
     }
 
     pub(crate) fn apply(&mut self, out: &TickOutput, dt: f64) {

@@ -190,6 +190,9 @@ fn a_crash_loses_nothing_acknowledged_and_the_running_task_is_interrupted() -> a
         assert_eq!(state(&task), pb::TaskState::Interrupted);
         let plans = task.plans.iter().map(|p| p.revision).collect::<Vec<_>>();
         assert_eq!(plans, [1, 2], "the resumed run's plan is revision 2");
+        // It continued the stored plan instead of planning afresh.
+        assert!(task.plans[1].reason.starts_with("resumed with"), "{}", task.plans[1].reason);
+        assert_eq!(task.plans[1].plan, task.plans[0].plan, "the same plan, continued");
         agent.stop().await?;
         anyhow::Ok(())
     })?;
