@@ -206,6 +206,22 @@ struct ArmRun {
     fault_ticks: u32,
     lag: Vector3<f64>,
     stage_origin: Option<Vector3<f64>>,
+    /// Horizontal offset of the hand from the held object's centre, taken
+    /// when a put-down stage begins: the object, not the hand, goes over
+    /// the destination (a grasp closes a few cm off the object's centre).
+    held_offset: Option<Vector3<f64>>,
+}
+
+/// Largest hand-to-held-object offset a put-down corrects for, m (more is a
+/// grounding error, not a grasp offset).
+pub const MAX_HELD_OFFSET: f64 = 0.1;
+
+/// The hand's horizontal offset from the held object `t`, at most [`MAX_HELD_OFFSET`].
+fn held_offset(hand_world: &Vector3<f64>, t: &TargetHandle) -> Vector3<f64> {
+    let mut d = hand_world - t.center();
+    d.z = 0.0;
+    let n = d.norm();
+    if n > MAX_HELD_OFFSET { d * (MAX_HELD_OFFSET / n) } else { d }
 }
 
 #[derive(Debug)]
@@ -375,6 +391,7 @@ impl Executor {
                         fault_ticks: 0,
                         lag: Vector3::zeros(),
                         stage_origin: None,
+                        held_offset: None,
                     })
                     .collect();
                 info.arms = sides.clone();
@@ -601,6 +618,9 @@ impl Executor {
             let origin = *run.stage_origin.get_or_insert(hand_world);
             let offset = match (a.subtask.manipulation.map(|m| m.arm), &target) {
                 (Some(ArmRequest::Both), Some(t)) => bimanual_offset(run.side, t, left_axis),
+                (_, Some(t)) if a.holding && matches!(stage.phase, Phase::OverDestination | Phase::Lower) => {
+                    *run.held_offset.get_or_insert_with(|| held_offset(&hand_world, t))
+                }
                 _ => Vector3::zeros(),
             };
             let goal_world: Option<Vector3<f64>>;
@@ -742,6 +762,7 @@ impl Executor {
             a.best_at = state.stamp;
             for r in &mut a.arms {
                 r.stage_origin = None;
+                r.held_offset = None;
             }
             if a.stage >= a.stages.len() {
                 a.mode = Mode::Finished(ExecStatus::Succeeded);
@@ -856,7 +877,7 @@ impl Executor {
 
     /// Whether `arm` can lean its torso under this configuration.
     fn lean_joint(&self, arm: &dyn ArmKinematics) -> Option<usize> {
-        if self.cfg.include_waist || !(self.cfg.max_lean > 0.0) {
+        if self.cfg.include_waist || self.cfg.max_lean.is_nan() || self.cfg.max_lean <= 0.0 {
             return None;
         }
         arm.lean_joint()
