@@ -21,6 +21,7 @@
 pub mod camera;
 pub mod g1;
 pub mod sim_backend;
+pub mod wire;
 
 use cybo_proto::v1::bridge_service_server::{BridgeService, BridgeServiceServer};
 use cybo_proto::v1::{

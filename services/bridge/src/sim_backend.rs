@@ -19,11 +19,7 @@ use cybo_proto::v1 as pb;
 use cybo_sim::{BaseCommand, BodyCommand, JointTarget, Sim, SimEvent};
 use nalgebra::Isometry3;
 
-/// Largest |vx|, |vy| accepted, m/s (beyond any gait's limit: a command this
-/// large is a bug upstream, not a request to run).
-pub const MAX_LINEAR_SPEED: f64 = 3.0;
-/// Largest |wz| accepted, rad/s.
-pub const MAX_YAW_RATE: f64 = 4.0;
+pub use crate::wire::{MAX_LINEAR_SPEED, MAX_YAW_RATE};
 /// Largest `dt` of one lockstep `Step`, s.
 pub const MAX_STEP_SEC: f64 = 1.0;
 
@@ -385,97 +381,32 @@ fn event_to_pb(e: &SimEvent) -> pb::BodyEvent {
     pb::BodyEvent { kind: kind as i32, detail }
 }
 
-fn finite(field: &str, v: f64) -> Result<f64, SimBackendError> {
-    if v.is_finite() { Ok(v) } else { Err(invalid(field, format!("must be a finite number, got {v}"))) }
-}
-
 /// Converts a wire command into the body's commands, one per trajectory
-/// point: `(time the point holds until, command)`. Every number is checked;
-/// errors name the field (`command.base.velocity.vx`,
+/// point: `(time the point holds until, command)`. Every number is checked
+/// ([`crate::wire::check`]); errors name the field (`command.base.velocity.vx`,
 /// `command.joints.points[1].positions[3]`, ...).
 pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Vec<(f64, BodyCommand)>, SimBackendError> {
-    let mut base_cmd = BodyCommand::default();
-    if let Some(b) = &c.base {
-        let v = b.velocity.unwrap_or_default();
-        let vx = finite("command.base.velocity.vx", v.vx)?;
-        let vy = finite("command.base.velocity.vy", v.vy)?;
-        let wz = finite("command.base.velocity.wz", v.wz)?;
-        for (name, x, max) in [("vx", vx, MAX_LINEAR_SPEED), ("vy", vy, MAX_LINEAR_SPEED), ("wz", wz, MAX_YAW_RATE)] {
-            if x.abs() > max {
-                return Err(invalid(format!("command.base.velocity.{name}"), format!("|{x}| exceeds {max}")));
-            }
-        }
-        let gait_id = u8::try_from(b.gait_id)
-            .ok()
-            .filter(|g| cybo_sim::gait_limits(*g).is_some())
-            .ok_or_else(|| invalid("command.base.gait_id", format!("{} is not a gait id (0..=11)", b.gait_id)))?;
-        base_cmd.base = Some(BaseCommand { vx, vy, wz, gait_id });
-    }
-    for (i, h) in c.hands.iter().enumerate() {
-        let slot = match pb::HandSide::try_from(h.side) {
-            Ok(pb::HandSide::Left) => 0,
-            Ok(pb::HandSide::Right) => 1,
-            _ => return Err(invalid(format!("command.hands[{i}].side"), "must be LEFT or RIGHT")),
-        };
-        let closure = finite(&format!("command.hands[{i}].closure"), h.closure)?;
-        if !(0.0..=1.0).contains(&closure) {
-            return Err(invalid(format!("command.hands[{i}].closure"), format!("must be within 0..1, got {closure}")));
-        }
-        base_cmd.hand_closure[slot] = Some(closure);
-    }
-    if let Some(p) = c.head_pitch {
-        base_cmd.camera_pitch = Some(finite("command.head_pitch", p)?);
-    }
-    let Some(traj) = &c.joints else {
-        return Ok(vec![(0.0, base_cmd)]);
+    let k = crate::wire::check(c, None).map_err(|e| invalid(e.field, e.message))?;
+    let base_cmd = BodyCommand {
+        base: k.base.map(|([vx, vy, wz], gait_id)| BaseCommand { vx, vy, wz, gait_id }),
+        hand_closure: k.hands,
+        camera_pitch: k.head_pitch,
+        ..BodyCommand::default()
     };
-    let mut indices = Vec::with_capacity(traj.joint_names.len());
-    for (i, name) in traj.joint_names.iter().enumerate() {
-        let idx = cybo_g1::index(name)
-            .ok_or_else(|| invalid(format!("command.joints.joint_names[{i}]"), format!("unknown joint {name:?}")))?;
-        if indices.contains(&idx) {
-            return Err(invalid(format!("command.joints.joint_names[{i}]"), format!("joint {name:?} given twice")));
-        }
-        indices.push(idx);
-    }
-    if traj.points.is_empty() {
-        return Err(invalid("command.joints.points", "a trajectory needs at least one point"));
-    }
-    let mut out = Vec::with_capacity(traj.points.len());
-    let mut prev_t = -1.0;
-    for (k, p) in traj.points.iter().enumerate() {
-        let t = finite(&format!("command.joints.points[{k}].time_from_start"), p.time_from_start)?;
-        if t < 0.0 || t <= prev_t {
-            return Err(invalid(
-                format!("command.joints.points[{k}].time_from_start"),
-                "must be non-negative and increasing",
-            ));
-        }
-        prev_t = t;
-        if p.positions.len() != indices.len() {
-            return Err(invalid(
-                format!("command.joints.points[{k}].positions"),
-                format!("has {} values for {} joints", p.positions.len(), indices.len()),
-            ));
-        }
-        let mut cmd = base_cmd.clone();
-        cmd.joint_targets = indices
-            .iter()
-            .zip(&p.positions)
-            .enumerate()
-            .map(|(j, (&index, &position))| {
-                finite(&format!("command.joints.points[{k}].positions[{j}]"), position)
-                    .map(|position| JointTarget { index, position })
-            })
-            .collect::<Result<_, _>>()?;
-        out.push((t, cmd));
+    if c.joints.is_none() {
+        return Ok(vec![(0.0, base_cmd)]);
     }
     // Point k holds from its time until point k+1's time.
-    let times: Vec<f64> = out.iter().map(|(t, _)| *t).skip(1).collect();
-    for (slot, next) in out.iter_mut().zip(times.iter().chain(std::iter::once(&f64::INFINITY))) {
-        slot.0 = *next;
-    }
-    Ok(out)
+    let ends = k.points.iter().skip(1).map(|p| p.0).chain(std::iter::once(f64::INFINITY));
+    Ok(k.points
+        .iter()
+        .zip(ends)
+        .map(|((_, q, _), until)| {
+            let joint_targets =
+                k.joints.iter().zip(q).map(|(&index, &position)| JointTarget { index, position }).collect();
+            (until, BodyCommand { joint_targets, ..base_cmd.clone() })
+        })
+        .collect())
 }
 
 #[cfg(test)]

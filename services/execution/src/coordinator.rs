@@ -415,7 +415,7 @@ impl Executor {
                         self.active = Some(active);
                         return Ok(info);
                     }
-                    match self.stance_for(&first, sides[0], world, state, t, destination) {
+                    match self.stance_for(&first, sides[0], world, state, t) {
                         Some(goal) => {
                             active.mode = self.walk_to(world, state, goal, true, &active);
                             active.repositions += 1;
@@ -687,13 +687,7 @@ impl Executor {
                 .unwrap_or(q.clone());
             // the base there too: the torso may be leaning meanwhile
             let next_base = match lean_joint {
-                Some(j) => {
-                    let mut q29 = state.q.clone();
-                    if let Some(v) = q29.get_mut(j) {
-                        *v = lean_at(next_t);
-                    }
-                    arm.base_correction(&q29)
-                }
+                Some(j) => arm.base_correction(&with_joint(&state.q, j, lean_at(next_t))),
                 None => base,
             };
             run.commanded_hand =
@@ -887,11 +881,7 @@ impl Executor {
     /// and the other waist joints as measured.
     fn shoulder_at(&self, arm: &dyn ArmKinematics, state: &RobotState, pitch: f64) -> Vector3<f64> {
         let Some(j) = self.lean_joint(arm) else { return arm.shoulder() };
-        let mut q = state.q.clone();
-        if let Some(v) = q.get_mut(j) {
-            *v = pitch;
-        }
-        (arm.base_correction(&q) * Point3::from(arm.shoulder())).coords
+        (arm.base_correction(&with_joint(&state.q, j, pitch)) * Point3::from(arm.shoulder())).coords
     }
 
     /// The smallest lean (on a grid of `max_lean / 8`) that brings
@@ -953,7 +943,6 @@ impl Executor {
         world: &Workspace,
         state: &RobotState,
         target: &TargetHandle,
-        _destination: Option<&TargetHandle>,
     ) -> Option<crate::types::Pose2> {
         // The destination stays an obstacle when it stands on the floor (a
         // table, a person): the stance keeps clear of it, and the goal point
@@ -970,7 +959,7 @@ impl Executor {
             Some(Goal::HandTo { position, .. }) => position,
             _ => t.center(),
         };
-        self.stance_for(&goal, side, input.world, input.state, t, a.destination.as_ref())
+        self.stance_for(&goal, side, input.world, input.state, t)
     }
 
     /// Half-spaces for the arms, world frame: hand and elbow above the
@@ -1082,6 +1071,19 @@ fn setpoints(t0: f64, dt: f64, count: usize, positions: &[Vec<f64>], velocities:
         .enumerate()
         .map(|(k, (q, dq))| SetPoint { t: t0 + (k + 1) as f64 * dt, q: q.clone(), dq: dq.clone() })
         .collect()
+}
+
+/// The 29 joints `q` (zero-padded or cut to 29) with joint `j` set to `v`; on
+/// the stack, as the lean search asks for several such postures every tick.
+fn with_joint(q: &[f64], j: usize, v: f64) -> [f64; cybo_g1::NUM_MOTORS] {
+    let mut out = [0.0; cybo_g1::NUM_MOTORS];
+    for (o, x) in out.iter_mut().zip(q) {
+        *o = *x;
+    }
+    if let Some(o) = out.get_mut(j) {
+        *o = v;
+    }
+    out
 }
 
 /// `from` moved toward `to` at `speed` for `t` seconds (no overshoot).

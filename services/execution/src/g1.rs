@@ -15,10 +15,16 @@ pub struct G1Arm {
     elbow: usize,
     shoulder_joint: usize,
     reach: f64,
-    /// For an arm-only chain: the inverse of the torso's pose in the pelvis
-    /// frame with the waist at zero (what the chain's fixed base assumes).
-    torso_at_zero_inv: Option<Isometry3<f64>>,
+    /// For an arm-only chain: the URDF joints from the pelvis to the torso
+    /// (with their index in the 29-joint order, if movable) and the inverse
+    /// of the torso's pose with the waist at zero (what the chain's fixed
+    /// base assumes). Looked up once; the lean asks for it every tick.
+    torso: Option<(TorsoPath, Isometry3<f64>)>,
 }
+
+/// URDF joints from the pelvis to the torso, each with its index in the
+/// 29-joint order when it moves.
+type TorsoPath = Vec<(&'static cybo_g1::UrdfJoint, Option<usize>)>;
 
 /// The G1's torso link: the arms' chains hang from it.
 const TORSO_LINK: &str = "torso_link";
@@ -47,12 +53,18 @@ impl G1Arm {
         let reach = pts.windows(2).map(|p| (p[1] - p[0]).norm()).sum::<f64>()
             + pts.last().map(|p| (tip - p).norm()).unwrap_or(0.0);
         // (`None` — no lean — if the URDF lacked the torso link; its tests rule that out)
-        let torso_at_zero_inv = if include_waist {
+        let torso = if include_waist {
             None
         } else {
-            cybo_g1::model().link_pose(TORSO_LINK, &[0.0; cybo_g1::NUM_MOTORS]).ok().map(|t| t.inverse())
+            let model = cybo_g1::model();
+            match (model.path_to(TORSO_LINK), model.link_pose(TORSO_LINK, &[0.0; cybo_g1::NUM_MOTORS])) {
+                (Ok(path), Ok(at_zero)) => {
+                    Some((path.into_iter().map(|j| (j, cybo_g1::index(&j.name))).collect(), at_zero.inverse()))
+                }
+                _ => None,
+            }
         };
-        Self { chain, side, bounds, rest, elbow: w + 3, shoulder_joint: w, reach, torso_at_zero_inv }
+        Self { chain, side, bounds, rest, elbow: w + 3, shoulder_joint: w, reach, torso }
     }
 
     /// The wrapped chain.
@@ -107,21 +119,15 @@ impl ArmKinematics for G1Arm {
         self.reach
     }
     fn lean_joint(&self) -> Option<usize> {
-        self.torso_at_zero_inv.map(|_| cybo_g1::WAIST_PITCH)
+        self.torso.as_ref().map(|_| cybo_g1::WAIST_PITCH)
     }
     /// The torso's pose at the measured waist joints relative to the
     /// waist-at-zero pose the arm-only chain assumes (identity for a chain that
     /// includes the waist). Only the three waist joints are read.
     fn base_correction(&self, q29: &[f64]) -> Isometry3<f64> {
-        let Some(zero_inv) = self.torso_at_zero_inv else { return Isometry3::identity() };
-        let mut q = [0.0; cybo_g1::NUM_MOTORS];
-        for j in cybo_g1::WAIST_YAW..cybo_g1::WAIST_YAW + 3 {
-            q[j] = q29.get(j).copied().filter(|v| v.is_finite()).unwrap_or(0.0);
-        }
-        match cybo_g1::model().link_pose(TORSO_LINK, &q) {
-            Ok(torso) => torso * zero_inv,
-            Err(_) => Isometry3::identity(),
-        }
+        let Some((path, zero_inv)) = &self.torso else { return Isometry3::identity() };
+        let angle = |i: Option<usize>| i.and_then(|i| q29.get(i)).copied().filter(|v| v.is_finite()).unwrap_or(0.0);
+        path.iter().fold(Isometry3::identity(), |t, (j, i)| t * j.transform(angle(*i))) * zero_inv
     }
 }
 

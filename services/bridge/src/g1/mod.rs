@@ -108,6 +108,9 @@ pub enum G1Error {
     Camera(#[from] crate::camera::CameraError),
 }
 
+/// How far ahead a trajectory may reach, s.
+const MAX_TRAJECTORY_SEC: f64 = 10.0;
+
 fn invalid(field: impl Into<String>, message: impl Into<String>) -> G1Error {
     G1Error::Invalid { field: field.into(), message: message.into() }
 }
@@ -768,63 +771,22 @@ fn robot_state(
     }
 }
 
-fn finite(field: &str, v: f64) -> Result<f64, G1Error> {
-    if v.is_finite() { Ok(v) } else { Err(invalid(field, format!("must be a finite number, got {v}"))) }
-}
-
-/// Converts and checks a wire command; errors name the field
+/// Converts and checks a wire command ([`crate::wire::check`], trajectories at
+/// most 10 s ahead, gains within the g1's limits); errors name the field
 /// (`command.joints.points[1].positions[3]`, ...).
 pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Command, G1Error> {
-    let mut out = Command::default();
-    if let Some(b) = &c.base {
-        let v = b.velocity.unwrap_or_default();
-        let vx = finite("command.base.velocity.vx", v.vx)?;
-        let vy = finite("command.base.velocity.vy", v.vy)?;
-        let wz = finite("command.base.velocity.wz", v.wz)?;
-        for (name, x, max) in [
-            ("vx", vx, crate::sim_backend::MAX_LINEAR_SPEED),
-            ("vy", vy, crate::sim_backend::MAX_LINEAR_SPEED),
-            ("wz", wz, crate::sim_backend::MAX_YAW_RATE),
-        ] {
-            if x.abs() > max {
-                return Err(invalid(format!("command.base.velocity.{name}"), format!("|{x}| exceeds {max}")));
-            }
-        }
-        if b.gait_id > 11 {
-            return Err(invalid("command.base.gait_id", format!("{} is not a gait id (0..=11)", b.gait_id)));
-        }
-        out.base = Some([vx, vy, wz]);
-    }
-    for (i, h) in c.hands.iter().enumerate() {
-        let slot = match pb::HandSide::try_from(h.side) {
-            Ok(pb::HandSide::Left) => 0,
-            Ok(pb::HandSide::Right) => 1,
-            _ => return Err(invalid(format!("command.hands[{i}].side"), "must be LEFT or RIGHT")),
-        };
-        let closure = finite(&format!("command.hands[{i}].closure"), h.closure)?;
-        if !(0.0..=1.0).contains(&closure) {
-            return Err(invalid(format!("command.hands[{i}].closure"), format!("must be within 0..1, got {closure}")));
-        }
-        out.hands[slot] = Some(closure);
-    }
-    if let Some(p) = c.head_pitch {
-        finite("command.head_pitch", p)?;
-    }
+    let k = crate::wire::check(c, Some(MAX_TRAJECTORY_SEC)).map_err(|e| invalid(e.field, e.message))?;
+    let mut out = Command {
+        joints: k.joints,
+        points: k.points,
+        base: k.base.map(|(v, _gait)| v),
+        hands: k.hands,
+        ..Command::default()
+    };
     let Some(traj) = &c.joints else {
         return Ok(out);
     };
-    for (i, name) in traj.joint_names.iter().enumerate() {
-        let idx = cybo_g1::index(name)
-            .ok_or_else(|| invalid(format!("command.joints.joint_names[{i}]"), format!("unknown joint {name:?}")))?;
-        if out.joints.contains(&idx) {
-            return Err(invalid(format!("command.joints.joint_names[{i}]"), format!("joint {name:?} given twice")));
-        }
-        out.joints.push(idx);
-    }
     let n = out.joints.len();
-    if traj.points.is_empty() {
-        return Err(invalid("command.joints.points", "a trajectory needs at least one point"));
-    }
     for (field, gains, max) in [("kp", &traj.kp, control::MAX_KP), ("kd", &traj.kd, control::MAX_KD)] {
         if !gains.is_empty() && gains.len() != n {
             return Err(invalid(
@@ -833,7 +795,8 @@ pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Command, G1Error> {
             ));
         }
         for (j, g) in gains.iter().enumerate() {
-            let g = finite(&format!("command.joints.{field}[{j}]"), *g)?;
+            let g = crate::wire::finite(&format!("command.joints.{field}[{j}]"), *g)
+                .map_err(|e| invalid(e.field, e.message))?;
             if !(0.0..=max).contains(&g) {
                 return Err(invalid(
                     format!("command.joints.{field}[{j}]"),
@@ -844,48 +807,6 @@ pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Command, G1Error> {
     }
     out.kp = traj.kp.clone();
     out.kd = traj.kd.clone();
-    let mut prev = -1.0;
-    for (k, p) in traj.points.iter().enumerate() {
-        let t = finite(&format!("command.joints.points[{k}].time_from_start"), p.time_from_start)?;
-        if t < 0.0 || t <= prev {
-            return Err(invalid(
-                format!("command.joints.points[{k}].time_from_start"),
-                "must be non-negative and increasing",
-            ));
-        }
-        if t > 10.0 {
-            return Err(invalid(
-                format!("command.joints.points[{k}].time_from_start"),
-                format!("{t} s is beyond 10 s"),
-            ));
-        }
-        prev = t;
-        if p.positions.len() != n {
-            return Err(invalid(
-                format!("command.joints.points[{k}].positions"),
-                format!("has {} values for {n} joints", p.positions.len()),
-            ));
-        }
-        if !p.velocities.is_empty() && p.velocities.len() != n {
-            return Err(invalid(
-                format!("command.joints.points[{k}].velocities"),
-                format!("has {} values for {n} joints", p.velocities.len()),
-            ));
-        }
-        let q = p
-            .positions
-            .iter()
-            .enumerate()
-            .map(|(j, v)| finite(&format!("command.joints.points[{k}].positions[{j}]"), *v))
-            .collect::<Result<Vec<_>, _>>()?;
-        let v = p
-            .velocities
-            .iter()
-            .enumerate()
-            .map(|(j, v)| finite(&format!("command.joints.points[{k}].velocities[{j}]"), *v))
-            .collect::<Result<Vec<_>, _>>()?;
-        out.points.push((t, q, v));
-    }
     Ok(out)
 }
 
