@@ -355,7 +355,7 @@ pub const REGISTRY: &[KeySpec] = &[
         key: PredicateKey::Reachable,
         roles: &[OBJECT, HAND_OPT],
         value: ValueKind::BoolOrNumber,
-        measure: "distance from the arm's shoulder to the object's centroid",
+        measure: "distance from the arm's shoulder to the nearest point of the object's box",
         unit: "m",
         default_op: Op::Le,
         default_threshold: 0.55,

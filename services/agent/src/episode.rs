@@ -690,12 +690,15 @@ impl Episode<'_> {
                 // Uncertain: pause briefly for a better look (re-observe),
                 // then go on with the tracked estimates (the supervisor will
                 // not declare done while uncertain); after a long run of
-                // uncertain frames, re-ground the subtask's entities.
+                // uncertain frames, re-ground the subtask's target and
+                // destination (not the furniture they are measured against:
+                // a desk seen whole from afar is only ever seen in part from
+                // where the robot works).
                 if v.uncertain && v.reobserve {
                     uncertain_ticks += 1;
                     if uncertain_ticks >= self.opts.reground_after_uncertain {
                         self.report.recoveries += 1;
-                        let refs = st.entity_refs();
+                        let refs = reground_refs(st);
                         self.emit(
                             pb::TaskEventKind::Recovery,
                             format!("re-ground {} after {uncertain_ticks} uncertain ticks", refs.join(", ")),
@@ -1177,6 +1180,16 @@ fn failing_summary(fb: &pb::Feedback) -> String {
     if names.is_empty() { "no failing predicate reported".to_owned() } else { names.join(", ") }
 }
 
+/// What a re-ground recovery resets: the subtask's target and destination,
+/// else every entity it names.
+fn reground_refs(st: &Subtask) -> Vec<String> {
+    let own: Vec<String> = [st.target.r#ref.clone(), st.destination.as_ref().and_then(|d| d.r#ref.clone())]
+        .into_iter()
+        .flatten()
+        .collect();
+    if own.is_empty() { st.entity_refs() } else { own }
+}
+
 /// One line for a verdict: status and the failing predicates.
 pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
     let status = pb::SubtaskStatus::try_from(v.status).map(|s| s.as_str_name()).unwrap_or("?");
@@ -1192,7 +1205,8 @@ pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
                     format!(" phi={m:.3}{}", if p.unit.is_empty() { String::new() } else { format!(" {}", p.unit) })
                 })
                 .unwrap_or_default();
-            format!("{key}{m} [{}/{}]", p.stable_count, p.predicate.as_ref().map(|p| p.stable_frames).unwrap_or(0))
+            let why = if p.uncertain && !p.detail.is_empty() { format!(" ({})", p.detail) } else { String::new() };
+            format!("{key}{m} [{}/{}]{why}", p.stable_count, p.predicate.as_ref().map(|p| p.stable_frames).unwrap_or(0))
         })
         .collect();
     let mut line = format!("subtask {} {}: {}", st.subtask_id, st.name, status.trim_start_matches("SUBTASK_STATUS_"));

@@ -840,6 +840,14 @@ impl Executor {
         let start = state.pose2();
         match plan_path([start.x, start.y], [goal.x, goal.y], &obstacles, &self.cfg.nav) {
             Ok(path) => {
+                tracing::debug!(
+                    start = ?[start.x, start.y],
+                    goal = ?[goal.x, goal.y, goal.yaw],
+                    path = ?path,
+                    obstacles = ?obstacles.iter().map(|o| &o.id).collect::<Vec<_>>(),
+                    world = ?world.obstacles.iter().map(|o| (&o.id, o.center, o.half_extents)).collect::<Vec<_>>(),
+                    "walking to the stance"
+                );
                 let forced = a.gait.map(|g| g.primitive());
                 Mode::Walk {
                     follower: PathFollower::new(path, goal.yaw, self.cfg.follower.clone(), forced),

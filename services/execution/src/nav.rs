@@ -23,7 +23,10 @@ pub struct NavConfig {
     pub reach_distance: f64,
     /// Range of acceptable reach distances, m.
     pub reach_range: [f64; 2],
-    /// Lateral offset of the target toward the arm's side, m.
+    /// Lateral offset of the target toward the arm's side, m. Small enough
+    /// that the target stays in the head camera's view (G1 D435: ±27.6°
+    /// horizontally; 0.12 m at 0.30 m is 22°), near enough to the
+    /// shoulder's line (±0.10 m) for a forward reach.
     pub lateral_offset: f64,
     /// Radius of the robot's footprint disc, m.
     pub robot_radius: f64,
@@ -43,7 +46,7 @@ impl Default for NavConfig {
             reach_distance: 0.30,
             // the far end is for goals the torso leans toward
             reach_range: [0.22, 0.46],
-            lateral_offset: 0.18,
+            lateral_offset: 0.12,
             // about half the G1's shoulder width (and the simulated body's footprint)
             robot_radius: 0.22,
             // perceived footprints are a few cm off: paths and stances keep this much more

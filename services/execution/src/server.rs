@@ -403,7 +403,8 @@ fn destination_of(st: &cybo_model::Subtask, ws: &pb::WorkspaceState) -> Res<Opti
     found.map(|(i, o)| object_handle(o, &format!("workspace.objects[{i}]"))).transpose()
 }
 
-/// Every grounded entity but the target as an obstacle box.
+/// Every grounded entity but the target as an obstacle box, boxes resting
+/// on nothing extended to the floor ([`Workspace::settle_on_floor`]).
 fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>) -> Res<Workspace> {
     let mut obstacles = Vec::with_capacity(ws.objects.len());
     for (i, o) in ws.objects.iter().enumerate() {
@@ -425,7 +426,9 @@ fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>) -> Res<Works
         };
         obstacles.push(Obstacle { id: o.r#ref.clone(), center, half_extents: half, yaw });
     }
-    Ok(Workspace { obstacles })
+    let mut ws = Workspace { obstacles };
+    ws.settle_on_floor();
+    Ok(ws)
 }
 
 fn subtask_to_core(st: &cybo_model::Subtask) -> Res<Subtask> {

@@ -253,6 +253,45 @@ pub struct Workspace {
     pub obstacles: Vec<Obstacle>,
 }
 
+/// A box whose bottom is within this of another's top, over its footprint,
+/// rests on it, m (grounded boxes of a support are a few cm off).
+pub const RESTS_ON_TOLERANCE: f64 = 0.08;
+
+impl Workspace {
+    /// Extends every box that rests on nothing in the workspace down to the
+    /// floor (z = 0). A camera close to a desk sees only its top, and the
+    /// grounded box is then a slab in mid-air; but furniture stands on the
+    /// floor, and a slab the base would walk under is what it collides with.
+    /// A box rests on another when its bottom is within
+    /// [`RESTS_ON_TOLERANCE`] of that one's top and its centre is over that
+    /// one's footprint; a box already touching the floor is left alone.
+    /// Simplification: a box held in mid-air (by a person, say) is taken for
+    /// one standing on the floor.
+    pub fn settle_on_floor(&mut self) {
+        let rests_on_something: Vec<bool> = self
+            .obstacles
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                self.obstacles.iter().enumerate().any(|(j, u)| {
+                    i != j
+                        && (o.bottom() - u.top()).abs() <= RESTS_ON_TOLERANCE
+                        && u.top() < o.top()
+                        && u.footprint_distance([o.center[0], o.center[1]]) <= 0.02
+                })
+            })
+            .collect();
+        for (o, supported) in self.obstacles.iter_mut().zip(rests_on_something) {
+            let (bottom, top) = (o.bottom(), o.top());
+            if supported || bottom <= 0.0 || top <= 0.0 {
+                continue;
+            }
+            o.center[2] = top * 0.5;
+            o.half_extents[2] = top * 0.5;
+        }
+    }
+}
+
 /// One hand's state.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct HandState {
@@ -426,4 +465,36 @@ pub struct Telemetry {
     pub path_remaining: f64,
     /// Arms in use.
     pub arms: Vec<Side>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn boxed(id: &str, center: [f64; 3], half: [f64; 3]) -> Obstacle {
+        Obstacle { id: id.into(), center, half_extents: half, yaw: 0.0 }
+    }
+
+    #[test]
+    fn a_slab_seen_from_close_up_stands_on_the_floor_and_what_rests_on_it_does_not() {
+        let mut ws = Workspace {
+            obstacles: vec![
+                // a desk top seen from close: a slab at 0.68–0.72 m
+                boxed("desk_1", [0.4, 0.0, 0.70], [0.2, 0.6, 0.02]),
+                // a basket resting on it (its bottom 3 cm above the slab's top)
+                boxed("basket_1", [0.35, 0.4, 0.81], [0.13, 0.11, 0.06]),
+                // a box already on the floor
+                boxed("bin_1", [-1.0, 1.0, 0.2], [0.15, 0.15, 0.2]),
+            ],
+        };
+        ws.settle_on_floor();
+        let [desk, basket, bin] = &ws.obstacles[..] else { panic!("three boxes") };
+        assert!(desk.bottom().abs() < 1e-12 && (desk.top() - 0.72).abs() < 1e-12, "{desk:?}");
+        assert!((basket.bottom() - 0.75).abs() < 1e-12 && (basket.top() - 0.87).abs() < 1e-12, "{basket:?}");
+        assert!((bin.bottom() - 0.0).abs() < 1e-12 && (bin.top() - 0.4).abs() < 1e-12, "{bin:?}");
+        // alone, the basket would be taken to stand on the floor
+        let mut alone = Workspace { obstacles: vec![boxed("basket_1", [0.35, 0.4, 0.81], [0.13, 0.11, 0.06])] };
+        alone.settle_on_floor();
+        assert!(alone.obstacles[0].bottom().abs() < 1e-12);
+    }
 }

@@ -282,13 +282,18 @@ impl Grounder {
         }
     }
 
-    /// Resets a session's tracks (all of them when `refs` is empty).
+    /// Resets a session's tracks (all of them when `refs` is empty); a
+    /// track held by a hand is kept when named.
     pub fn reset(&self, session_id: &str, refs: &[String]) {
         let mut sessions = self.sessions.lock().unwrap_or_else(PoisonError::into_inner);
         if refs.is_empty() {
             sessions.remove(session_id);
         } else if let Some(s) = sessions.get_mut(session_id) {
             for r in refs {
+                // a held object's track is the hand's to keep
+                if s.tracks.get(r).is_some_and(|t| t.attached.is_some()) {
+                    continue;
+                }
                 s.tracks.remove(r);
                 s.graveyard.retain(|g| &g.key != r);
             }
@@ -407,6 +412,7 @@ impl Grounder {
             let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
             let cands = &lifted[pi];
             if cands.is_empty() {
+                tracing::trace!(phrase = %spec.phrase, "no candidates");
                 chosen[i] = None;
                 continue;
             }
@@ -441,15 +447,39 @@ impl Grounder {
                 let temp =
                     track.map_or(0.5, |t| (-t.mahalanobis2(&c.lifted, stamp, trk) / trk.gate_chi2.max(1e-9)).exp());
                 let s = combine(sem, rel, geo, temp, sel).total;
-                if rel >= sel.min_relation_score && s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
+                tracing::trace!(
+                    phrase = %spec.phrase,
+                    k,
+                    sem,
+                    rel,
+                    geo,
+                    temp,
+                    total = s,
+                    aabb = ?(c.lifted.aabb.min.as_slice(), c.lifted.aabb.max.as_slice()),
+                    refs = ?spec.relations.iter().filter_map(|(_, r)| r.and_then(|j| estimates[j].as_ref())).map(|e| (e.aabb.min.as_slice().to_vec(), e.aabb.max.as_slice().to_vec(), e.truncated)).collect::<Vec<_>>(),
+                    "candidate"
+                );
+                // the relations say which instance the entity is; once it is
+                // tracked, a candidate well inside the track's gate is it
+                // (the reference may be badly seen from here: the desk under
+                // a bottle, from close up)
+                let tracked = track.is_some() && temp >= TRACKED_TEMPORAL_SCORE;
+                if (rel >= sel.min_relation_score || tracked) && s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
                     best = Some((k, s));
                 }
             }
             chosen[i] = best.map(|(k, _)| k);
-            if let Some(k) = chosen[i] {
+            // relations to it use this view, unless the view is cut by the
+            // image border and the track knows more (a sliver of a desk is
+            // not the desk the bottle stands on)
+            if let Some(k) = chosen[i]
+                && (!cands[k].lifted.truncated || estimates[i].is_none())
+            {
                 estimates[i] = Some(cands[k].lifted.clone());
             }
         }
+
+        follow_hands(session, robot);
 
         // Tracking.
         for (i, spec) in specs.iter().enumerate() {
@@ -469,12 +499,13 @@ impl Grounder {
                     if outcome != UpdateOutcome::Accepted {
                         tracing::debug!(entity = %key, outcome = ?outcome, stale_for = t.stale_for, "track not updated");
                     }
-                    if t.stale_for > trk.max_stale_frames {
+                    if t.stale_for > trk.max_stale_frames && t.attached.is_none() {
                         let retired = Retired {
                             key: key.clone(),
                             id: t.id,
                             x: t.x,
                             half_extents: t.half_extents,
+                            extents_truncated: t.extents_truncated,
                             colour: t.last.colour,
                         };
                         session.tracks.remove(key);
@@ -487,14 +518,14 @@ impl Grounder {
                 None => {
                     if let Some(m) = m {
                         let reid = session.graveyard.iter().position(|g| &g.key == key && reidentifies(g, &m, trk));
-                        let id = match reid.and_then(|p| session.graveyard.remove(p)) {
-                            Some(g) => g.id,
+                        let track = match reid.and_then(|p| session.graveyard.remove(p)) {
+                            Some(g) => Track::revive(&g, m, stamp),
                             None => {
                                 session.next_track += 1;
-                                session.next_track
+                                Track::new(session.next_track, m, stamp)
                             }
                         };
-                        session.tracks.insert(key.clone(), Track::new(id, m, stamp));
+                        session.tracks.insert(key.clone(), track);
                     }
                 }
             }
@@ -508,7 +539,11 @@ impl Grounder {
             let (key, internal) = &keys[i];
             let Some(t) = session.tracks.get(key) else { continue };
             let est = track_estimate(t);
-            let confidence = t.last.lifted.confidence * trk.stale_confidence_decay.powi(t.stale_for as i32);
+            // A held object's place is the hand's: its estimate does not go
+            // stale while the camera cannot see it (it is still reported
+            // not visible).
+            let stale_for = if t.attached.is_some() { 0 } else { t.stale_for };
+            let confidence = t.last.lifted.confidence * trk.stale_confidence_decay.powi(stale_for as i32);
             let mask = pb::MaskRef {
                 stamp: Some(pb::Stamp { nanos: t.last.origin.stamp_nanos }),
                 phrase: t.last.origin.phrase.clone(),
@@ -532,7 +567,7 @@ impl Grounder {
                 normal: est.normal.as_ref().map(vec3),
                 confidence,
                 mask: Some(mask.clone()),
-                stale_for: t.stale_for,
+                stale_for,
                 visible: t.stale_for == 0,
                 track_id: t.id,
                 position_sigma: t.position_sigma(),
@@ -644,6 +679,11 @@ fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
     let union = vol(a) + vol(b) - inter;
     if union <= 0.0 { 0.0 } else { inter / union }
 }
+
+/// A candidate whose temporal score against the entity's track is at least
+/// this (its squared Mahalanobis distance within ~70 % of the gate) is the
+/// tracked entity whatever its relations score.
+const TRACKED_TEMPORAL_SCORE: f64 = 0.5;
 
 /// Replaces every survey query (`all_instances`) by one entity per
 /// instance found, each named by a groundable reference `<phrase>_<n>`
@@ -777,6 +817,55 @@ fn mean_colour(frame: &Frame, mask: &Mask) -> Option<[f64; 3]> {
     (n > 0).then(|| sum.map(|s| s / n as f64))
 }
 
+/// A closed hand this close to a track's centroid holds it, m (HOLDING's
+/// default threshold is 5 cm; the grounded centroid of a grasped object is a
+/// few cm off).
+const ATTACH_RADIUS_M: f64 = 0.08;
+/// Closure from which a hand can be holding (0 open .. 1 closed).
+const HOLD_CLOSURE: f64 = 0.6;
+
+/// Held objects follow the hands: a hand that opens (and reports nothing
+/// held) lets go of its track; a closed hand (or one reporting an object)
+/// takes the nearest track within [`ATTACH_RADIUS_M`] of its grasp point,
+/// one per hand; every held track's prediction then moves with its hand.
+fn follow_hands(session: &mut Session, robot: &RobotView) {
+    let holding = |h: &HandView| h.has_object || h.closure >= HOLD_CLOSURE;
+    for t in session.tracks.values_mut() {
+        if let Some((i, _)) = t.attached
+            && robot.hands.get(i).is_none_or(|h| !holding(h))
+        {
+            t.attached = None;
+        }
+    }
+    for (i, h) in robot.hands.iter().enumerate() {
+        if !holding(h) || session.tracks.values().any(|t| t.attached.is_some_and(|(j, _)| j == i)) {
+            continue;
+        }
+        let g = h.pose.translation.vector;
+        tracing::trace!(
+            hand = i,
+            grasp = ?g.as_slice(),
+            tracks = ?session.tracks.iter().map(|(k, t)| (k, (t.x - g).norm())).collect::<Vec<_>>(),
+            "closed hand"
+        );
+        let nearest = session
+            .tracks
+            .values_mut()
+            .filter(|t| t.attached.is_none())
+            .map(|t| ((t.x - g).norm(), t))
+            .filter(|(d, _)| *d <= ATTACH_RADIUS_M)
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        if let Some((_, t)) = nearest {
+            t.attach(i, &h.pose);
+        }
+    }
+    for t in session.tracks.values_mut() {
+        if let Some(h) = t.attached.and_then(|(i, _)| robot.hands.get(i)) {
+            t.follow(&h.pose);
+        }
+    }
+}
+
 /// The robot part of an observation, validated.
 #[derive(Debug, Clone, Default)]
 struct RobotView {
@@ -820,6 +909,35 @@ mod tests {
 
     fn q(r: &str, phrase: &str) -> pb::EntityQuery {
         pb::EntityQuery { r#ref: r.to_owned(), phrase: phrase.to_owned(), ..Default::default() }
+    }
+
+    #[test]
+    fn a_held_object_follows_the_hand_until_it_opens() {
+        let mut session = Session::default();
+        let cup = crate::track::tests::measurement([0.30, 0.0, 0.80], [0.04, 0.04, 0.05], false);
+        let desk = crate::track::tests::measurement([0.50, 0.0, 0.37], [0.30, 0.70, 0.37], false);
+        session.tracks.insert("cup_1".into(), Track::new(1, cup, 0));
+        session.tracks.insert("desk_1".into(), Track::new(2, desk, 0));
+        let hand = |x: f64, closure: f64| HandView {
+            side: pb::HandSide::Right,
+            pose: Isometry3::translation(x, 0.0, 0.82),
+            closure,
+            has_object: false,
+        };
+        // an open hand at the cup holds nothing
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 0.0)] });
+        assert!(session.tracks.values().all(|t| t.attached.is_none()));
+        // closed: the cup (not the desk) is held, and moves with the hand
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 1.0)] });
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(-0.19, 1.0)] });
+        let x = session.tracks["cup_1"].x;
+        assert!((x - Vector3::new(-0.20, 0.0, 0.80)).norm() < 1e-9, "{x:?}");
+        assert!(session.tracks["desk_1"].attached.is_none());
+        assert_eq!(session.tracks["desk_1"].x, Vector3::new(0.50, 0.0, 0.37));
+        // opened: let go, and stays where it was left
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.5, 0.0)] });
+        assert!(session.tracks["cup_1"].attached.is_none());
+        assert!((session.tracks["cup_1"].x - x).norm() < 1e-12);
     }
 
     #[test]

@@ -89,6 +89,12 @@ pub struct LiftParams {
     pub extent_margin_sigmas: f64,
     /// Add the erosion back (`erode_px`·z/f a side) to the extents.
     pub compensate_erosion: bool,
+    /// A mask whose bounding box comes this close to the image border
+    /// (pixels) is truncated by the field of view.
+    pub border_px: u32,
+    /// Extra 1-σ of a truncated measurement's centroid, m (the part out of
+    /// view is unknown; half a tabletop container).
+    pub truncated_sigma_m: f64,
 }
 
 impl Default for LiftParams {
@@ -115,6 +121,8 @@ impl Default for LiftParams {
             extent_margin_px: 5.0,
             extent_margin_sigmas: 3.0,
             compensate_erosion: true,
+            border_px: 1,
+            truncated_sigma_m: 0.08,
         }
     }
 }
@@ -153,6 +161,8 @@ pub struct Lifted {
     pub median_depth_m: f64,
     /// Measurement covariance of the centroid, world frame, m².
     pub covariance: Matrix3<f64>,
+    /// The mask touches the image border: part of the entity is out of view.
+    pub truncated: bool,
 }
 
 impl Lifted {
@@ -410,9 +420,14 @@ pub fn lift(
     let confidence = (score.clamp(0.0, 1.0) * valid_fraction * support).clamp(0.0, 1.0);
     let sigma_z = p.sigma_floor_m + p.depth_sigma(zf, fx);
     let sigma_lat = p.sigma_floor_m + zf / fx;
+    let truncated = mask.bbox().is_some_and(|(u0, v0, u1, v1)| {
+        let b = p.border_px;
+        u0 <= b || v0 <= b || u1 + b >= depth.width || v1 + b >= depth.height
+    });
     let cov_meas = rm
         * Matrix3::from_diagonal(&Vector3::new(sigma_lat.powi(2), sigma_lat.powi(2), sigma_z.powi(2)))
-        * rm.transpose();
+        * rm.transpose()
+        + if truncated { Matrix3::identity() * p.truncated_sigma_m.powi(2) } else { Matrix3::zeros() };
 
     Ok(Lifted {
         centroid,
@@ -427,6 +442,7 @@ pub fn lift(
         outliers_removed: n_valid - inliers,
         median_depth_m: zf,
         covariance: cov_meas,
+        truncated,
     })
 }
 

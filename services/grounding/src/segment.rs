@@ -411,6 +411,7 @@ impl SimSegmenter {
                 }
                 if n.enabled {
                     if stat.area < n.min_area_px {
+                        tracing::trace!(phrase = %norm, id = label.id, area = stat.area, "too small");
                         continue;
                     }
                     let z = match input.depth.and_then(|d| median_depth_of(ids, d, label.id, stat.bbox)) {
@@ -422,6 +423,7 @@ impl SimSegmenter {
                         + n.miss_distance_gain_per_m * (z - n.miss_distance_ref_m).max(0.0))
                     .clamp(0.0, 1.0);
                     if rng.random::<f64>() < p_miss {
+                        tracing::trace!(phrase = %norm, id = label.id, area = stat.area, occ, z, p_miss, "missed");
                         continue;
                     }
                     if level == MatchLevel::Lookalike && rng.random::<f64>() >= n.lookalike_rate {

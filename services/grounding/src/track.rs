@@ -5,7 +5,7 @@
 //! place), persistence through occlusion with growing uncertainty and a
 //! `stale_for` count, and re-identification of retired tracks.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::lift::Lifted;
@@ -89,6 +89,8 @@ pub struct Track {
     pub p: Matrix3<f64>,
     /// Running average of the half extents, m.
     pub half_extents: Vector3<f64>,
+    /// The extents come from truncated views only (see `Lifted::truncated`).
+    pub extents_truncated: bool,
     /// The last accepted measurement.
     pub last: Measurement,
     /// Frames since last accepted.
@@ -101,6 +103,10 @@ pub struct Track {
     pending: Option<(Vector3<f64>, u32)>,
     /// Frames with an accepted measurement.
     pub hits: u32,
+    /// Held by a hand: (hand index, the centroid in the grasp frame). The
+    /// prediction follows the hand, so a carried object keeps its place in
+    /// the hand while the camera looks elsewhere or the base walks.
+    pub attached: Option<(usize, Vector3<f64>)>,
 }
 
 /// What an update did.
@@ -124,12 +130,14 @@ impl Track {
             x: m.lifted.centroid,
             p: m.lifted.covariance,
             half_extents: m.lifted.obb.half_extents,
+            extents_truncated: m.lifted.truncated,
             last: m,
             stale_for: 0,
             inconsistent: false,
             stamp_nanos,
             pending: None,
             hits: 1,
+            attached: None,
         }
     }
 
@@ -160,6 +168,43 @@ impl Track {
             return UpdateOutcome::Missed;
         };
         let d2 = self.mahalanobis2(&m.lifted, stamp_nanos, p);
+        let cut = m.lifted.truncated && !self.extents_truncated;
+        let touches = || {
+            let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
+            cybo_geom::gap_distance(&b, &m.lifted.aabb) <= p.jump_agree_m
+        };
+        if m.lifted.truncated && self.extents_truncated && (d2 <= p.gate_chi2 || touches()) {
+            // Seen in part again (furniture wider than the view, say): each
+            // view bounds the entity from below, so the box grows to the
+            // union of what has been seen, in world axes.
+            let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
+            let seen = m.lifted.aabb;
+            let u = cybo_geom::Aabb::new(b.min.inf(&seen.min), b.max.sup(&seen.max));
+            self.x = u.center();
+            self.half_extents = u.half_extents();
+            self.last = m;
+            self.last.lifted.obb.rotation = nalgebra::UnitQuaternion::identity();
+            self.stale_for = 0;
+            self.inconsistent = false;
+            self.pending = None;
+            self.hits += 1;
+            return UpdateOutcome::Accepted;
+        }
+        if cut && (d2 <= p.gate_chi2 || touches()) {
+            // A view cut by the image border shows part of a box already
+            // seen whole: its centroid is biased towards the image centre, so
+            // it is not filtered in; the known box moves just enough to
+            // contain what is seen (a partial view bounds the entity).
+            self.contain(&m.lifted.aabb);
+            let rotation = self.last.lifted.obb.rotation;
+            self.last = m;
+            self.last.lifted.obb.rotation = rotation;
+            self.stale_for = 0;
+            self.inconsistent = false;
+            self.pending = None;
+            self.hits += 1;
+            return UpdateOutcome::Accepted;
+        }
         if d2 <= p.gate_chi2 {
             let s = self.p + m.lifted.covariance;
             let Some(si) = s.try_inverse() else {
@@ -170,8 +215,20 @@ impl Track {
             self.x += k * (m.lifted.centroid - self.x);
             self.p = (Matrix3::identity() - k) * self.p;
             self.p = (self.p + self.p.transpose()) * 0.5;
-            let a = p.extent_alpha.clamp(0.0, 1.0);
-            self.half_extents = self.half_extents * (1.0 - a) + m.lifted.obb.half_extents * a;
+            // a view cut by the image border sees part of the entity: it
+            // only refines extents that were themselves cut; the first whole
+            // view replaces them
+            match (self.extents_truncated, m.lifted.truncated) {
+                (true, false) => {
+                    self.half_extents = m.lifted.obb.half_extents;
+                    self.extents_truncated = false;
+                }
+                (false, true) => {}
+                _ => {
+                    let a = p.extent_alpha.clamp(0.0, 1.0);
+                    self.half_extents = self.half_extents * (1.0 - a) + m.lifted.obb.half_extents * a;
+                }
+            }
             self.last = m;
             self.stale_for = 0;
             self.inconsistent = false;
@@ -185,13 +242,72 @@ impl Track {
             _ => 1,
         };
         if count >= p.jump_confirm_frames.max(1) {
+            let keep = cut.then_some(self.half_extents);
             *self = Track { id: self.id, hits: self.hits + 1, ..Track::new(self.id, m, stamp_nanos) };
+            if let Some(half) = keep {
+                // moved, seen in part: the size is still the whole view's
+                let seen = self.last.lifted.aabb;
+                self.half_extents = half;
+                self.extents_truncated = false;
+                self.contain(&seen);
+            }
             return UpdateOutcome::Jumped;
         }
         self.pending = Some((z, count));
         self.miss(p);
         self.inconsistent = true;
         UpdateOutcome::Rejected
+    }
+
+    /// Moves the box (centre `x`, `half_extents` at the last rotation) the
+    /// least distance, axis by axis in the world, so that it contains
+    /// `seen`; along an axis where `seen` is the longer, the box is centred
+    /// on it.
+    pub fn contain(&mut self, seen: &cybo_geom::Aabb) {
+        let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
+        for i in 0..3 {
+            let (lo, hi) = (b.min[i], b.max[i]);
+            let (slo, shi) = (seen.min[i], seen.max[i]);
+            let shift = if shi - slo >= hi - lo {
+                (slo + shi - lo - hi) * 0.5
+            } else if shi > hi {
+                shi - hi
+            } else if slo < lo {
+                slo - lo
+            } else {
+                0.0
+            };
+            self.x[i] += shift;
+        }
+    }
+
+    /// Attaches the track to hand `hand` (grasp frame `grasp` in the world)
+    /// at its current offset.
+    pub fn attach(&mut self, hand: usize, grasp: &Isometry3<f64>) {
+        self.attached = Some((hand, grasp.inverse_transform_point(&self.x.into()).coords));
+    }
+
+    /// The prediction of a held track: where the hand has taken it.
+    pub fn follow(&mut self, grasp: &Isometry3<f64>) {
+        if let Some((_, offset)) = self.attached {
+            self.x = grasp.transform_point(&offset.into()).coords;
+        }
+    }
+
+    /// A track re-identified from `r` on measurement `m`: a view cut by the
+    /// image border keeps the retired box (moved to contain what is seen)
+    /// when that box was seen whole.
+    pub fn revive(r: &Retired, m: Measurement, stamp_nanos: i64) -> Self {
+        let cut = m.lifted.truncated && !r.extents_truncated;
+        let seen = m.lifted.aabb;
+        let mut t = Track::new(r.id, m, stamp_nanos);
+        if cut {
+            t.x = r.x;
+            t.half_extents = r.half_extents;
+            t.extents_truncated = false;
+            t.contain(&seen);
+        }
+        t
     }
 
     fn miss(&mut self, p: &TrackingParams) {
@@ -217,6 +333,8 @@ pub struct Retired {
     pub x: Vector3<f64>,
     /// Half extents, m.
     pub half_extents: Vector3<f64>,
+    /// The extents came from views cut by the image border only.
+    pub extents_truncated: bool,
     /// Mean colour.
     pub colour: Option<[f64; 3]>,
 }
@@ -224,12 +342,108 @@ pub struct Retired {
 /// Whether `m` re-identifies `r` (same place within tolerance, similar size
 /// and, when both are known, similar colour).
 pub fn reidentifies(r: &Retired, m: &Measurement, p: &TrackingParams) -> bool {
-    let close = (r.x - m.lifted.centroid).norm() <= p.reid_max_distance_m;
+    // a view cut by the image border shows some part of the box
+    let reach = if m.lifted.truncated { r.half_extents.norm() } else { 0.0 };
+    let close = (r.x - m.lifted.centroid).norm() <= p.reid_max_distance_m + reach;
     let (a, b) = (r.half_extents.norm(), m.lifted.obb.half_extents.norm());
-    let similar = (a - b).abs() <= p.reid_extent_tolerance * a.max(b).max(1e-6);
+    // a view cut by the image border says little about the size
+    let similar = (a - b).abs() <= p.reid_extent_tolerance * a.max(b).max(1e-6) || m.lifted.truncated;
     let colour_ok = match (r.colour, m.colour) {
         (Some(c1), Some(c2)) => c1.iter().zip(&c2).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt() < 80.0,
         _ => true,
     };
     close && similar && colour_ok
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use cybo_geom::{Aabb, Obb};
+    use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+    use super::*;
+
+    pub(crate) fn measurement(c: [f64; 3], half: [f64; 3], truncated: bool) -> Measurement {
+        let (c, half) = (Vector3::from(c), Vector3::from(half));
+        let sigma: f64 = if truncated { 0.08 } else { 0.005 };
+        Measurement {
+            lifted: Lifted {
+                centroid: c,
+                aabb: Aabb::new(c - half, c + half),
+                obb: Obb::new(c, half, UnitQuaternion::identity()),
+                principal_axis: Vector3::x(),
+                normal: None,
+                confidence: 0.9,
+                score: 0.9,
+                valid_fraction: 1.0,
+                support_points: 1000,
+                outliers_removed: 0,
+                median_depth_m: 1.0,
+                covariance: Matrix3::identity() * sigma.powi(2),
+                truncated,
+            },
+            origin: MaskOrigin::default(),
+            colour: None,
+        }
+    }
+
+    #[test]
+    fn a_whole_view_replaces_cut_extents_and_a_cut_view_leaves_whole_ones_alone() {
+        let p = TrackingParams::default();
+        // first seen cut by the border: small and off-centre
+        let mut t = Track::new(1, measurement([0.30, 0.34, 0.8], [0.08, 0.06, 0.06], true), 0);
+        assert!(t.extents_truncated);
+        // then whole: the box and (nearly) the centre are the whole view's
+        let whole = measurement([0.35, 0.41, 0.8], [0.13, 0.11, 0.06], false);
+        assert_eq!(t.step(Some(whole), 100_000_000, &p), UpdateOutcome::Accepted);
+        assert!(!t.extents_truncated);
+        assert!((t.half_extents - Vector3::new(0.13, 0.11, 0.06)).norm() < 1e-12, "{:?}", t.half_extents);
+        assert!((t.x - Vector3::new(0.35, 0.41, 0.8)).norm() < 0.005, "{:?}", t.x);
+        let before = t.x;
+        // a cut view inside the box: nothing moves
+        let inside = measurement([0.30, 0.40, 0.8], [0.06, 0.06, 0.05], true);
+        assert_eq!(t.step(Some(inside), 150_000_000, &p), UpdateOutcome::Accepted);
+        assert!((t.x - before).norm() < 1e-12, "{:?} vs {before:?}", t.x);
+        // a cut view sticking out 2 cm in -y: the box moves 2 cm, keeps its size
+        let cut = measurement([0.30, 0.34 + (t.x.y - 0.41), 0.8], [0.08, 0.06, 0.06], true);
+        assert_eq!(t.step(Some(cut), 200_000_000, &p), UpdateOutcome::Accepted);
+        assert!((t.half_extents - Vector3::new(0.13, 0.11, 0.06)).norm() < 1e-12, "{:?}", t.half_extents);
+        assert!((t.x - before - Vector3::new(0.0, -0.02, 0.0)).norm() < 1e-9, "{:?} vs {before:?}", t.x);
+    }
+
+    #[test]
+    fn cut_views_of_something_never_seen_whole_add_up() {
+        let p = TrackingParams::default();
+        // a desk's front face, cut at both sides; then its top, cut at the bottom
+        let mut t = Track::new(1, measurement([0.25, 0.0, 0.37], [0.05, 0.6, 0.37], true), 0);
+        let top = measurement([0.45, 0.1, 0.73], [0.25, 0.4, 0.02], true);
+        assert_eq!(t.step(Some(top), 100_000_000, &p), UpdateOutcome::Accepted);
+        assert!(t.extents_truncated);
+        let b = cybo_geom::Obb::new(t.x, t.half_extents, t.last.lifted.obb.rotation).aabb();
+        assert!((b.min - Vector3::new(0.2, -0.6, 0.0)).norm() < 1e-9, "{b:?}");
+        assert!((b.max - Vector3::new(0.7, 0.6, 0.75)).norm() < 1e-9, "{b:?}");
+    }
+
+    #[test]
+    fn a_cut_view_revives_a_retired_whole_box() {
+        let p = TrackingParams::default();
+        let r = Retired {
+            key: "desk_1".into(),
+            id: 7,
+            x: Vector3::new(0.5, 0.0, 0.375),
+            half_extents: Vector3::new(0.3, 0.7, 0.375),
+            extents_truncated: false,
+            colour: None,
+        };
+        // from close up only a slab of the top shows
+        let slab = measurement([0.35, 0.1, 0.7], [0.15, 0.3, 0.05], true);
+        assert!(reidentifies(&r, &slab, &p));
+        let t = Track::revive(&r, slab, 0);
+        assert_eq!(t.id, 7);
+        assert!(!t.extents_truncated);
+        assert_eq!(t.half_extents, r.half_extents);
+        assert!((t.x - r.x).norm() < 1e-12, "{:?}", t.x);
+        // a whole view of something else the size of a slab is not the desk
+        let other = measurement([0.35, 0.1, 0.7], [0.15, 0.3, 0.05], false);
+        assert!(!reidentifies(&r, &other, &p));
+    }
 }

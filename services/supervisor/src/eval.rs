@@ -15,8 +15,9 @@
 //! wherever they are listed and enter neither). Status, first rule that applies:
 //! 1. `failed` when an invariant has been violated (evaluated and false) for
 //!    its last n frames;
-//! 2. `done` when Ready (or Ready was reached earlier, see
-//!    [`EvalConfig::latch_ready`]) and Done and nothing is uncertain;
+//! 2. `done` when Ready (or, with [`EvalConfig::latch_ready`], every
+//!    precondition has been satisfied at some frame of the attempt) and Done
+//!    and nothing is uncertain;
 //! 3. `failed` when more than `timeout_sec` of observation time (stamps,
 //!    never the wall clock) has passed since the subtask's first frame;
 //! 4. `blocked` when not Ready and some precondition does not hold now (the
@@ -57,8 +58,9 @@ pub struct EvalConfig {
     pub max_speed: f64,
     /// Noise allowance of the jump gate, in σ of the two estimates.
     pub jump_sigmas: f64,
-    /// Once Ready has held, preconditions stop gating (they are still
-    /// reported): the cup may be hidden by the hand that carries it.
+    /// Once a precondition has been satisfied it stops gating (it is still
+    /// reported): the cup may be hidden by the hand that carries it, and
+    /// HOLDING ends when PLACE lets go.
     pub latch_ready: bool,
     /// Shoulder position in the pelvis frame (left; y mirrored for the
     /// right), m. G1: shoulder pitch joint via the waist (URDF).
@@ -139,6 +141,8 @@ struct State {
     frames: u64,
     last: Option<Stamp>,
     ready_latched: bool,
+    /// Per predicate: a precondition satisfied earlier in the attempt.
+    pre_held: Vec<bool>,
     counters: Vec<Counter>,
     memos: Vec<Memo>,
 }
@@ -489,13 +493,22 @@ impl Evaluator {
         }
         push_diag(&mut diagnostics, "elapsed_sec", "", elapsed, "s");
 
-        // Ready, Done, invariants.
+        // Ready, Done, invariants. With `latch_ready`, a precondition that
+        // has been satisfied (over its stable frames) in this attempt stays
+        // satisfied: HOLDING was verified while carrying and no longer holds
+        // once the object is put down; REACHABLE holds only after the
+        // primitive's own approach.
+        let mut held = history.state.pre_held.clone();
+        held.resize(predicates.len(), false);
+        for (h, r) in held.iter_mut().zip(&predicates) {
+            *h |= cfg.latch_ready && r.kind == ConditionKind::Precondition && r.satisfied;
+        }
         let mut ready = true;
         let mut done = true;
         let mut violated: Option<usize> = None;
         for (i, r) in predicates.iter().enumerate() {
             match r.kind {
-                ConditionKind::Precondition => ready &= r.satisfied,
+                ConditionKind::Precondition => ready &= r.satisfied || held[i],
                 ConditionKind::Success => done &= r.satisfied,
                 ConditionKind::Invariant => {
                     if violated.is_none() && next_counters[i].fails >= r.predicate.stable_frames.max(1) {
@@ -506,10 +519,15 @@ impl Evaluator {
         }
         let was_latched = history.state.ready_latched;
         let ready_now = ready || (cfg.latch_ready && was_latched);
-        let counts = |r: &PredicateResult| r.kind != ConditionKind::Precondition || !(cfg.latch_ready && was_latched);
-        let uncertain = predicates.iter().any(|r| counts(r) && r.uncertain);
-        let failing_pre: Vec<&PredicateResult> =
-            predicates.iter().filter(|r| r.kind == ConditionKind::Precondition && !r.holds).collect();
+        let latched = |i: usize| cfg.latch_ready && (was_latched || held[i]);
+        let counts = |i: usize, r: &PredicateResult| r.kind != ConditionKind::Precondition || !latched(i);
+        let uncertain = predicates.iter().enumerate().any(|(i, r)| counts(i, r) && r.uncertain);
+        let failing_pre: Vec<&PredicateResult> = predicates
+            .iter()
+            .enumerate()
+            .filter(|(i, r)| r.kind == ConditionKind::Precondition && !r.holds && !latched(*i))
+            .map(|(_, r)| r)
+            .collect();
 
         let (status, reason) = if let Some(i) = violated {
             let r = &predicates[i];
@@ -540,6 +558,7 @@ impl Evaluator {
         history.state.frames += 1;
         history.state.last = Some(stamp);
         history.state.ready_latched = was_latched || ready;
+        history.state.pre_held = held;
 
         Ok(Verdict {
             stamp,

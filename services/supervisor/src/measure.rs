@@ -243,8 +243,13 @@ pub fn measure(p: &Predicate, scene: &Scene<'_>, sigma: f64, cfg: &EvalConfig) -
                 Some(HandSide::Right) => &[HandSide::Right],
                 None => &[HandSide::Left, HandSide::Right],
             };
-            let c = v3(o.centroid);
-            let d = sides.iter().map(|s| (c - shoulder(base, *s, cfg)).norm()).fold(f64::INFINITY, f64::min);
+            // to the nearest point of the box: a hand reaches into a tray
+            // at its near side, not at its centre
+            let b = gbox(&o.aabb);
+            let d = sides
+                .iter()
+                .map(|s| geom::point_aabb_distance(&shoulder(base, *s, cfg), &b))
+                .fold(f64::INFINITY, f64::min);
             Measure::value(d).with("reach_distance", d, "m")
         }
         PredicateKey::Aligned => {

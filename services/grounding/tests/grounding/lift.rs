@@ -134,3 +134,34 @@ fn a_flat_object_gets_an_upward_normal() {
     let n = l.normal.unwrap_or_else(Vector3::zeros);
     assert!(n.z > 0.99, "normal {n:?}");
 }
+
+#[test]
+fn a_box_cut_by_the_image_border_is_flagged_truncated_and_less_certain() {
+    let big = |y: f64| Object::boxed(2, "basket", &["basket"], [185, 140, 70], [1.0, y, 0.81], [0.13, 0.11, 0.06]);
+    // looking straight at it: whole; looking far to its side: cut by the border
+    let (whole, _) = lift_object(&[raycast::table(1), big(0.0)], 2, Noise::NONE, [1.0, 0.0, 0.75]);
+    assert!(!whole.truncated, "{whole:?}");
+    let eye = raycast::head([1.0, 0.0, 0.75]);
+    let mut y = 0.0;
+    let cut = loop {
+        y += 0.02;
+        assert!(y < 2.0, "the box never reached the image border");
+        let scene = [raycast::table(1), big(y)];
+        let r = raycast::render(&scene, &eye, Noise::NONE);
+        let m = mask_of(&r.ids, 2);
+        let (u0, v0, u1, v1) = m.bbox().expect("the box is in view");
+        if u0 == 0 || v0 == 0 || u1 == W || v1 == H {
+            let depth = U16Image { width: W, height: H, data: r.depth };
+            break lift(&depth, &rays(), &eye, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default())
+                .expect("a cut box still lifts");
+        }
+    };
+    assert!(cut.truncated, "{cut:?}");
+    let p = LiftParams::default();
+    assert!(
+        cut.position_sigma() >= p.truncated_sigma_m * 0.99 && whole.position_sigma() < p.truncated_sigma_m / 4.0,
+        "sigma cut {} whole {}",
+        cut.position_sigma(),
+        whole.position_sigma()
+    );
+}

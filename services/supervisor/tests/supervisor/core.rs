@@ -114,6 +114,34 @@ fn ready_latches_so_an_occluded_target_does_not_block() {
 }
 
 #[test]
+fn each_precondition_latches_on_its_own() {
+    // VISIBLE holds first (the object still lifted off the table), then
+    // SUPPORTED_BY (the object put down, now hidden): each was verified, so
+    // the subtask is ready, and done when its success condition holds.
+    let st = subtask(
+        vec![is(K::Visible, &[("object", "obj_1")], 1), is(K::SupportedBy, &ON, 1)],
+        vec![is(K::SupportedBy, &ON, 1)],
+        30.0,
+    );
+    let mut hidden = on_table(0.1, 0.0);
+    hidden.objects[0].visible = false;
+    hidden.objects[0].stale_for = 1;
+    let mut h = History::new();
+    let v = evaluate(&mut h, &st, &on_table(0.0, 0.2), None).expect("evaluates");
+    assert_eq!(v.status, S::Blocked, "{}", v.reason);
+    assert!(v.reason.contains("SUPPORTED_BY") && !v.reason.contains("VISIBLE"), "{}", v.reason);
+    let v = evaluate(&mut h, &st, &hidden, None).expect("evaluates");
+    assert!(!v.predicates[0].holds);
+    assert_eq!(v.status, S::Done, "{}", v.reason);
+    // without the latch both must hold at once
+    let strict = Evaluator::new(EvalConfig { latch_ready: false, ..Default::default() });
+    let mut h = History::new();
+    strict.evaluate(&mut h, &st, &on_table(0.0, 0.2), None).expect("evaluates");
+    let v = strict.evaluate(&mut h, &st, &hidden, None).expect("evaluates");
+    assert_eq!(v.status, S::Blocked, "{}", v.reason);
+}
+
+#[test]
 fn timeout_counts_observation_time() {
     let st = subtask(vec![], vec![is(K::SupportedBy, &ON, 1)], 1.0);
     let mut h = History::new();

@@ -243,7 +243,8 @@ fn cases() -> Vec<Case> {
             false,
             Some(0.25),
         ),
-        // REACHABLE: shoulder-to-centroid distance <= 0.55 (G1 shoulder at (0.004, ±0.1, 0.292)).
+        // REACHABLE: shoulder to the nearest point of the box <= 0.55 (G1
+        // shoulder at (0.004, ±0.1, 0.292); `at` boxes are ±1 cm).
         case(
             "reachable",
             is(K::Reachable, &ob, 1),
@@ -255,7 +256,7 @@ fn cases() -> Vec<Case> {
         case(
             "reachable just inside",
             is(K::Reachable, &ob, 1),
-            vec![at("obj_1", [0.554 - 1e-9, -0.1, 0.292])],
+            vec![at("obj_1", [0.564 - 1e-9, -0.1, 0.292])],
             identity_base(vec![]),
             true,
             None,
@@ -263,7 +264,7 @@ fn cases() -> Vec<Case> {
         case(
             "reachable just outside",
             is(K::Reachable, &ob, 1),
-            vec![at("obj_1", [0.554 + 1e-9, -0.1, 0.292])],
+            vec![at("obj_1", [0.564 + 1e-9, -0.1, 0.292])],
             identity_base(vec![]),
             false,
             None,
@@ -271,7 +272,7 @@ fn cases() -> Vec<Case> {
         case(
             "reachable by number",
             num(K::Reachable, &[("object", "obj_1"), ("hand", "left_hand")], Op::Le, 0.3),
-            vec![at("obj_1", [0.204, 0.1, 0.292])],
+            vec![at("obj_1", [0.214, 0.1, 0.292])],
             identity_base(vec![]),
             true,
             None,

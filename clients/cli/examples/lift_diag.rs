@@ -1,0 +1,69 @@
+//! Diagnostic: lifts each entity's true mask in a scene's first frame and
+//! prints the lifted box beside the true one.
+use cybo_grounding::frame::{Intrinsics, RayTable, U16Image};
+use cybo_grounding::lift::{LiftParams, LiftScratch, lift};
+use cybo_grounding::mask::Mask;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let scene = args.next().unwrap_or_else(|| "tidy-desk".into());
+    let seed: u64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let walk: f64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(0.0);
+    let pitch: f64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(0.6);
+    let mut sim = cybo_sim::Sim::builtin(&scene, seed)?;
+    let mut cmd = cybo_sim::BodyCommand::stand();
+    cmd.camera_pitch = Some(pitch);
+    cmd.base = Some(cybo_sim::BaseCommand { vx: 0.4, vy: 0.0, wz: 0.0, gait_id: 0 });
+    let mut t = 0.0;
+    while t < walk {
+        sim.step(&cmd, 0.01)?;
+        t += 0.01;
+    }
+    cmd.base = None;
+    for _ in 0..100 {
+        sim.step(&cmd, 0.01)?;
+    }
+    println!("base {:?} pitch {}", sim.base_pose().translation.vector.as_slice(), sim.robot_state().camera_pitch);
+    let obs = sim.observe();
+    let k = obs.camera.intrinsics;
+    let k = Intrinsics { width: k.width, height: k.height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy };
+    let rays = RayTable::new(&k);
+    let depth = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.depth.clone() };
+    let p = LiftParams::default();
+    let mut s = LiftScratch::default();
+    for t in sim.ground_truth() {
+        let ids = &obs.frame.ids;
+        let w = obs.frame.width;
+        let mask = Mask::from_fn(w, obs.frame.height, (0, 0, w, obs.frame.height), |u, v| {
+            ids[(v * w + u) as usize] == t.instance
+        });
+        match lift(&depth, &rays, &obs.camera.pose, &mask, 1.0, &p, &mut s) {
+            Ok(l) => println!(
+                "{:10} true c ({:.3},{:.3},{:.3}) min ({:.3},{:.3},{:.3}) max ({:.3},{:.3},{:.3})\n{:10} lift c ({:.3},{:.3},{:.3}) min ({:.3},{:.3},{:.3}) max ({:.3},{:.3},{:.3}) n {}",
+                t.id,
+                t.aabb.center().x,
+                t.aabb.center().y,
+                t.aabb.center().z,
+                t.aabb.min.x,
+                t.aabb.min.y,
+                t.aabb.min.z,
+                t.aabb.max.x,
+                t.aabb.max.y,
+                t.aabb.max.z,
+                "",
+                l.centroid.x,
+                l.centroid.y,
+                l.centroid.z,
+                l.aabb.min.x,
+                l.aabb.min.y,
+                l.aabb.min.z,
+                l.aabb.max.x,
+                l.aabb.max.y,
+                l.aabb.max.z,
+                l.support_points
+            ),
+            Err(e) => println!("{:10} {e}", t.id),
+        }
+    }
+    Ok(())
+}
