@@ -70,10 +70,12 @@ pub fn endpoints(addr: impl Fn(ServiceKind) -> Option<SocketAddr>) -> Option<End
     })
 }
 
-/// A config whose six servers listen on ephemeral loopback ports.
+/// A config whose six servers (and the agent's HTTP API) listen on
+/// ephemeral loopback ports, so several stacks run side by side.
 pub fn ephemeral(mut config: Config) -> Config {
     let any = SocketAddr::from(([127, 0, 0, 1], 0));
     config.agent.listen = any;
+    config.agent.http_listen = any;
     config.planner.listen = any;
     config.grounding.listen = any;
     config.supervisor.listen = any;
@@ -156,6 +158,12 @@ pub fn plan_table(plan: &pb::Plan) -> String {
     out
 }
 
+/// Whether `condition` text (`INSIDE(container=tray_1|basket_1, object=cup_1)`)
+/// names `id` as an argument value.
+fn mentions(condition: &str, id: &str) -> bool {
+    condition.split(|c: char| matches!(c, '(' | ')' | ',' | '|' | '=' | ' ')).any(|w| w == id)
+}
+
 /// The outcome block printed at the end.
 pub fn outcome_text(report: &EpisodeReport, wall_sec: f64) -> String {
     let mut out = String::new();
@@ -167,6 +175,15 @@ pub fn outcome_text(report: &EpisodeReport, wall_sec: f64) -> String {
             let _ = writeln!(out, "ground truth: {verdict} ({ok}/{} goal conditions)", gt.goal.len());
             for c in &gt.goal {
                 let _ = writeln!(out, "  [{}] {}", if c.satisfied { "x" } else { " " }, c.condition);
+                if c.satisfied {
+                    continue;
+                }
+                // where the objects it names really are
+                for o in gt.objects.iter().filter(|o| mentions(&c.condition, &o.id)) {
+                    let Some(p) = o.pose.as_ref().and_then(|p| p.position) else { continue };
+                    let held = if o.held_by.is_empty() { String::new() } else { format!(", held by {}", o.held_by) };
+                    let _ = writeln!(out, "        {} is at ({:.3}, {:.3}, {:.3}){held}", o.id, p.x, p.y, p.z);
+                }
             }
             if report.premature_done() {
                 let _ = writeln!(out, "note: the agent declared success but the ground truth disagrees");
@@ -222,6 +239,21 @@ mod tests {
         .into_iter()
         .map(|(a, b)| (a.to_owned(), b.to_owned()))
         .collect()
+    }
+
+    #[test]
+    fn ephemeral_stacks_share_no_port() {
+        let c = ephemeral(cybo_runtime::Config::default());
+        let ports = [
+            c.agent.listen,
+            c.agent.http_listen,
+            c.planner.listen,
+            c.grounding.listen,
+            c.supervisor.listen,
+            c.execution.listen,
+            c.bridge.listen,
+        ];
+        assert!(ports.iter().all(|a| a.port() == 0 && a.ip().is_loopback()), "{ports:?}");
     }
 
     #[test]

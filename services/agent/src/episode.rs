@@ -1081,9 +1081,10 @@ pub fn entity_queries(st: &Subtask) -> Vec<pb::EntityQuery> {
 }
 
 /// Adds, for every queried entity the survey saw resting on something, a
-/// query for that support (the desk under the cup and under the basket):
-/// execution needs the furniture around a target to choose a stance and a
-/// path clear of it, even when no predicate of the subtask names it.
+/// query for that support (the desk under the cup and under the basket),
+/// and a query for every other piece of furniture the survey saw: execution
+/// needs the furniture around a target to choose a stance and a path clear
+/// of it, even when no predicate of the subtask names it.
 pub fn add_supports(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary) {
     let mut i = 0;
     while i < queries.len() {
@@ -1102,7 +1103,27 @@ pub fn add_supports(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary
         }
         i += 1;
     }
+    // and every piece of furniture the survey saw (what the robot must walk
+    // around, even when nothing queried was seen resting on it)
+    for e in &scene.entities {
+        let furniture = e.category.replace('_', " ");
+        let is_furniture = FURNITURE.contains(&furniture.as_str())
+            || e.phrases.iter().any(|p| FURNITURE.contains(&p.as_str()))
+            || scene.entities.iter().any(|o| o.support.as_deref() == Some(e.r#ref.as_str()));
+        if is_furniture && !queries.iter().any(|q| q.r#ref == e.r#ref) {
+            queries.push(pb::EntityQuery {
+                r#ref: e.r#ref.clone(),
+                phrase: e.phrases.first().cloned().unwrap_or(furniture),
+                category: (!e.category.is_empty()).then(|| e.category.clone()),
+                role: pb::EntityRole::Relation as i32,
+                ..Default::default()
+            });
+        }
+    }
 }
+
+/// Furniture names of the survey vocabulary: things that stand on the floor.
+const FURNITURE: &[&str] = &["desk", "coffee table", "counter", "shelf", "table"];
 
 /// Inserts a LOCOMOTION subtask that approaches `st`'s target right before it.
 fn insert_reposition(plan: &mut Plan, st: &Subtask) {
@@ -1259,19 +1280,22 @@ mod tests {
                 entity("basket_1", "basket", Some("desk_1")),
                 entity("desk_1", "desk", None),
                 entity("book_1", "book", Some("shelf_1")),
+                entity("table_1", "table", None),
+                entity("bottle_1", "bottle", None),
             ],
         };
         let query = |r: &str| pb::EntityQuery { r#ref: r.to_owned(), ..Default::default() };
         let mut q = vec![query("cup_1"), query("basket_1")];
         add_supports(&mut q, &scene);
         let refs: Vec<&str> = q.iter().map(|q| q.r#ref.as_str()).collect();
-        assert_eq!(refs, ["cup_1", "basket_1", "desk_1"], "the desk once, nothing unrelated");
+        assert_eq!(refs, ["cup_1", "basket_1", "desk_1", "table_1"], "the desk once, the other furniture, no objects");
         assert_eq!(q[2].phrase, "desk");
         assert_eq!(q[2].role, pb::EntityRole::Relation as i32);
-        // an entity the survey never saw adds nothing
+        // an entity the survey never saw adds only the furniture
         let mut q = vec![query("vase_1")];
         add_supports(&mut q, &scene);
-        assert_eq!(q.len(), 1);
+        let refs: Vec<&str> = q.iter().map(|q| q.r#ref.as_str()).collect();
+        assert_eq!(refs, ["vase_1", "desk_1", "table_1"]);
     }
 
     #[test]

@@ -119,6 +119,13 @@ pub struct Scene<'a> {
     pub holding: bool,
 }
 
+/// A destination at most this tall (m) is a tabletop receptacle (tray,
+/// basket, bowl, plate): PLACE lowers the object to its floor. Simplification:
+/// a closed box that low would be pressed on, not into.
+pub const LOW_DESTINATION_M: f64 = 0.25;
+/// Floor thickness assumed for a receptacle, m.
+pub const CONTAINER_FLOOR_M: f64 = 0.015;
+
 /// How close (m) the grasp frame must come to the grasp point before the
 /// hand closes: a hand closes around an object from a few centimetres off
 /// its centre (the simulated hand's grasp tolerance is 4 cm to the surface).
@@ -181,10 +188,18 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
             let top = d.centroid[2] + 0.5 * d.extent[2];
             let above_bottom = g.z - scene.target.bottom();
             let [x, y] = place_point(d, &scene.pelvis);
-            let contact = Vector3::new(x, y, top + above_bottom + 0.01);
+            // a low destination (tray, basket, bowl) is loaded onto its
+            // floor, not dropped from its rim; furniture onto its top
+            let rest = if d.extent[2] <= LOW_DESTINATION_M {
+                d.centroid[2] - 0.5 * d.extent[2] + CONTAINER_FLOOR_M
+            } else {
+                top
+            };
+            let contact = Vector3::new(x, y, rest + above_bottom + 0.01);
+            let over = (contact.z + 0.10).max(top + above_bottom + 0.05);
             v.push(Stage {
                 phase: Phase::OverDestination,
-                goal: Goal::HandTo { position: contact + up * 0.10, tolerance: 0.03 },
+                goal: Goal::HandTo { position: Vector3::new(x, y, over), tolerance: 0.03 },
                 closure: 1.0,
             });
             v.push(Stage {
