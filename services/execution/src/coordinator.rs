@@ -226,7 +226,13 @@ fn held_offset(hand_world: &Vector3<f64>, t: &TargetHandle) -> Vector3<f64> {
 
 #[derive(Debug)]
 enum Mode {
-    Walk { follower: PathFollower, then_manipulate: bool },
+    /// `restance`: a walk to have a closer look at a far target; on arrival
+    /// the stance is chosen again from what is seen from there.
+    Walk {
+        follower: PathFollower,
+        then_manipulate: bool,
+        restance: bool,
+    },
     Manipulate,
     Finished(ExecStatus),
 }
@@ -367,11 +373,28 @@ impl Executor {
                             &self.cfg.nav,
                         ) {
                             Some(p) => p,
-                            None => {
-                                active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance));
-                                self.active = Some(active);
-                                return Ok(info);
-                            }
+                            None => match closer_look(t, state, &obstacles, &self.cfg.nav) {
+                                // far off, a table's box is coarse: go and look
+                                Some(p) => {
+                                    active.mode = self.walk_to(world, state, p, false, &active);
+                                    if let Mode::Walk { restance, .. } = &mut active.mode {
+                                        *restance = true;
+                                    }
+                                    info.approach = true;
+                                    self.active = Some(active);
+                                    return Ok(info);
+                                }
+                                None => {
+                                    tracing::warn!(
+                                        target = ?t.centroid,
+                                        obstacles = ?obstacles.iter().map(|o| (&o.id, o.center, o.half_extents)).collect::<Vec<_>>(),
+                                        "no stance clear of the obstacles"
+                                    );
+                                    active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance));
+                                    self.active = Some(active);
+                                    return Ok(info);
+                                }
+                            },
                         }
                     }
                 };
@@ -509,7 +532,7 @@ impl Executor {
             a.holding = true;
         }
         // walking
-        if let Mode::Walk { follower, then_manipulate } = &mut a.mode {
+        if let Mode::Walk { follower, then_manipulate, restance } = &mut a.mode {
             for r in &mut a.arms {
                 r.commanded_hand = None;
                 r.lag = Vector3::zeros();
@@ -518,11 +541,29 @@ impl Executor {
             let clip = a.subtask.locomotion.clip;
             let cmd = follower.step(state.pose2(), a.holding, clip, self.cfg.tick_dt);
             let then = *then_manipulate;
+            let again = *restance;
             let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
             out.base = BaseCommand { velocity: cmd.velocity, gait: cmd.gait };
             out.telemetry.path_remaining = cmd.remaining;
             self.set_closure(&mut out, a);
             if cmd.arrived {
+                if again {
+                    // closer now: choose the stance from what is seen from here
+                    let t = input.target.or(a.target.as_ref());
+                    let side = [Side::Left, Side::Right]
+                        .into_iter()
+                        .find(|s| state.hand(*s).holding == Some(true))
+                        .unwrap_or(Side::Right);
+                    let stance = t.and_then(|t| {
+                        let obstacles = obstacle_refs(input.world, &[t.ref_id.as_str()]);
+                        stance_pose([t.centroid[0], t.centroid[1]], side, state.pose2(), &obstacles, &self.cfg.nav)
+                    });
+                    a.mode = match stance {
+                        Some(goal) => self.walk_to(input.world, state, goal, false, a),
+                        None => Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance)),
+                    };
+                    return Ok(out);
+                }
                 if then {
                     a.mode = Mode::Manipulate;
                     a.stage_started = state.stamp;
@@ -852,6 +893,7 @@ impl Executor {
                 Mode::Walk {
                     follower: PathFollower::new(path, goal.yaw, self.cfg.follower.clone(), forced),
                     then_manipulate,
+                    restance: false,
                 }
             }
             Err(error) => {
@@ -1043,6 +1085,33 @@ fn validate_world(world: &Workspace) -> Result<()> {
         o.validate(&format!("workspace.obstacles[{i}]"))?;
     }
     Ok(())
+}
+
+/// Farther than this (m, horizontally) a target with no clear stance is
+/// approached for a closer look first.
+pub const CLOSER_LOOK_BEYOND_M: f64 = 1.5;
+/// The closer look stops this far (m) from the target, facing it.
+pub const CLOSER_LOOK_AT_M: f64 = 1.0;
+
+/// A pose [`CLOSER_LOOK_AT_M`] short of a far target on the line from the
+/// robot, facing it and clear of the obstacles; `None` when the target is
+/// near or the point is blocked.
+fn closer_look(
+    t: &TargetHandle,
+    state: &RobotState,
+    obstacles: &[&Obstacle],
+    nav: &NavConfig,
+) -> Option<crate::types::Pose2> {
+    let r = state.pose2();
+    let (dx, dy) = (t.centroid[0] - r.x, t.centroid[1] - r.y);
+    let d = dx.hypot(dy);
+    if d <= CLOSER_LOOK_BEYOND_M {
+        return None;
+    }
+    let f = (d - CLOSER_LOOK_AT_M) / d;
+    let (x, y) = (r.x + dx * f, r.y + dy * f);
+    (crate::nav::footprint_clearance(obstacles, [x, y]) >= nav.robot_radius + nav.clearance)
+        .then(|| crate::types::Pose2 { x, y, yaw: dy.atan2(dx) })
 }
 
 /// Bottom height below which a box stands on the floor, m: only those block

@@ -39,6 +39,10 @@ pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
 pub const SEARCH_YAW_RATE: f64 = 0.5;
 /// The turn-left gait clip used to search.
 pub const SEARCH_GAIT: u32 = 10;
+/// Head pitch while searching, rad (down): with the G1 head camera at
+/// ≈ 1.2 m and ±21° of vertical view, tabletops from ≈ 0.8 m to beyond 3 m
+/// and the floor from ≈ 1.5 m are in view.
+pub const SEARCH_HEAD_PITCH: f64 = 0.3;
 /// Sessions kept; the least recently used is dropped beyond this.
 pub const MAX_SESSIONS: usize = 64;
 
@@ -210,6 +214,7 @@ impl Execution {
                         velocity: Some(pb::Twist2 { vx: 0.0, vy: 0.0, wz }),
                         gait_id: if complete { 0 } else { SEARCH_GAIT },
                     }),
+                    head_pitch: Some(SEARCH_HEAD_PITCH),
                     ..Default::default()
                 };
                 Ok(pb::StepExecutionResponse {

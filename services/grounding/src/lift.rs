@@ -49,7 +49,8 @@ pub struct LiftParams {
     pub erode_px: u32,
     /// Nearest valid depth, m (a D435 sees from ≈ 0.11–0.28 m).
     pub min_depth_m: f64,
-    /// Farthest depth kept, m (tabletop work: 3–4 m).
+    /// Farthest depth kept, m. A D435 ranges to ≈ 10 m; at 6 m σ_z ≈ 9 cm,
+    /// coarse but enough to find a table across a room and walk to it.
     pub max_depth_m: f64,
     /// Smallest half-width of the median-depth gate, m.
     pub median_gate_min_m: f64,
@@ -102,7 +103,7 @@ impl Default for LiftParams {
         Self {
             erode_px: 2,
             min_depth_m: 0.15,
-            max_depth_m: 4.0,
+            max_depth_m: 6.0,
             median_gate_min_m: 0.05,
             median_gate_mad_k: 4.0,
             sor_k: 2,

@@ -11,6 +11,49 @@ use cybo_execution::types::{
 };
 use std::collections::BTreeSet;
 
+#[test]
+fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
+    // the cup seen in the middle of the table: no stance within reach is
+    // clear of it, but from 4.5 m that may be the coarse view
+    let mut sim = KinSim::new(standing(-3.0, 0.0, 0.0), vec![table()], vec![cup(1.5, 0.0)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let sub = Subtask {
+        subtask_id: 1,
+        kind: SubtaskKind::Locomotion,
+        manipulation: None,
+        locomotion: LocomotionSpec::default(),
+        timeout_sec: 120.0,
+    };
+    let t = sim.object("obj_1").clone();
+    let info = ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
+    assert!(info.approach);
+    for _ in 0..1500 {
+        let world = sim.world();
+        let out = ex
+            .step(StepInput {
+                state: &sim.state,
+                world: &world,
+                target: Some(&t),
+                destination: None,
+                feedback: Feedback::nominal(),
+            })
+            .unwrap();
+        sim.apply(&out, 0.1);
+        match out.status {
+            ExecStatus::Running => continue,
+            // looked again from 1 m: still no stance, and it says so
+            ExecStatus::NeedsRecovery(reason) => {
+                assert_eq!(reason, Reason::NoStance);
+                let p = sim.state.pose2();
+                assert!((p.x - 0.5).abs() < 0.15 && p.y.abs() < 0.15, "stopped at {p:?}");
+                return;
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    panic!("did not arrive: {:?}", sim.state.pose2());
+}
+
 fn cfg() -> ExecutorConfig {
     let mut c = ExecutorConfig::default();
     c.mpc.time_limit = 1.0; // debug builds of Clarabel are slow
