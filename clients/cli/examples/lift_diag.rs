@@ -1,8 +1,18 @@
 //! Diagnostic: lifts each entity's true mask in a scene's first frame and
 //! prints the lifted box beside the true one.
+//!
+//! `cargo run --release -p cybo-cli --example lift_diag -- SCENE SEED WALK_S PITCH`
+//! (the body first walks forward at 0.4 m/s for WALK_S seconds with the head
+//! at PITCH rad).
 use cybo_grounding::frame::{Intrinsics, RayTable, U16Image};
 use cybo_grounding::lift::{LiftParams, LiftScratch, lift};
 use cybo_grounding::mask::Mask;
+
+/// `c (x,y,z) min (x,y,z) max (x,y,z)`.
+fn boxed(c: &[f64], b: &cybo_geom::Aabb) -> String {
+    let v = |v: &[f64]| format!("({:.3},{:.3},{:.3})", v[0], v[1], v[2]);
+    format!("c {} min {} max {}", v(c), v(b.min.as_slice()), v(b.max.as_slice()))
+}
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -38,30 +48,10 @@ fn main() -> anyhow::Result<()> {
             ids[(v * w + u) as usize] == t.instance
         });
         match lift(&depth, &rays, &obs.camera.pose, &mask, 1.0, &p, &mut s) {
-            Ok(l) => println!(
-                "{:10} true c ({:.3},{:.3},{:.3}) min ({:.3},{:.3},{:.3}) max ({:.3},{:.3},{:.3})\n{:10} lift c ({:.3},{:.3},{:.3}) min ({:.3},{:.3},{:.3}) max ({:.3},{:.3},{:.3}) n {}",
-                t.id,
-                t.aabb.center().x,
-                t.aabb.center().y,
-                t.aabb.center().z,
-                t.aabb.min.x,
-                t.aabb.min.y,
-                t.aabb.min.z,
-                t.aabb.max.x,
-                t.aabb.max.y,
-                t.aabb.max.z,
-                "",
-                l.centroid.x,
-                l.centroid.y,
-                l.centroid.z,
-                l.aabb.min.x,
-                l.aabb.min.y,
-                l.aabb.min.z,
-                l.aabb.max.x,
-                l.aabb.max.y,
-                l.aabb.max.z,
-                l.support_points
-            ),
+            Ok(l) => {
+                println!("{:10} true {}", t.id, boxed(t.aabb.center().as_slice(), &t.aabb));
+                println!("{:10} lift {} n {}", "", boxed(l.centroid.as_slice(), &l.aabb), l.support_points);
+            }
             Err(e) => println!("{:10} {e}", t.id),
         }
     }

@@ -161,7 +161,7 @@ pub fn plan_table(plan: &pb::Plan) -> String {
 /// Whether `condition` text (`INSIDE(container=tray_1|basket_1, object=cup_1)`)
 /// names `id` as an argument value.
 fn mentions(condition: &str, id: &str) -> bool {
-    condition.split(|c: char| matches!(c, '(' | ')' | ',' | '|' | '=' | ' ')).any(|w| w == id)
+    condition.split(['(', ')', ',', '|', '=', ' ']).any(|w| w == id)
 }
 
 /// The outcome block printed at the end.
@@ -239,6 +239,17 @@ mod tests {
         .into_iter()
         .map(|(a, b)| (a.to_owned(), b.to_owned()))
         .collect()
+    }
+
+    #[test]
+    fn a_condition_mentions_its_argument_values_only() {
+        let c = "INSIDE(container=tray_1|basket_1, object=cup_1)";
+        for id in ["tray_1", "basket_1", "cup_1"] {
+            assert!(mentions(c, id), "{id}");
+        }
+        for id in ["cup", "tray", "INSIDE", "cup_10"] {
+            assert!(!mentions(c, id), "{id}");
+        }
     }
 
     #[test]

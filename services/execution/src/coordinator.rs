@@ -365,13 +365,22 @@ impl Executor {
                         let t = target.ok_or_else(|| ExecError::invalid("target", "missing"))?;
                         let side = holding_side.unwrap_or(Side::Right);
                         let obstacles = obstacle_refs(world, &[t.ref_id.as_str()]);
-                        match stance_pose(
-                            [t.centroid[0], t.centroid[1]],
-                            side,
-                            state.pose2(),
-                            &obstacles,
-                            &self.cfg.nav,
-                        ) {
+                        // already standing where a stance would be: stay (from
+                        // this close the table's near edge is below the view,
+                        // and a step forward may be a step into it)
+                        let here = state.pose2();
+                        let l = here.to_local([t.centroid[0], t.centroid[1]]);
+                        let nav = &self.cfg.nav;
+                        let placed = (nav.reach_range[0]..=nav.reach_range[1]).contains(&l[0])
+                            && l[1].abs() <= nav.lateral_offset + 0.1
+                            && crate::nav::footprint_clearance(&obstacles, [here.x, here.y])
+                                >= nav.robot_radius + nav.clearance;
+                        let stance = if placed {
+                            Some(here)
+                        } else {
+                            stance_pose([t.centroid[0], t.centroid[1]], side, here, &obstacles, nav)
+                        };
+                        match stance {
                             Some(p) => p,
                             None => match closer_look(t, state, &obstacles, &self.cfg.nav) {
                                 // far off, a table's box is coarse: go and look

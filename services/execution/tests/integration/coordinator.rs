@@ -17,13 +17,7 @@ fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
     // clear of it, but from 4.5 m that may be the coarse view
     let mut sim = KinSim::new(standing(-3.0, 0.0, 0.0), vec![table()], vec![cup(1.5, 0.0)]);
     let mut ex = Executor::new(cfg()).unwrap();
-    let sub = Subtask {
-        subtask_id: 1,
-        kind: SubtaskKind::Locomotion,
-        manipulation: None,
-        locomotion: LocomotionSpec::default(),
-        timeout_sec: 120.0,
-    };
+    let sub = walk_to_target();
     let t = sim.object("obj_1").clone();
     let info = ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
     assert!(info.approach);
@@ -52,6 +46,17 @@ fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
         }
     }
     panic!("did not arrive: {:?}", sim.state.pose2());
+}
+
+/// A LOCOMOTION subtask to the target's stance.
+fn walk_to_target() -> Subtask {
+    Subtask {
+        subtask_id: 1,
+        kind: SubtaskKind::Locomotion,
+        manipulation: None,
+        locomotion: LocomotionSpec::default(),
+        timeout_sec: 120.0,
+    }
 }
 
 fn cfg() -> ExecutorConfig {
@@ -242,13 +247,7 @@ fn bimanual_reach_uses_both_arms() {
 fn locomotion_subtask_walks_to_the_stance_around_the_table() {
     let mut sim = KinSim::new(standing(3.0, 0.0, std::f64::consts::PI), vec![table()], vec![cup(1.3, 0.0)]);
     let mut ex = Executor::new(cfg()).unwrap();
-    let sub = Subtask {
-        subtask_id: 1,
-        kind: SubtaskKind::Locomotion,
-        manipulation: None,
-        locomotion: LocomotionSpec::default(),
-        timeout_sec: 120.0,
-    };
+    let sub = walk_to_target();
     let t = sim.object("obj_1").clone();
     ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
     let tb = table();

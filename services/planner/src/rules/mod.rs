@@ -21,7 +21,7 @@ use templates::{Hand, Obj, Place};
 pub const SUPPORTED: &str = "pick-and-place (\"put the cup in the tray\", \"place the coffee on the table\"), \
 fetch (\"fetch the bottle\"), bring (\"bring me a bottle\", \"I'm thirsty\", \"I'm in a bad mood, bring me a drink\"), \
 deliver (\"deliver the basket to the table\"), grasp (\"grasp the bottle\"), pick up (\"pick up the cup\"), \
-tidy (\"tidy up the desk\", \"clear the table\"), sort (\"sort the objects into the containers by category\"), \
+tidy (\"tidy up the desk\", \"clear the table\"), sort (\"sort the objects into the containers by category\", \"sort the table: fruit into the basket, drinks onto the tray\"), \
 find (\"find the person\"), go to (\"go to the table\"), and sequences of these joined by \"and then\", \"then\" or commas";
 
 /// Why the rule planner produced no plan.
@@ -188,7 +188,7 @@ impl<'a> Builder<'a> {
                 self.place(&obj, &place)
             }
             Intent::Tidy { support, container } => self.tidy(support, container.as_ref()),
-            Intent::Sort { on } => self.sort(on.as_ref()),
+            Intent::Sort { on, rules } => self.sort(on.as_ref(), rules),
             Intent::Find(np) => {
                 if np.speaker || is_person(&np.head) {
                     let p = self.person();
@@ -514,16 +514,21 @@ impl<'a> Builder<'a> {
         Ok(())
     }
 
-    fn sort(&mut self, on: Option<&Np>) -> Result<(), RulesError> {
+    fn sort(&mut self, on: Option<&Np>, rules: &[(Np, Np)]) -> Result<(), RulesError> {
         let containers: Vec<&Entity> = self.scene.containers().into_iter().filter(|c| usable_ref(&c.r#ref)).collect();
         if containers.is_empty() {
             return Err(self.scene_err("no containers are known in the scene summary".into()));
         }
-        let support = match on {
-            Some(np) => match self.scene.find(&np.head, &np.attributes).first() {
-                Some(e) => Some(e.r#ref.clone()),
-                None => return Err(self.scene_err(format!("no {} is known in the scene summary", np.text))),
-            },
+        // every entity that answers to the support's phrase: a survey may
+        // have named one table twice (`table_1`, `coffee_table_1`)
+        let support: Option<Vec<String>> = match on {
+            Some(np) => {
+                let found = self.scene.find(&np.head, &np.attributes);
+                if found.is_empty() {
+                    return Err(self.scene_err(format!("no {} is known in the scene summary", np.text)));
+                }
+                Some(found.iter().map(|e| e.r#ref.clone()).collect())
+            }
             None => None,
         };
         let container_refs: Vec<&str> = containers.iter().map(|c| c.r#ref.as_str()).collect();
@@ -533,14 +538,37 @@ impl<'a> Builder<'a> {
             .iter()
             .filter(|e| e.is_movable() && !e.container && !e.held())
             .filter(|e| !e.support.as_deref().is_some_and(|s| container_refs.contains(&s)))
-            .filter(|e| support.as_ref().is_none_or(|s| e.support.as_deref() == Some(s.as_str())))
+            .filter(|e| support.as_ref().is_none_or(|s| e.support.as_ref().is_some_and(|x| s.contains(x))))
             .cloned()
             .collect();
         if objects.is_empty() {
             return Err(self.scene_err("no loose objects are known to sort".into()));
         }
+        // the instruction's own rules ("drinks onto the tray") first
+        let mut ruled: Vec<(&Np, &Entity)> = Vec::new();
+        for (what, dest) in rules {
+            let found = self.scene.find(&dest.head, &dest.attributes);
+            let Some(c) = found.into_iter().find(|e| container_refs.contains(&e.r#ref.as_str())) else {
+                return Err(self.scene_err(format!("no container {} is known in the scene summary", dest.text)));
+            };
+            ruled.push((what, c));
+        }
         let mut assignments = Vec::new();
         for o in &objects {
+            let by_rule = ruled.iter().find(|(what, _)| {
+                let kind = scene::singular(&what.head);
+                scene::canonical(&o.category) == scene::canonical(&kind)
+                    || scene::class_of(&o.category) == Some(kind.as_str())
+                    || o.answers_to(&what.head)
+            });
+            if let Some((_, c)) = by_rule {
+                assignments.push((o.clone(), Place::known(c)));
+                continue;
+            }
+            if !rules.is_empty() {
+                // sorted by the rules only: what no rule names stays
+                continue;
+            }
             let c = choose_container(o, &containers).ok_or_else(|| {
                 let names: Vec<String> = containers.iter().map(|c| format!("{} ({})", c.r#ref, c.phrase())).collect();
                 self.scene_err(format!(
@@ -551,6 +579,9 @@ impl<'a> Builder<'a> {
                 ))
             })?;
             assignments.push((o.clone(), Place::known(c)));
+        }
+        if assignments.is_empty() {
+            return Err(self.scene_err("no loose object is of a kind the sort's rules name".into()));
         }
         for (e, place) in assignments {
             if !usable_ref(&e.r#ref) {

@@ -51,7 +51,12 @@ pub(crate) enum Intent {
     /// Every clutter object on a support into a container.
     Tidy { support: Np, container: Option<Np> },
     /// Every loose object into the container of its category.
-    Sort { on: Option<Np> },
+    Sort {
+        /// The support whose objects are sorted.
+        on: Option<Np>,
+        /// Explicit rules "fruit into the basket": (what, container).
+        rules: Vec<(Np, Np)>,
+    },
     /// Look for an entity.
     Find(Np),
     /// Walk up to an entity.
@@ -140,15 +145,50 @@ pub(crate) fn normalise(instruction: &str) -> String {
         .map(|c| match c {
             '\u{2019}' | '\u{2018}' | '`' => '\'',
             '!' | '?' => '.',
-            c if c.is_alphanumeric() || c == '\'' || c == ',' || c == '.' || c == ';' => c,
+            c if c.is_alphanumeric() || c == '\'' || c == ',' || c == '.' || c == ';' || c == ':' => c,
             _ => ' ',
         })
         .collect();
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
+/// The rules of a sort: "fruit into the basket, drinks onto the tray" →
+/// (fruit, basket), (drink, tray).
+fn sort_rules(list: &str) -> Result<Vec<(Np, Np)>, ParseError> {
+    let mut out = Vec::new();
+    for part in list.split([',', ';']).flat_map(|p| p.split(" and ")) {
+        let part = part.trim();
+        if part.is_empty() {
+            continue;
+        }
+        match split_dest(part, &[" into ", " inside ", " onto ", " on top of ", " on ", " in ", " to "]) {
+            (what, Some((_, dest))) if !what.is_empty() && !dest.is_empty() => out.push((np(&what), np(&dest))),
+            _ => {
+                return Err(ParseError(format!(
+                    "sort rule {part:?} needs a kind and a container, e.g. \"fruit into the basket\""
+                )));
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// Splits into clauses at sequence words and punctuation.
 pub(crate) fn clauses(norm: &str) -> Vec<String> {
+    // "sort the things on the table: fruit into the basket, drinks onto the
+    // tray": what follows a sort's colon is its list of rules, commas and all
+    if let Some((head, tail)) = norm.split_once(':') {
+        let mut out = clauses(head);
+        let sorts = out.last().is_some_and(|c| matches!(c.split(' ').next(), Some("sort" | "organize" | "organise")));
+        if sorts && let Some(last) = out.last_mut() {
+            let rules = tail.replace(':', " ");
+            last.push_str(" : ");
+            last.push_str(rules.trim().trim_end_matches('.'));
+            return out;
+        }
+        out.extend(clauses(&tail.replace(':', ",")));
+        return out;
+    }
     let mut s = format!(" {norm} ");
     for sep in [" and then ", " and after that ", " after that ", " afterwards ", " then "] {
         s = s.replace(sep, " | ");
@@ -264,6 +304,10 @@ pub(crate) fn clause(c: &str) -> Result<Clause, ParseError> {
         }
         "sort" | "organize" | "organise" => {
             let t = rest(1);
+            let (t, rules) = match t.split_once(" : ") {
+                Some((main, list)) => (main.to_owned(), sort_rules(list)?),
+                None => (t, Vec::new()),
+            };
             let on = t
                 .split_once(" on ")
                 .or_else(|| t.split_once(" from "))
@@ -277,7 +321,7 @@ pub(crate) fn clause(c: &str) -> Result<Clause, ParseError> {
                     return Ok(Clause::Intent(Intent::Tidy { support: np(&t), container: None }));
                 }
             }
-            Ok(Clause::Intent(Intent::Sort { on }))
+            Ok(Clause::Intent(Intent::Sort { on, rules }))
         }
         "bring" | "get" | "fetch" | "give" | "hand" | "pass" | "grab" | "retrieve" | "take" | "carry" | "deliver" => {
             let t = rest(1);

@@ -143,3 +143,23 @@ fn bad_feedback_is_an_error() -> anyhow::Result<()> {
     assert!(matches!(rules::replan::replan(&plan, &done, &[], &s), Err(rules::RulesError::Replan(_))));
     Ok(())
 }
+
+#[test]
+fn a_sort_with_its_own_rules_sends_each_kind_where_it_says() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("tabletop_sorting")?);
+    // the bin is a "drink bin", but the instruction says drinks go into the basket
+    let plan = rules::compile("Sort the things on the table: fruit into the bin, drinks into the basket", &s, "")?;
+    let dest_of = |obj: &str| {
+        plan.subtasks
+            .iter()
+            .filter(|st| st.manipulation.action == Some(Action::Place))
+            .find(|st| st.target.r#ref.as_deref() == Some(obj))
+            .and_then(|st| st.destination.as_ref().and_then(|d| d.r#ref.clone()))
+    };
+    for (obj, dest) in [("apple_1", "bin_1"), ("banana_1", "bin_1"), ("bottle_1", "basket_1"), ("can_1", "basket_1")] {
+        assert_eq!(dest_of(obj).as_deref(), Some(dest), "{obj}");
+    }
+    let err = rules::compile("sort the things on the table: fruit", &s, "").err().map(|e| e.to_string());
+    assert!(err.as_deref().is_some_and(|e| e.contains("needs a kind and a container")), "{err:?}");
+    Ok(())
+}
