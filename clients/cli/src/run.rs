@@ -247,7 +247,7 @@ mod tests {
         for id in ["tray_1", "basket_1", "cup_1"] {
             assert!(mentions(c, id), "{id}");
         }
-        for id in ["cup", "tray", "INSIDE", "cup_10"] {
+        for id in ["cup", "tray", "basket", "cup_10"] {
             assert!(!mentions(c, id), "{id}");
         }
     }
