@@ -167,6 +167,10 @@ pub struct EpisodeOptions {
     pub survey_pitches: Vec<f64>,
     /// Frames grounded at each survey pitch (detections are noisy).
     pub survey_frames: u32,
+    /// Base headings (rad, relative to the start, counter-clockwise) the
+    /// survey also looks from, turning in place: the head only pitches, and
+    /// the camera sees ±27.6° across.
+    pub survey_yaws: Vec<f64>,
     /// Ticks spent looking for a subtask's target before it counts as not visible.
     pub acquire_ticks: u32,
     /// Continue an interrupted task instead of planning afresh.
@@ -199,6 +203,7 @@ impl Default for EpisodeOptions {
             survey_phrases: SURVEY_VOCABULARY.iter().map(|s| (*s).to_owned()).collect(),
             survey_pitches: vec![0.25, 0.55],
             survey_frames: 3,
+            survey_yaws: vec![0.6, -0.6],
             acquire_ticks: 20,
             resume: None,
         }
@@ -503,21 +508,55 @@ impl Episode<'_> {
             })
             .collect();
         let pitches = self.opts.survey_pitches.clone();
-        for pitch in pitches {
-            let mut obs = self.look(pitch).await?;
-            if self.last_image.is_none() {
-                self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
+        let start_yaw = yaw_of(&start);
+        let yaws: Vec<f64> = std::iter::once(0.0).chain(self.opts.survey_yaws.iter().copied()).collect();
+        for (i, yaw) in yaws.iter().enumerate() {
+            if i > 0 {
+                self.turn_to(start_yaw.map(|y| y + yaw)).await?;
             }
-            for frame in 0..self.opts.survey_frames.max(1) {
-                if frame > 0 {
-                    let cmd = self.hold_command("survey").await?;
-                    self.step_body(cmd).await?;
-                    obs = self.observe().await?;
+            for &pitch in &pitches {
+                let mut obs = self.look(pitch).await?;
+                if self.last_image.is_none() {
+                    self.last_image = obs.frame.as_ref().and_then(|f| f.rgb.clone());
                 }
-                self.ground(&mut obs, &queries).await?;
+                for frame in 0..self.opts.survey_frames.max(1) {
+                    if frame > 0 {
+                        let cmd = self.hold_command("survey").await?;
+                        self.step_body(cmd).await?;
+                        obs = self.observe().await?;
+                    }
+                    self.ground(&mut obs, &queries).await?;
+                }
             }
         }
+        if yaws.len() > 1 {
+            self.turn_to(start_yaw).await?;
+        }
         self.look(home).await?;
+        Ok(())
+    }
+
+    /// Turns the base in place to heading `yaw` (rad, world), within
+    /// 0.05 rad or 60 ticks; nothing when the heading is unknown.
+    async fn turn_to(&mut self, yaw: Option<f64>) -> Result<(), EpisodeError> {
+        let Some(yaw) = yaw else { return Ok(()) };
+        for _ in 0..60 {
+            let obs = self.observe().await?;
+            let Some(now) = yaw_of(&obs) else { return Ok(()) };
+            let err = (yaw - now + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            if err.abs() < 0.05 {
+                break;
+            }
+            let mut cmd = self.hold_command("survey").await?;
+            cmd.base = Some(pb::BaseCommand {
+                velocity: Some(pb::Twist2 { vx: 0.0, vy: 0.0, wz: (2.0 * err).clamp(-0.6, 0.6) }),
+                // the turn-left and turn-right gait clips
+                gait_id: if err > 0.0 { 10 } else { 11 },
+            });
+            self.step_body(cmd).await?;
+        }
+        let cmd = self.hold_command("survey").await?;
+        self.step_body(cmd).await?;
         Ok(())
     }
 
@@ -1239,6 +1278,12 @@ pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
         line.push_str(&failing.join(", "));
     }
     line
+}
+
+/// The base heading of an observation (rad, world), when it has a base pose.
+fn yaw_of(obs: &pb::Observation) -> Option<f64> {
+    let q = obs.robot.as_ref()?.base_pose.as_ref()?.orientation.as_ref()?;
+    Some((2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
 }
 
 /// The ref of what `o` rests on, judged from the pairwise relations.
