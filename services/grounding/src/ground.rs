@@ -667,11 +667,16 @@ const SURVEY_SAME_BOX_IOU: f64 = 0.25;
 /// Centroids this close (m) are one object, whatever the phrase.
 const SURVEY_SAME_CENTROID_M: f64 = 0.06;
 
-fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
+/// Volume of the intersection of two boxes, m³.
+fn overlap_volume(a: &Aabb, b: &Aabb) -> f64 {
     let lo = a.min.sup(&b.min);
     let hi = a.max.inf(&b.max);
-    let d = (hi - lo).map(|x| x.max(0.0));
-    let inter = d.x * d.y * d.z;
+    let e = hi - lo;
+    e.x.max(0.0) * e.y.max(0.0) * e.z.max(0.0)
+}
+
+fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
+    let inter = overlap_volume(a, b);
     let vol = |x: &Aabb| {
         let e = x.max - x.min;
         e.x.max(0.0) * e.y.max(0.0) * e.z.max(0.0)
@@ -724,8 +729,15 @@ fn expand_survey(
     let tier = |score: f64| if score >= SURVEY_STRONG_SCORE { 0 } else { 1 };
     cands.retain(|c| c.2 >= SURVEY_MIN_SCORE);
     cands.sort_by(|a, b| tier(a.2).cmp(&tier(b.2)).then(a.0.cmp(&b.0)).then(b.2.total_cmp(&a.2)));
-    let same_place = |a: &Lifted, b: &Lifted| {
-        aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
+    // two views cut by the image border show different parts of one big
+    // thing (a table turned past): overlapping boxes named by the same noun
+    // are the same object (a tray on the table is not the table)
+    let same_place = |a: &Lifted, a_name: &str, b: &Lifted, b_phrase: &str| {
+        let noun = |p: &str| p.rsplit([' ', '_']).next().unwrap_or(p).to_owned();
+        let same_noun = phrase_from_ref(a_name).is_some_and(|p| noun(&p) == noun(b_phrase));
+        aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU
+            || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
+            || (same_noun && (a.truncated || b.truncated) && overlap_volume(&a.aabb, &b.aabb) > 0.0)
     };
     let mut named: Vec<(String, Lifted)> = Vec::new();
     let mut placed_in_spec = vec![false; specs.len()];
@@ -733,11 +745,11 @@ fn expand_survey(
         let spec = &specs[i];
         let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
         let c = &lifted[pi][k].lifted;
-        if let Some((n, _)) = named.iter().find(|(_, l)| same_place(l, c)) {
+        if let Some((n, _)) = named.iter().find(|(n, l)| same_place(l, n, c, &spec.phrase)) {
             add_alias(&mut session.aliases, n, &spec.phrase);
             continue;
         }
-        let known = session.tracks.iter().find(|(_, t)| same_place(&track_estimate(t), c));
+        let known = session.tracks.iter().find(|(k, t)| same_place(&track_estimate(t), k, c, &spec.phrase));
         let name = match known {
             Some((key, _)) if phrase_from_ref(key).is_some_and(|p| p == spec.phrase) => key.clone(),
             Some((key, _)) => {
