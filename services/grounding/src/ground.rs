@@ -447,18 +447,7 @@ impl Grounder {
                 let temp =
                     track.map_or(0.5, |t| (-t.mahalanobis2(&c.lifted, stamp, trk) / trk.gate_chi2.max(1e-9)).exp());
                 let s = combine(sem, rel, geo, temp, sel).total;
-                tracing::trace!(
-                    phrase = %spec.phrase,
-                    k,
-                    sem,
-                    rel,
-                    geo,
-                    temp,
-                    total = s,
-                    aabb = ?(c.lifted.aabb.min.as_slice(), c.lifted.aabb.max.as_slice()),
-                    refs = ?spec.relations.iter().filter_map(|(_, r)| r.and_then(|j| estimates[j].as_ref())).map(|e| (e.aabb.min.as_slice().to_vec(), e.aabb.max.as_slice().to_vec(), e.truncated)).collect::<Vec<_>>(),
-                    "candidate"
-                );
+                tracing::trace!(phrase = %spec.phrase, k, sem, rel, geo, temp, total = s, "candidate");
                 // the relations say which instance the entity is; once it is
                 // tracked, a candidate well inside the track's gate is it
                 // (the reference may be badly seen from here: the desk under

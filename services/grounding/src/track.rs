@@ -5,7 +5,7 @@
 //! place), persistence through occlusion with growing uncertainty and a
 //! `stale_for` count, and re-identification of retired tracks.
 
-use nalgebra::{Isometry3, Matrix3, Vector3};
+use nalgebra::{Isometry3, Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::lift::Lifted;
@@ -169,40 +169,26 @@ impl Track {
         };
         let d2 = self.mahalanobis2(&m.lifted, stamp_nanos, p);
         let cut = m.lifted.truncated && !self.extents_truncated;
-        let touches = || {
-            let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
-            cybo_geom::gap_distance(&b, &m.lifted.aabb) <= p.jump_agree_m
-        };
-        if m.lifted.truncated && self.extents_truncated && (d2 <= p.gate_chi2 || touches()) {
-            // Seen in part again (furniture wider than the view, say): each
-            // view bounds the entity from below, so the box grows to the
-            // union of what has been seen, in world axes.
-            let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
-            let seen = m.lifted.aabb;
-            let u = cybo_geom::Aabb::new(b.min.inf(&seen.min), b.max.sup(&seen.max));
-            self.x = u.center();
-            self.half_extents = u.half_extents();
-            self.last = m;
-            self.last.lifted.obb.rotation = nalgebra::UnitQuaternion::identity();
-            self.stale_for = 0;
-            self.inconsistent = false;
-            self.pending = None;
-            self.hits += 1;
-            return UpdateOutcome::Accepted;
-        }
-        if cut && (d2 <= p.gate_chi2 || touches()) {
-            // A view cut by the image border shows part of a box already
-            // seen whole: its centroid is biased towards the image centre, so
-            // it is not filtered in; the known box moves just enough to
-            // contain what is seen (a partial view bounds the entity).
-            self.contain(&m.lifted.aabb);
-            let rotation = self.last.lifted.obb.rotation;
-            self.last = m;
-            self.last.lifted.obb.rotation = rotation;
-            self.stale_for = 0;
-            self.inconsistent = false;
-            self.pending = None;
-            self.hits += 1;
+        let near = d2 <= p.gate_chi2 || cybo_geom::gap_distance(&self.world_box(), &m.lifted.aabb) <= p.jump_agree_m;
+        if m.lifted.truncated && near {
+            if self.extents_truncated {
+                // Seen in part again (furniture wider than the view, say):
+                // each view bounds the entity from below, so the box grows to
+                // the union of what has been seen, in world axes.
+                let (b, seen) = (self.world_box(), m.lifted.aabb);
+                let u = cybo_geom::Aabb::new(b.min.inf(&seen.min), b.max.sup(&seen.max));
+                self.x = u.center();
+                self.half_extents = u.half_extents();
+                self.accept(m, UnitQuaternion::identity());
+            } else {
+                // A view cut by the image border shows part of a box already
+                // seen whole: its centroid is biased towards the image
+                // centre, so it is not filtered in; the known box moves just
+                // enough to contain what is seen (a partial view bounds it).
+                self.contain(&m.lifted.aabb);
+                let rotation = self.last.lifted.obb.rotation;
+                self.accept(m, rotation);
+            }
             return UpdateOutcome::Accepted;
         }
         if d2 <= p.gate_chi2 {
@@ -215,25 +201,16 @@ impl Track {
             self.x += k * (m.lifted.centroid - self.x);
             self.p = (Matrix3::identity() - k) * self.p;
             self.p = (self.p + self.p.transpose()) * 0.5;
-            // a view cut by the image border sees part of the entity: it
-            // only refines extents that were themselves cut; the first whole
-            // view replaces them
-            match (self.extents_truncated, m.lifted.truncated) {
-                (true, false) => {
-                    self.half_extents = m.lifted.obb.half_extents;
-                    self.extents_truncated = false;
-                }
-                (false, true) => {}
-                _ => {
-                    let a = p.extent_alpha.clamp(0.0, 1.0);
-                    self.half_extents = self.half_extents * (1.0 - a) + m.lifted.obb.half_extents * a;
-                }
+            // a whole view: it replaces extents that came from cut views only
+            if self.extents_truncated {
+                self.half_extents = m.lifted.obb.half_extents;
+                self.extents_truncated = false;
+            } else {
+                let a = p.extent_alpha.clamp(0.0, 1.0);
+                self.half_extents = self.half_extents * (1.0 - a) + m.lifted.obb.half_extents * a;
             }
-            self.last = m;
-            self.stale_for = 0;
-            self.inconsistent = false;
-            self.pending = None;
-            self.hits += 1;
+            let rotation = m.lifted.obb.rotation;
+            self.accept(m, rotation);
             return UpdateOutcome::Accepted;
         }
         let z = m.lifted.centroid;
@@ -259,12 +236,28 @@ impl Track {
         UpdateOutcome::Rejected
     }
 
+    /// `m` is the last accepted measurement, its box at `rotation`.
+    fn accept(&mut self, m: Measurement, rotation: UnitQuaternion<f64>) {
+        self.last = m;
+        self.last.lifted.obb.rotation = rotation;
+        self.stale_for = 0;
+        self.inconsistent = false;
+        self.pending = None;
+        self.hits += 1;
+    }
+
+    /// The track's box in world axes (centre `x`, `half_extents` at the last
+    /// measurement's rotation).
+    pub fn world_box(&self) -> cybo_geom::Aabb {
+        cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb()
+    }
+
     /// Moves the box (centre `x`, `half_extents` at the last rotation) the
     /// least distance, axis by axis in the world, so that it contains
     /// `seen`; along an axis where `seen` is the longer, the box is centred
     /// on it.
     pub fn contain(&mut self, seen: &cybo_geom::Aabb) {
-        let b = cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb();
+        let b = self.world_box();
         for i in 0..3 {
             let (lo, hi) = (b.min[i], b.max[i]);
             let (slo, shi) = (seen.min[i], seen.max[i]);

@@ -498,7 +498,7 @@ impl Evaluator {
         // satisfied: HOLDING was verified while carrying and no longer holds
         // once the object is put down; REACHABLE holds only after the
         // primitive's own approach.
-        let mut held = history.state.pre_held.clone();
+        let mut held = std::mem::take(&mut history.state.pre_held);
         held.resize(predicates.len(), false);
         for (h, r) in held.iter_mut().zip(&predicates) {
             *h |= cfg.latch_ready && r.kind == ConditionKind::Precondition && r.satisfied;

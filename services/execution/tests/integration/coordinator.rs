@@ -22,17 +22,7 @@ fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
     let info = ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
     assert!(info.approach);
     for _ in 0..1500 {
-        let world = sim.world();
-        let out = ex
-            .step(StepInput {
-                state: &sim.state,
-                world: &world,
-                target: Some(&t),
-                destination: None,
-                feedback: Feedback::nominal(),
-            })
-            .unwrap();
-        sim.apply(&out, 0.1);
+        let out = walk_tick(&mut ex, &mut sim, Some(&t));
         match out.status {
             ExecStatus::Running => continue,
             // looked again from 1 m: still no stance, and it says so
@@ -46,6 +36,16 @@ fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
         }
     }
     panic!("did not arrive: {:?}", sim.state.pose2());
+}
+
+/// One nominal tick of a walk, applied to the body.
+fn walk_tick(ex: &mut Executor, sim: &mut KinSim, target: Option<&TargetHandle>) -> TickOutput {
+    let world = sim.world();
+    let out = ex
+        .step(StepInput { state: &sim.state, world: &world, target, destination: None, feedback: Feedback::nominal() })
+        .unwrap();
+    sim.apply(&out, 0.1);
+    out
 }
 
 /// A LOCOMOTION subtask to the target's stance.
@@ -252,17 +252,7 @@ fn locomotion_subtask_walks_to_the_stance_around_the_table() {
     ex.begin(&sub, Some(&t), None, &sim.world(), &sim.state).unwrap();
     let tb = table();
     for _ in 0..1500 {
-        let world = sim.world();
-        let out = ex
-            .step(StepInput {
-                state: &sim.state,
-                world: &world,
-                target: None,
-                destination: None,
-                feedback: Feedback::nominal(),
-            })
-            .unwrap();
-        sim.apply(&out, 0.1);
+        let out = walk_tick(&mut ex, &mut sim, None);
         let p = sim.state.pose2();
         assert!(tb.footprint_distance([p.x, p.y]) > 0.15, "{p:?}");
         if out.status == ExecStatus::Succeeded {
