@@ -55,5 +55,46 @@ fn main() -> anyhow::Result<()> {
             Err(e) => println!("{:10} {e}", t.id),
         }
     }
+    // The same frame through the noisy simulated segmenter, at a few stamps
+    // (each stamp draws its own mask noise).
+    let ids = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.ids.clone() };
+    let labels: Vec<cybo_grounding::frame::Label> = obs
+        .labels
+        .iter()
+        .map(|l| cybo_grounding::frame::Label {
+            id: l.instance,
+            category: l.category.clone(),
+            phrases: l.phrases.clone(),
+        })
+        .collect();
+    let seg = cybo_grounding::segment::SimSegmenter::new(cybo_grounding::segment::SimNoise::default(), 0.3);
+    for l in &labels {
+        let Some(phrase) = l.phrases.first() else { continue };
+        for stamp in 0..4i64 {
+            let phrases = [phrase.clone()];
+            let input = cybo_grounding::segment::SegmentInput {
+                size: (ids.width, ids.height),
+                image: None,
+                phrases: &phrases,
+                score_threshold: 0.0,
+                instance_ids: Some(&ids),
+                labels: &labels,
+                stamp_nanos: stamp * 100_000_000,
+                depth: Some(&depth),
+            };
+            for c in seg.segment_sync(&input)?.remove(0).candidates {
+                match lift(&depth, &rays, &obs.camera.pose, &c.mask, c.score, &p, &mut s) {
+                    Ok(l) => println!(
+                        "{:10} noisy {} n {} cut {}",
+                        phrase,
+                        boxed(l.centroid.as_slice(), &l.aabb),
+                        l.support_points,
+                        l.truncated
+                    ),
+                    Err(e) => println!("{phrase:10} noisy {e}"),
+                }
+            }
+        }
+    }
     Ok(())
 }

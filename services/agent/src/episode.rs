@@ -173,6 +173,11 @@ pub struct EpisodeOptions {
     pub survey_yaws: Vec<f64>,
     /// Ticks spent looking for a subtask's target before it counts as not visible.
     pub acquire_ticks: u32,
+    /// A MANIPULATION subtask whose success conditions hold while its
+    /// primitive is still moving is let finish the motion for at most this
+    /// many ticks (a pick is done at 5 cm; its lift goes on to carrying
+    /// height, which clears what stands beside it).
+    pub settle_ticks: u32,
     /// Continue an interrupted task instead of planning afresh.
     pub resume: Option<Resume>,
 }
@@ -205,6 +210,7 @@ impl Default for EpisodeOptions {
             survey_frames: 3,
             survey_yaws: vec![0.6, -0.6],
             acquire_ticks: 20,
+            settle_ticks: 20,
             resume: None,
         }
     }
@@ -617,27 +623,25 @@ impl Episode<'_> {
 
         let mut obs = self.observe().await?;
         let mut g = self.ground(&mut obs, &queries).await?;
-        // A subtask with a target needs it grounded before execution can
-        // begin: look for it (head sweep, holding still) for a while.
+        // A subtask with a target needs it (and its destination, if any)
+        // grounded before execution can begin: look for them (head sweep,
+        // holding still) for a while.
         let needs_handle = st.kind != SubtaskType::Perception;
         let mut looked = 0usize;
-        while needs_handle && g.target.is_none() {
+        while needs_handle && let Some((path, missing, missing_ref)) = ungrounded(st, &g) {
             let pitches = &self.opts.survey_pitches;
             if looked >= self.opts.acquire_ticks as usize || pitches.is_empty() {
                 self.report.recoveries += 1;
                 let v = pb::Verdict {
                     subtask_id: st.subtask_id,
                     status: pb::SubtaskStatus::Blocked as i32,
-                    reason: format!("the target {:?} is not in view", st.target.phrase),
+                    reason: format!("{missing:?} is not in view"),
                     predicates: vec![pb::PredicateResult {
-                        path: "target".to_owned(),
+                        path: path.to_owned(),
                         kind: pb::ConditionKind::Precondition as i32,
                         predicate: Some(pb::Predicate {
                             key: "VISIBLE".to_owned(),
-                            args: vec![pb::PredicateArg {
-                                role: "object".to_owned(),
-                                r#ref: st.target.r#ref.clone().unwrap_or_default(),
-                            }],
+                            args: vec![pb::PredicateArg { role: "object".to_owned(), r#ref: missing_ref }],
                             op: pb::Op::Eq as i32,
                             value: Some(pb::PredicateValue { kind: Some(pb::predicate_value::Kind::BoolValue(true)) }),
                             stable_frames: 1,
@@ -675,6 +679,8 @@ impl Episode<'_> {
         let mut last_failing: Vec<String> = Vec::new();
         let mut first = true;
         let mut last_phase = String::new();
+        let mut primitive_done = false;
+        let mut settling = 0u32;
         loop {
             if self.cancel.cancelled() {
                 return Ok(SubtaskEnd::Cancelled);
@@ -719,7 +725,14 @@ impl Episode<'_> {
                 }
                 self.report.last_verdict = Some(v.clone());
                 match status {
-                    pb::SubtaskStatus::Done => return Ok(SubtaskEnd::Done),
+                    pb::SubtaskStatus::Done
+                        if st.kind != SubtaskType::Manipulation
+                            || primitive_done
+                            || settling >= self.opts.settle_ticks =>
+                    {
+                        return Ok(SubtaskEnd::Done);
+                    }
+                    pb::SubtaskStatus::Done => settling += 1,
                     pb::SubtaskStatus::Failed => {
                         let fb = resp.feedback.unwrap_or_else(|| feedback_from(&wire, &v));
                         return Ok(SubtaskEnd::Failed(Box::new(fb)));
@@ -771,6 +784,7 @@ impl Episode<'_> {
                 .await
                 .map_err(upstream("execution", "Step"))?
                 .into_inner();
+            primitive_done |= step.primitive_complete;
             if step.phase != last_phase {
                 let msg = format!("execution: {} ({})", step.phase, step.detail);
                 self.emit(pb::TaskEventKind::Log, msg, |_| {});
@@ -1067,6 +1081,27 @@ pub async fn run_episode(
     let outcome = ep.report.outcome.clone();
     ep.emit(pb::TaskEventKind::State, outcome, |e| e.state = state as i32);
     Ok(ep.report)
+}
+
+/// What a subtask needs grounded before it can begin and is not: the target
+/// (no handle), else the destination of a PLACE or HANDOVER (not in the
+/// workspace state), as (field, phrase, ref).
+fn ungrounded(st: &Subtask, g: &pb::GroundResponse) -> Option<(&'static str, String, String)> {
+    if g.target.is_none() {
+        return Some(("target", st.target.phrase.clone(), st.target.r#ref.clone().unwrap_or_default()));
+    }
+    let puts = matches!(st.manipulation.action, Some(cybo_model::Action::Place | cybo_model::Action::Handover));
+    if st.kind != SubtaskType::Manipulation || !puts {
+        return None;
+    }
+    let d = st.destination.as_ref()?;
+    let found = g.workspace.as_ref().is_some_and(|ws| {
+        ws.objects.iter().any(|o| match &d.r#ref {
+            Some(r) => &o.r#ref == r,
+            None => o.phrase.eq_ignore_ascii_case(&d.phrase),
+        })
+    });
+    (!found).then(|| ("destination", d.phrase.clone(), d.r#ref.clone().unwrap_or_default()))
 }
 
 /// The entity queries E_i of a subtask (§III-B): target, destination,

@@ -67,6 +67,40 @@ struct State {
     scene: String,
     /// Real time: the latest command and when it arrived.
     latest: Option<(BodyCommand, Instant)>,
+    /// Where each entity was when last reported moving (debug log only).
+    seen_at: Vec<nalgebra::Vector3<f64>>,
+}
+
+/// A free entity that moves this far (m) from where it was last reported is
+/// logged at debug level: what a carried object or an arm knocks over.
+const MOVED_LOG_M: f64 = 0.02;
+
+/// Debug log of entities that moved since they were last reported.
+fn log_moved(sim: &Sim, seen_at: &mut Vec<nalgebra::Vector3<f64>>) {
+    if !tracing::enabled!(tracing::Level::DEBUG) {
+        return;
+    }
+    let truth = sim.ground_truth();
+    if seen_at.len() != truth.len() {
+        *seen_at = truth.iter().map(|e| e.pose.translation.vector).collect();
+        return;
+    }
+    for (e, at) in truth.iter().zip(seen_at.iter_mut()) {
+        let now = e.pose.translation.vector;
+        if (now - *at).norm() < MOVED_LOG_M {
+            continue;
+        }
+        *at = now;
+        let up = e.pose.rotation * nalgebra::Vector3::z();
+        tracing::debug!(
+            entity = %e.id,
+            at = ?[now.x, now.y, now.z],
+            tilt_deg = up.z.clamp(-1.0, 1.0).acos().to_degrees(),
+            held = e.holder.is_some(),
+            t = sim.time(),
+            "entity moved"
+        );
+    }
 }
 
 /// The simulated body behind the bridge.
@@ -78,7 +112,10 @@ pub struct SimBackend {
 
 impl SimBackend {
     pub fn new(settings: SimSettings) -> Self {
-        SimBackend { state: Arc::new(Mutex::new(State { sim: None, scene: String::new(), latest: None })), settings }
+        SimBackend {
+            state: Arc::new(Mutex::new(State { sim: None, scene: String::new(), latest: None, seen_at: Vec::new() })),
+            settings,
+        }
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -108,6 +145,7 @@ impl SimBackend {
         st.scene = spec.scene.name.clone();
         st.sim = Some(sim);
         st.latest = None;
+        st.seen_at.clear();
         tracing::info!(scene = %st.scene, seed = req.seed, "sim reset");
         Ok(resp)
     }
@@ -141,7 +179,8 @@ impl SimBackend {
         if !(req.dt.is_finite() && req.dt > 0.0 && req.dt <= MAX_STEP_SEC) {
             return Err(invalid("dt", format!("must be within (0, {MAX_STEP_SEC}] s, got {}", req.dt)));
         }
-        let sim = st.sim.as_mut().ok_or(SimBackendError::NotReset)?;
+        let State { sim, seen_at, .. } = &mut *st;
+        let sim = sim.as_mut().ok_or(SimBackendError::NotReset)?;
         let mut events = Vec::new();
         let mut t = 0.0;
         let n = segments.len();
@@ -161,6 +200,7 @@ impl SimBackend {
             sim.step(&BodyCommand::stand(), req.dt - t).map_err(SimBackendError::Sim)?;
             events.extend(sim.events().iter().map(event_to_pb));
         }
+        log_moved(sim, seen_at);
         if sim.is_estopped() {
             events.push(pb::BodyEvent {
                 kind: pb::BodyEventKind::Estop as i32,

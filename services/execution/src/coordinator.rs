@@ -32,7 +32,7 @@ use crate::types::{
     Action, ArmCommand, ArmRequest, BaseCommand, Feedback, HandCommand, Obstacle, RobotState, SetPoint, Subtask,
     SubtaskKind, TargetHandle, Telemetry, VerdictStatus, Workspace,
 };
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Executor parameters.
@@ -247,6 +247,11 @@ struct Active {
     mode: Mode,
     arms: Vec<ArmRun>,
     stages: Vec<Stage>,
+    /// Whether the arm held the object when the stages were built (their
+    /// shape depends on it).
+    staged_holding: bool,
+    /// The stage whose goal was last built from the latest grounding.
+    refreshed: Option<usize>,
     stage: usize,
     stage_started: f64,
     best_error: f64,
@@ -265,6 +270,12 @@ pub struct Executor {
     arms: [Box<dyn ArmKinematics>; 2],
     mpc: [UpperBodyMpc; 2],
     active: Option<Active>,
+    /// Per hand, while it holds something: the grasp frame's orientation
+    /// when it closed, with the pelvis heading taken out. Carrying stages
+    /// track it (heading re-applied), so a bottle lifted and carried stays
+    /// as upright as it was grasped instead of tilting with a
+    /// position-only arm (22° was seen, enough to sweep a basket's rim).
+    carry_orientation: [Option<UnitQuaternion<f64>>; 2],
 }
 
 fn side_index(s: Side) -> usize {
@@ -288,7 +299,7 @@ impl Executor {
         }
         let mpc =
             [UpperBodyMpc::new(left.as_ref(), cfg.mpc.clone())?, UpperBodyMpc::new(right.as_ref(), cfg.mpc.clone())?];
-        Ok(Self { cfg, arms: [left, right], mpc, active: None })
+        Ok(Self { cfg, arms: [left, right], mpc, active: None, carry_orientation: [None, None] })
     }
 
     /// The configuration.
@@ -346,6 +357,8 @@ impl Executor {
             mode: Mode::Manipulate,
             arms: Vec::new(),
             stages: Vec::new(),
+            staged_holding: false,
+            refreshed: None,
             stage: 0,
             stage_started: state.stamp,
             best_error: f64::INFINITY,
@@ -437,6 +450,7 @@ impl Executor {
                     holding: scene_holding,
                 };
                 active.stages = stages(m.action, &scene).ok_or_else(|| ExecError::invalid("destination", "missing"))?;
+                active.staged_holding = scene_holding;
                 // reposition first when the first goal is out of reach
                 let first = first_reach_point(m.action, &scene);
                 let lean = sides.len() == 1;
@@ -512,7 +526,15 @@ impl Executor {
             a.mode = Mode::Finished(ExecStatus::Failed(Reason::Timeout));
             return Ok(self.hold(state, &sides, Phase::Done, action, ExecStatus::Failed(Reason::Timeout)));
         }
+        // Done by geometry while only a finishing motion is left (the lift
+        // to carrying height, the retreat from a put-down object): finish it
+        let finishing = matches!(a.mode, Mode::Manipulate)
+            && a.stages.get(a.stage..).is_some_and(|rest| {
+                !rest.is_empty()
+                    && rest.iter().all(|s| matches!(s.phase, Phase::Lift | Phase::Retreat | Phase::Retract))
+            });
         match fb.status {
+            VerdictStatus::Done if finishing => {}
             VerdictStatus::Done => {
                 a.mode = Mode::Finished(ExecStatus::Succeeded);
                 let mut out = self.hold(state, &sides, Phase::Done, action, ExecStatus::Succeeded);
@@ -601,11 +623,46 @@ impl Executor {
         self.manipulate(a, input)
     }
 
+    /// The grasp frame's world orientation of `side`'s hand with the pelvis
+    /// heading removed.
+    fn hand_heading_free(&self, side: Side, state: &RobotState) -> UnitQuaternion<f64> {
+        let arm = self.arms[side_index(side)].as_ref();
+        let q: Vec<f64> = arm.joint_indices().iter().map(|&j| state.q[j]).collect();
+        let world = state.pelvis().rotation * arm.base_correction(&state.q).rotation * arm.fk(&q).rotation;
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -state.pose2().yaw) * world
+    }
+
+    /// Rebuilds the goal of the stage that starts now from the latest
+    /// grounding and the pelvis where it stands now: the destination may
+    /// have been re-measured (or nudged) since `begin`, and the approach walk
+    /// has moved the pelvis the place point is chosen from.
+    fn refresh_stage(&self, a: &mut Active, input: &StepInput<'_>) {
+        a.refreshed = Some(a.stage);
+        let (Some(m), Some(t)) = (a.subtask.manipulation, a.target.as_ref()) else { return };
+        let scene = Scene {
+            target: t,
+            destination: a.destination.as_ref(),
+            support_top: support_top(input.world, t),
+            pelvis: Vector3::from(input.state.base_position),
+            holding: a.staged_holding,
+        };
+        if let Some(fresh) = stages(m.action, &scene)
+            && fresh.len() == a.stages.len()
+            && let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage))
+            && new.phase == old.phase
+        {
+            old.goal = new.goal;
+        }
+    }
+
     fn manipulate(&mut self, a: &mut Active, input: StepInput<'_>) -> Result<TickOutput> {
         let state = input.state;
         let action = a.subtask.manipulation.map(|m| m.action);
         let use_mpc = a.subtask.manipulation.is_some_and(|m| m.use_upper_body_mpc);
         let sides: Vec<Side> = a.arms.iter().map(|r| r.side).collect();
+        if a.refreshed != Some(a.stage) {
+            self.refresh_stage(a, &input);
+        }
         let Some(stage) = a.stages.get(a.stage).copied() else {
             a.mode = Mode::Finished(ExecStatus::Succeeded);
             let mut out = self.hold(state, &sides, Phase::Done, action, ExecStatus::Succeeded);
@@ -637,7 +694,7 @@ impl Executor {
             match stage.goal {
                 Goal::HandTo { position, .. } => a.lean = self.lean_for(arm, state, &position),
                 Goal::Rest => a.lean = 0.0,
-                Goal::Raise { .. } | Goal::Hand { .. } | Goal::WaitTake => {}
+                Goal::Raise { .. } | Goal::RaiseTo { .. } | Goal::Hand { .. } | Goal::WaitTake => {}
             }
         }
         let lean_now = lean_joint.and_then(|j| state.q.get(j).copied()).unwrap_or(0.0);
@@ -685,6 +742,10 @@ impl Executor {
                     goal_world = Some(origin + Vector3::z() * dz);
                     tol = tolerance;
                 }
+                Goal::RaiseTo { z, tolerance } => {
+                    goal_world = Some(Vector3::new(origin.x, origin.y, z.max(origin.z)));
+                    tol = tolerance;
+                }
                 Goal::Rest => {
                     goal_world = None;
                     rest = true;
@@ -694,7 +755,15 @@ impl Executor {
             let (points, err) = if let Some(gw) = goal_world {
                 let goal_p = base.inverse_transform_point(&Point3::from(state.world_to_pelvis(&gw))).coords;
                 let hs: Vec<HalfSpace> = hs_world.iter().map(|h| h.to_chain(state, &base)).collect();
-                let t = MpcTarget { position: goal_p, orientation: None };
+                // carrying: keep the grasp's orientation (heading follows the pelvis)
+                let orientation = match (a.holding, self.carry_orientation[i]) {
+                    (true, Some(r)) => {
+                        let heading = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), state.pose2().yaw);
+                        Some((state.pelvis().rotation * base.rotation).inverse() * heading * r)
+                    }
+                    _ => None,
+                };
+                let t = MpcTarget { position: goal_p, orientation };
                 let (positions, velocities) = if use_mpc {
                     let sol = self.mpc[i].solve(arm, &q, &run.u_prev, &t, &hs)?;
                     solve_time += sol.solve_time;
@@ -744,7 +813,7 @@ impl Executor {
                 Some(state.pelvis_to_world(&(next_base * Point3::from(arm.fk(&next_q).translation.vector)).coords));
             worst_err = worst_err.max(err);
             let done = match stage.goal {
-                Goal::HandTo { .. } | Goal::Raise { .. } => err <= tol,
+                Goal::HandTo { .. } | Goal::Raise { .. } | Goal::RaiseTo { .. } => err <= tol,
                 Goal::Rest => err <= 0.05,
                 Goal::Hand { duration, closure } => {
                     let reported = state.hand(run.side).closure;
@@ -782,7 +851,7 @@ impl Executor {
             return Ok(held);
         }
         // progress bookkeeping for stall detection on hand goals
-        let moving_goal = matches!(stage.goal, Goal::HandTo { .. } | Goal::Raise { .. });
+        let moving_goal = matches!(stage.goal, Goal::HandTo { .. } | Goal::Raise { .. } | Goal::RaiseTo { .. });
         if worst_err < a.best_error - 0.002 {
             a.best_error = worst_err;
             a.best_at = state.stamp;
@@ -796,10 +865,18 @@ impl Executor {
                     return Ok(out);
                 }
                 a.holding = true;
+                for r in &a.arms {
+                    let i = side_index(r.side);
+                    self.carry_orientation[i] = Some(self.hand_heading_free(r.side, state));
+                }
             }
             if stage.phase == Phase::Release {
                 a.holding = false;
+                for r in &a.arms {
+                    self.carry_orientation[side_index(r.side)] = None;
+                }
             }
+            tracing::debug!(phase = ?stage.phase, error = worst_err, took = state.stamp - a.stage_started, "stage done");
             a.stage += 1;
             a.stage_started = state.stamp;
             a.best_error = f64::INFINITY;

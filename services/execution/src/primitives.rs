@@ -10,8 +10,8 @@
 //! |---|---|
 //! | REACH | reach |
 //! | GRASP | open, pre-grasp (10 cm back, 5 cm up), approach, close |
-//! | LIFT | lift 12 cm |
-//! | PLACE | (grasp + lift when not holding), over the destination, lower to contact height, open, retreat |
+//! | LIFT | lift 18 cm |
+//! | PLACE | (grasp + lift when not holding), straight up until the object clears the destination's top by 5 cm, over the destination, lower to contact height, open, retreat |
 //! | RELEASE | open, retreat |
 //! | HANDOVER | (grasp + lift when not holding), present to the person's hand (the destination), wait for the take, open, retract |
 //! | RETRACT | rest posture |
@@ -45,6 +45,9 @@ pub enum Phase {
     Close,
     /// Raising the object.
     Lift,
+    /// Raising the held object straight up until it clears the
+    /// destination's top, before moving over it.
+    Clear,
     /// Hand over the destination.
     OverDestination,
     /// Lowering to contact height.
@@ -77,6 +80,14 @@ pub enum Goal {
     Raise {
         /// m.
         dz: f64,
+        /// m.
+        tolerance: f64,
+    },
+    /// Grasp frame straight up (or staying where it is) to at least world
+    /// height `z`, above where it was when the stage began.
+    RaiseTo {
+        /// m.
+        z: f64,
         /// m.
         tolerance: f64,
     },
@@ -123,6 +134,10 @@ pub struct Scene<'a> {
 /// basket, bowl, plate): PLACE lowers the object to its floor. Simplification:
 /// a closed box that low would be pressed on, not into.
 pub const LOW_DESTINATION_M: f64 = 0.25;
+/// How high LIFT raises an object, m: a carried object's bottom must clear
+/// what stands beside it on the table while the base walks (at 12 cm a
+/// bottle swept a basket's rim and pushed the basket 5 cm).
+pub const LIFT_M: f64 = 0.18;
 /// Floor thickness assumed for a receptacle, m.
 pub const CONTAINER_FLOOR_M: f64 = 0.015;
 
@@ -160,7 +175,7 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
         });
         v.push(Stage { phase: Phase::Close, goal: Goal::Hand { closure: 1.0, duration: 0.5 }, closure: 1.0 });
     };
-    let lift = Stage { phase: Phase::Lift, goal: Goal::Raise { dz: 0.12, tolerance: 0.025 }, closure: 1.0 };
+    let lift = Stage { phase: Phase::Lift, goal: Goal::Raise { dz: LIFT_M, tolerance: 0.025 }, closure: 1.0 };
     let mut v = Vec::new();
     match action {
         Action::Reach => {
@@ -197,6 +212,10 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
             };
             let contact = Vector3::new(x, y, rest + above_bottom + 0.01);
             let over = (contact.z + 0.10).max(top + above_bottom + 0.05);
+            // up first: a straight line from the lift to over the
+            // destination sweeps the object's bottom through the rim of a
+            // basket as tall as the lift (a basket was flung off the table)
+            v.push(Stage { phase: Phase::Clear, goal: Goal::RaiseTo { z: over, tolerance: 0.03 }, closure: 1.0 });
             v.push(Stage {
                 phase: Phase::OverDestination,
                 goal: Goal::HandTo { position: Vector3::new(x, y, over), tolerance: 0.03 },
@@ -313,7 +332,7 @@ mod tests {
         );
         assert_eq!(
             phases(Action::Place)[4..],
-            [Phase::Lift, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat]
+            [Phase::Lift, Phase::Clear, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat]
         );
         assert_eq!(phases(Action::Handover)[5..], [Phase::Present, Phase::WaitTake, Phase::Release, Phase::Retract]);
         assert_eq!(phases(Action::Reach), vec![Phase::Reach]);

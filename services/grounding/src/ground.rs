@@ -488,6 +488,14 @@ impl Grounder {
                     if outcome != UpdateOutcome::Accepted {
                         tracing::debug!(entity = %key, outcome = ?outcome, stale_for = t.stale_for, "track not updated");
                     }
+                    tracing::trace!(
+                        entity = %key,
+                        min = ?t.world_box().min.as_slice(),
+                        max = ?t.world_box().max.as_slice(),
+                        truncated = t.extents_truncated,
+                        seen_truncated = t.last.lifted.truncated,
+                        "track box"
+                    );
                     if t.stale_for > trk.max_stale_frames && t.attached.is_none() {
                         let retired = Retired {
                             key: key.clone(),

@@ -96,6 +96,13 @@ pub struct LiftParams {
     /// Extra 1-σ of a truncated measurement's centroid, m (the part out of
     /// view is unknown; half a tabletop container).
     pub truncated_sigma_m: f64,
+    /// A view is cut (as by the border) when more than this fraction of its
+    /// boundary lies against something nearer: a desk seen between the
+    /// things standing on it, a basket behind a bottle.
+    pub occluded_truncates: f64,
+    /// Something outside the mask is an occluder when it is nearer by more
+    /// than this (or 3 σ_z, whichever is more), m.
+    pub occluder_gap_m: f64,
 }
 
 impl Default for LiftParams {
@@ -124,6 +131,8 @@ impl Default for LiftParams {
             compensate_erosion: true,
             border_px: 1,
             truncated_sigma_m: 0.08,
+            occluded_truncates: 0.3,
+            occluder_gap_m: 0.03,
         }
     }
 }
@@ -162,8 +171,13 @@ pub struct Lifted {
     pub median_depth_m: f64,
     /// Measurement covariance of the centroid, world frame, m².
     pub covariance: Matrix3<f64>,
-    /// The mask touches the image border: part of the entity is out of view.
+    /// Part of the entity is hidden: the mask touches the image border, or
+    /// more than `occluded_truncates` of its boundary lies against
+    /// something nearer the camera.
     pub truncated: bool,
+    /// Fraction of the mask's boundary (on the sampling lattice) whose
+    /// outside neighbour is nearer the camera: an occluder's edge.
+    pub occluded_fraction: f64,
 }
 
 impl Lifted {
@@ -421,10 +435,12 @@ pub fn lift(
     let confidence = (score.clamp(0.0, 1.0) * valid_fraction * support).clamp(0.0, 1.0);
     let sigma_z = p.sigma_floor_m + p.depth_sigma(zf, fx);
     let sigma_lat = p.sigma_floor_m + zf / fx;
-    let truncated = mask.bbox().is_some_and(|(u0, v0, u1, v1)| {
+    let at_border = mask.bbox().is_some_and(|(u0, v0, u1, v1)| {
         let b = p.border_px;
         u0 <= b || v0 <= b || u1 + b >= depth.width || v1 + b >= depth.height
     });
+    let occluded_fraction = occluded_boundary(depth, m, stride, p, fx);
+    let truncated = at_border || occluded_fraction > p.occluded_truncates;
     let cov_meas = rm
         * Matrix3::from_diagonal(&Vector3::new(sigma_lat.powi(2), sigma_lat.powi(2), sigma_z.powi(2)))
         * rm.transpose()
@@ -444,7 +460,63 @@ pub fn lift(
         median_depth_m: zf,
         covariance: cov_meas,
         truncated,
+        occluded_fraction,
     })
+}
+
+/// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
+/// valid depth) that have something nearer the camera just outside: the
+/// pixel `erode_px + 3 + stride` beyond the cell, toward the outside, is
+/// nearer by more than `max(occluder_gap_m, 3σ_z)`. Holes count like the
+/// outline (a desk's boundary around the cup standing on it).
+fn occluded_boundary(depth: &U16Image, m: &Mask, stride: usize, p: &LiftParams, fx: f64) -> f64 {
+    let (u0, v0, bw, bh, bits) = m.raw();
+    let (bw, bh) = (bw as usize, bh as usize);
+    let (gw, gh) = (bw.div_ceil(stride), bh.div_ceil(stride));
+    let inside = |gx: i64, gy: i64| {
+        gx >= 0 && gy >= 0 && (gx as usize) < gw && (gy as usize) < gh && {
+            bits[gy as usize * stride * bw + gx as usize * stride] != 0
+        }
+    };
+    let (w, h) = (depth.width as i64, depth.height as i64);
+    let reach = (p.erode_px as usize + 3 + stride) as i64;
+    let (mut boundary, mut occluded) = (0usize, 0usize);
+    for gy in 0..gh as i64 {
+        for gx in 0..gw as i64 {
+            if !inside(gx, gy) {
+                continue;
+            }
+            let (u, v) = (i64::from(u0) + gx * stride as i64, i64::from(v0) + gy * stride as i64);
+            let d = depth.data[(v * w + u) as usize];
+            if d == 0 {
+                continue;
+            }
+            let mut edge = false;
+            let mut hidden = false;
+            for (dx, dy) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+                if inside(gx + dx, gy + dy) {
+                    continue;
+                }
+                edge = true;
+                let (nu, nv) = (u + dx * reach, v + dy * reach);
+                if nu < 0 || nv < 0 || nu >= w || nv >= h {
+                    continue;
+                }
+                let dn = depth.data[(nv * w + nu) as usize];
+                if dn == 0 {
+                    continue;
+                }
+                let z = f64::from(d) * 0.001;
+                let gap = p.occluder_gap_m.max(3.0 * p.depth_sigma(z, fx));
+                if f64::from(dn) * 0.001 < z - gap {
+                    hidden = true;
+                }
+            }
+            boundary += usize::from(edge);
+            occluded += usize::from(edge && hidden);
+        }
+    }
+    if boundary == 0 { 0.0 } else { occluded as f64 / boundary as f64 }
 }
 
 /// How the box bounds are taken from the inlier projections.

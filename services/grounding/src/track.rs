@@ -109,6 +109,14 @@ pub struct Track {
     pub attached: Option<(usize, Vector3<f64>)>,
 }
 
+/// A whole view replaces the extents of cut views when it spans at least
+/// this share of their union along every world axis.
+const CUT_VIEW_SLACK: f64 = 0.8;
+
+/// A view spanning less than this share of a box seen whole, along some
+/// world axis, shows a part of it.
+const PART_VIEW_SHARE: f64 = 0.5;
+
 /// What an update did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum UpdateOutcome {
@@ -123,13 +131,22 @@ pub enum UpdateOutcome {
 }
 
 impl Track {
-    /// A new track at a measurement.
-    pub fn new(id: u64, m: Measurement, stamp_nanos: i64) -> Self {
+    /// A new track at a measurement. A cut view's box is kept in world axes:
+    /// the yaw of a partial cloud is not the entity's, and the bounding box of
+    /// a wrongly turned box overstates what was seen (a desk's cut view at a
+    /// 0.2 rad yaw reached 12 cm in front of the desk).
+    pub fn new(id: u64, mut m: Measurement, stamp_nanos: i64) -> Self {
+        let (x, half_extents) = if m.lifted.truncated {
+            m.lifted.obb.rotation = UnitQuaternion::identity();
+            (m.lifted.aabb.center(), m.lifted.aabb.half_extents())
+        } else {
+            (m.lifted.centroid, m.lifted.obb.half_extents)
+        };
         Self {
             id,
-            x: m.lifted.centroid,
+            x,
             p: m.lifted.covariance,
-            half_extents: m.lifted.obb.half_extents,
+            half_extents,
             extents_truncated: m.lifted.truncated,
             last: m,
             stale_for: 0,
@@ -170,7 +187,10 @@ impl Track {
         let d2 = self.mahalanobis2(&m.lifted, stamp_nanos, p);
         let cut = m.lifted.truncated && !self.extents_truncated;
         let near = d2 <= p.gate_chi2 || cybo_geom::gap_distance(&self.world_box(), &m.lifted.aabb) <= p.jump_agree_m;
-        if m.lifted.truncated && near {
+        // a view much smaller than the box is a part of it, cut by something
+        // the lift could not tell (a desk seen between the things on it)
+        let partial = m.lifted.truncated || !self.covers(&m.lifted);
+        if partial && near {
             if self.extents_truncated {
                 // Seen in part again (furniture wider than the view, say):
                 // each view bounds the entity from below, so the box grows to
@@ -234,6 +254,15 @@ impl Track {
         self.miss(p);
         self.inconsistent = true;
         UpdateOutcome::Rejected
+    }
+
+    /// Whether view `l` spans the box along every world axis: at least
+    /// `CUT_VIEW_SLACK` of the union of cut views (which bound the entity
+    /// from below), or `PART_VIEW_SHARE` of a box seen whole.
+    fn covers(&self, l: &Lifted) -> bool {
+        let b = self.world_box();
+        let share = if self.extents_truncated { CUT_VIEW_SLACK } else { PART_VIEW_SHARE };
+        (0..3).all(|i| l.aabb.max[i] - l.aabb.min[i] >= share * (b.max[i] - b.min[i]))
     }
 
     /// `m` is the last accepted measurement, its box at `rotation`.
@@ -373,6 +402,7 @@ pub(crate) mod tests {
                 median_depth_m: 1.0,
                 covariance: Matrix3::identity() * sigma.powi(2),
                 truncated,
+                occluded_fraction: 0.0,
             },
             origin: MaskOrigin::default(),
             colour: None,
@@ -401,6 +431,23 @@ pub(crate) mod tests {
         assert_eq!(t.step(Some(cut), 200_000_000, &p), UpdateOutcome::Accepted);
         assert!((t.half_extents - Vector3::new(0.13, 0.11, 0.06)).norm() < 1e-12, "{:?}", t.half_extents);
         assert!((t.x - before - Vector3::new(0.0, -0.02, 0.0)).norm() < 1e-9, "{:?} vs {before:?}", t.x);
+    }
+
+    #[test]
+    fn a_cut_first_view_keeps_its_world_box_and_a_smaller_whole_view_does_not_shrink_it() {
+        let p = TrackingParams::default();
+        // a desk's cut view whose partial cloud got a 0.2 rad yaw
+        let mut m = measurement([0.58, 0.0, 0.72], [0.29, 0.52, 0.03], true);
+        m.lifted.obb.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.2);
+        let mut t = Track::new(1, m, 0);
+        let b = t.world_box();
+        assert!((b.min - Vector3::new(0.29, -0.52, 0.69)).norm() < 1e-9, "{b:?}");
+        // a sliver of it seen between the things on it, clear of the border
+        let sliver = measurement([0.30, -0.38, 0.70], [0.01, 0.013, 0.01], false);
+        assert_eq!(t.step(Some(sliver), 100_000_000, &p), UpdateOutcome::Accepted);
+        assert!(t.extents_truncated);
+        let after = t.world_box();
+        assert!((after.min - b.min).norm() < 1e-9 && (after.max - b.max).norm() < 1e-9, "{after:?} vs {b:?}");
     }
 
     #[test]

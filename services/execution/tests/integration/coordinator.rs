@@ -169,6 +169,7 @@ fn pick_and_place_from_afar_with_the_mpc() {
         Phase::GraspApproach,
         Phase::Close,
         Phase::Lift,
+        Phase::Clear,
         Phase::OverDestination,
         Phase::Lower,
         Phase::Release,

@@ -165,3 +165,28 @@ fn a_box_cut_by_the_image_border_is_flagged_truncated_and_less_certain() {
         whole.position_sigma()
     );
 }
+
+#[test]
+fn a_box_behind_a_nearer_one_is_flagged_cut_and_one_in_the_open_is_not() {
+    let basket = Object::boxed(2, "basket", &["basket"], [185, 140, 70], [1.0, 0.0, 0.81], [0.13, 0.11, 0.06]);
+    let (open, _) = lift_object(&[raycast::table(1), basket.clone()], 2, Noise::NONE, [1.0, 0.0, 0.75]);
+    assert!(!open.truncated && open.occluded_fraction < 0.1, "{open:?}");
+    // a tall bottle between the head and the basket hides its middle and
+    // its far side's outline
+    let bottle = Object::boxed(3, "bottle", &["bottle"], [40, 110, 200], [0.8, 0.0, 0.86], [0.06, 0.06, 0.11]);
+    let (behind, _) = lift_object(&[raycast::table(1), basket, bottle], 2, Noise::NONE, [1.0, 0.0, 0.75]);
+    assert!(behind.occluded_fraction > open.occluded_fraction + 0.2, "{behind:?}");
+    assert!(behind.truncated, "{behind:?}");
+    // the bottle in front is not cut by the basket behind it
+    let (front, _) = lift_object(
+        &[
+            raycast::table(1),
+            Object::boxed(2, "basket", &["basket"], [185, 140, 70], [1.0, 0.0, 0.81], [0.13, 0.11, 0.06]),
+            Object::boxed(3, "bottle", &["bottle"], [40, 110, 200], [0.8, 0.0, 0.86], [0.06, 0.06, 0.11]),
+        ],
+        3,
+        Noise::NONE,
+        [1.0, 0.0, 0.75],
+    );
+    assert!(!front.truncated && front.occluded_fraction < 0.05, "{front:?}");
+}
