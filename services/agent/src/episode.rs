@@ -747,10 +747,22 @@ impl Episode<'_> {
                 // a desk seen whole from afar is only ever seen in part from
                 // where the robot works).
                 if v.uncertain && v.reobserve {
-                    uncertain_ticks += 1;
-                    if uncertain_ticks >= self.opts.reground_after_uncertain {
+                    // only what is in view and still uncertain is re-grounded:
+                    // a target out of view (walking around a table, say) keeps
+                    // its last estimate, which a reset would throw away
+                    let refs: Vec<String> = reground_refs(st)
+                        .into_iter()
+                        .filter(|r| {
+                            g.workspace
+                                .as_ref()
+                                .is_some_and(|ws| ws.objects.iter().any(|o| &o.r#ref == r && o.stale_for == 0))
+                        })
+                        .collect();
+                    if !refs.is_empty() {
+                        uncertain_ticks += 1;
+                    }
+                    if uncertain_ticks >= self.opts.reground_after_uncertain && !refs.is_empty() {
                         self.report.recoveries += 1;
-                        let refs = reground_refs(st);
                         self.emit(
                             pb::TaskEventKind::Recovery,
                             format!("re-ground {} after {uncertain_ticks} uncertain ticks", refs.join(", ")),

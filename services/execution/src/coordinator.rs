@@ -228,10 +228,13 @@ fn held_offset(hand_world: &Vector3<f64>, t: &TargetHandle) -> Vector3<f64> {
 enum Mode {
     /// `restance`: a walk to have a closer look at a far target; on arrival
     /// the stance is chosen again from what is seen from there.
+    /// `progress`: the least path remaining so far and when it was reached
+    /// (a walk blocked just short of its goal ends there).
     Walk {
         follower: PathFollower,
         then_manipulate: bool,
         restance: bool,
+        progress: (f64, f64),
     },
     Manipulate,
     Finished(ExecStatus),
@@ -388,10 +391,22 @@ impl Executor {
                             && l[1].abs() <= nav.lateral_offset + 0.1
                             && crate::nav::footprint_clearance(&obstacles, [here.x, here.y])
                                 >= nav.robot_radius + nav.clearance;
+                        // a target across the room is seen coarsely (its table's
+                        // box too): go and look before choosing a stance, which
+                        // may otherwise be behind the table
+                        let far = here.dist([t.centroid[0], t.centroid[1]]) > CLOSER_LOOK_ALWAYS_M;
                         let stance = if placed {
                             Some(here)
+                        } else if far {
+                            None
                         } else {
                             stance_pose([t.centroid[0], t.centroid[1]], side, here, &obstacles, nav)
+                        };
+                        let stance = match stance {
+                            None if far && closer_look(t, state, &obstacles, nav).is_none() => {
+                                stance_pose([t.centroid[0], t.centroid[1]], side, here, &obstacles, nav)
+                            }
+                            s => s,
                         };
                         match stance {
                             Some(p) => p,
@@ -563,14 +578,23 @@ impl Executor {
             a.holding = true;
         }
         // walking
-        if let Mode::Walk { follower, then_manipulate, restance } = &mut a.mode {
+        if let Mode::Walk { follower, then_manipulate, restance, progress } = &mut a.mode {
             for r in &mut a.arms {
                 r.commanded_hand = None;
                 r.lag = Vector3::zeros();
                 r.fault_ticks = 0;
             }
             let clip = a.subtask.locomotion.clip;
-            let cmd = follower.step(state.pose2(), a.holding, clip, self.cfg.tick_dt);
+            let mut cmd = follower.step(state.pose2(), a.holding, clip, self.cfg.tick_dt);
+            // blocked just short of the goal (a table's edge was seen a few
+            // centimetres too far off): this is as close as the base gets
+            if cmd.remaining < progress.0 - BLOCKED_PROGRESS_M {
+                *progress = (cmd.remaining, state.stamp);
+            } else if !cmd.arrived && cmd.remaining <= BLOCKED_SHORT_M && state.stamp - progress.1 > BLOCKED_AFTER_S {
+                tracing::debug!(remaining = cmd.remaining, "walk blocked short of its goal: arrived");
+                cmd.arrived = true;
+                cmd.velocity = BaseVelocity::default();
+            }
             let then = *then_manipulate;
             let again = *restance;
             let mut out = self.hold(state, &sides, Phase::Approach, action, ExecStatus::Running);
@@ -980,6 +1004,7 @@ impl Executor {
                     follower: PathFollower::new(path, goal.yaw, self.cfg.follower.clone(), forced),
                     then_manipulate,
                     restance: false,
+                    progress: (f64::INFINITY, state.stamp),
                 }
             }
             Err(error) => {
@@ -1174,8 +1199,18 @@ fn validate_world(world: &Workspace) -> Result<()> {
 }
 
 /// Farther than this (m, horizontally) a target with no clear stance is
-/// approached for a closer look first.
+/// approached for a closer look first (and beyond [`CLOSER_LOOK_ALWAYS_M`]
+/// any target).
 pub const CLOSER_LOOK_BEYOND_M: f64 = 1.5;
+/// A walk whose path remaining has not shrunk by this much (m) …
+const BLOCKED_PROGRESS_M: f64 = 0.01;
+/// … for this long (s) while within this distance of its goal (m) has
+/// arrived: the base is blocked there.
+const BLOCKED_AFTER_S: f64 = 1.0;
+const BLOCKED_SHORT_M: f64 = 0.3;
+
+/// Farther than this (m) every target is approached for a closer look first.
+pub const CLOSER_LOOK_ALWAYS_M: f64 = 2.5;
 /// The closer look stops this far (m) from the target, facing it.
 pub const CLOSER_LOOK_AT_M: f64 = 1.0;
 
