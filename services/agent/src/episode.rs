@@ -1391,6 +1391,49 @@ mod tests {
     }
 
     #[test]
+    fn a_place_waits_for_its_destination_and_a_walk_does_not() {
+        let target = cybo_model::Target {
+            r#ref: Some("cup_1".into()),
+            category: None,
+            attributes: vec![],
+            relations: vec![],
+            phrase: "cup".into(),
+        };
+        let mut place = Subtask {
+            subtask_id: 3,
+            kind: SubtaskType::Manipulation,
+            name: "place_cup".into(),
+            target,
+            destination: Some(cybo_model::Destination {
+                phrase: "tray".into(),
+                r#ref: Some("tray_1".into()),
+                category: None,
+            }),
+            manipulation: cybo_model::Manipulation { action: Some(cybo_model::Action::Place), ..Default::default() },
+            locomotion: Default::default(),
+            preconditions: vec![],
+            success_conditions: vec![],
+            failure_handlers: vec![],
+            timeout_sec: 30.0,
+            max_retry: 1,
+        };
+        let object = |r: &str| pb::ObjectState { r#ref: r.to_owned(), ..Default::default() };
+        let grounded = |objects: Vec<pb::ObjectState>, target: bool| pb::GroundResponse {
+            target: target.then(pb::TargetHandle::default),
+            workspace: Some(pb::WorkspaceState { objects, ..Default::default() }),
+            ..Default::default()
+        };
+        let missing = ungrounded(&place, &grounded(vec![object("cup_1")], true));
+        assert_eq!(missing, Some(("destination", "tray".to_owned(), "tray_1".to_owned())));
+        assert_eq!(ungrounded(&place, &grounded(vec![object("cup_1"), object("tray_1")], true)), None);
+        let no_target = ungrounded(&place, &grounded(vec![object("tray_1")], false));
+        assert_eq!(no_target, Some(("target", "cup".to_owned(), "cup_1".to_owned())));
+        // a walk to the tray begins without it
+        place.kind = SubtaskType::Locomotion;
+        assert_eq!(ungrounded(&place, &grounded(vec![object("cup_1")], true)), None);
+    }
+
+    #[test]
     fn the_command_digest_chains_and_is_order_sensitive() {
         let (a, b) = (command(0.1), command(0.2));
         let ab = chain_command_digest(Some(chain_command_digest(None, &a)), &b);

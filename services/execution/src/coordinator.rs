@@ -880,7 +880,15 @@ impl Executor {
             a.best_error = worst_err;
             a.best_at = state.stamp;
         }
-        if all_done {
+        // lowering stalled a few centimetres above contact (a low table at
+        // the edge of the arm's reach): let go from there
+        let low_enough = stage.phase == Phase::Lower
+            && worst_err <= LOWER_STALL_RELEASE_M
+            && state.stamp - a.best_at > self.cfg.stall_time;
+        if low_enough {
+            tracing::debug!(error = worst_err, "lowering stalled near contact: releasing from here");
+        }
+        if all_done || low_enough {
             if stage.phase == Phase::Close {
                 let missed = a.arms.iter().any(|r| state.hand(r.side).holding == Some(false));
                 if missed {
@@ -1202,6 +1210,10 @@ fn validate_world(world: &Workspace) -> Result<()> {
 /// approached for a closer look first (and beyond [`CLOSER_LOOK_ALWAYS_M`]
 /// any target).
 pub const CLOSER_LOOK_BEYOND_M: f64 = 1.5;
+/// A PLACE whose lowering stalls within this distance (m) of its contact
+/// point releases from there (the drop is that short).
+const LOWER_STALL_RELEASE_M: f64 = 0.09;
+
 /// A walk whose path remaining has not shrunk by this much (m) …
 const BLOCKED_PROGRESS_M: f64 = 0.01;
 /// … for this long (s) while within this distance of its goal (m) has

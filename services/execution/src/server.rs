@@ -175,7 +175,7 @@ impl Execution {
         let target_ref = subtask.target.r#ref.clone();
         let target = req.handle.as_ref().map(|h| handle_from_pb(h, &ws, "handle")).transpose()?;
         let destination = destination_of(&subtask, &ws)?;
-        let world = workspace_from_pb(&ws, target_ref.as_deref())?;
+        let world = workspace_from_pb(&ws, target_ref.as_deref(), &state)?;
         let info = session.executor.begin(&core, target.as_ref(), destination.as_ref(), &world, &state)?;
         session.job = Some(Job::Exec);
         session.subtask = Some(subtask);
@@ -227,7 +227,7 @@ impl Execution {
             Some(Job::Exec) => {
                 let target = req.handle.as_ref().map(|h| handle_from_pb(h, &ws, "handle")).transpose()?;
                 let destination = destination_of(&subtask, &ws)?;
-                let world = workspace_from_pb(&ws, subtask.target.r#ref.as_deref())?;
+                let world = workspace_from_pb(&ws, subtask.target.r#ref.as_deref(), &state)?;
                 let feedback = feedback_from_pb(req.verdict.as_ref());
                 let out = session.executor.step(StepInput {
                     state: &state,
@@ -410,7 +410,9 @@ fn destination_of(st: &cybo_model::Subtask, ws: &pb::WorkspaceState) -> Res<Opti
 
 /// Every grounded entity but the target as an obstacle box, boxes resting
 /// on nothing extended to the floor ([`Workspace::settle_on_floor`]).
-fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>) -> Res<Workspace> {
+/// While a hand holds something, small boxes in mid-air within reach of the
+/// base are what it carries, not obstacles ([`Workspace::drop_carried`]).
+fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>, state: &RobotState) -> Res<Workspace> {
     let mut obstacles = Vec::with_capacity(ws.objects.len());
     for (i, o) in ws.objects.iter().enumerate() {
         if Some(o.r#ref.as_str()) == target {
@@ -432,6 +434,9 @@ fn workspace_from_pb(ws: &pb::WorkspaceState, target: Option<&str>) -> Res<Works
         obstacles.push(Obstacle { id: o.r#ref.clone(), center, half_extents: half, yaw });
     }
     let mut ws = Workspace { obstacles };
+    if state.left_hand.holding == Some(true) || state.right_hand.holding == Some(true) {
+        ws.drop_carried([state.base_position[0], state.base_position[1]]);
+    }
     ws.settle_on_floor();
     Ok(ws)
 }

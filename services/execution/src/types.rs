@@ -256,6 +256,10 @@ pub struct Workspace {
 /// A box whose bottom is within this of another's top, over its footprint,
 /// rests on it, m (grounded boxes of a support are a few cm off).
 pub const RESTS_ON_TOLERANCE: f64 = 0.08;
+/// Largest half extent (m) of something a hand carries.
+pub const CARRIED_MAX_HALF: f64 = 0.2;
+/// Farthest (m, horizontally) from the base a carried thing is.
+pub const CARRIED_REACH: f64 = 0.9;
 
 impl Workspace {
     /// Extends every box that rests on nothing in the workspace down to the
@@ -268,8 +272,34 @@ impl Workspace {
     /// Simplification: a box held in mid-air (by a person, say) is taken for
     /// one standing on the floor.
     pub fn settle_on_floor(&mut self) {
-        let rests_on_something: Vec<bool> = self
-            .obstacles
+        let rests = self.rests_on_something();
+        for (o, supported) in self.obstacles.iter_mut().zip(rests) {
+            let (bottom, top) = (o.bottom(), o.top());
+            if supported || bottom <= 0.0 || top <= 0.0 {
+                continue;
+            }
+            o.center[2] = top * 0.5;
+            o.half_extents[2] = top * 0.5;
+        }
+    }
+
+    /// Removes what a hand carries: boxes no larger than [`CARRIED_MAX_HALF`]
+    /// resting on nothing, above the floor, within [`CARRIED_REACH`] of the
+    /// base at `base` (world xy). Call it only while a hand holds something
+    /// (else a cup on a shelf the perception missed would vanish).
+    pub fn drop_carried(&mut self, base: [f64; 2]) {
+        let rests = self.rests_on_something();
+        let mut keep = rests.into_iter();
+        self.obstacles.retain(|o| {
+            let supported = keep.next().unwrap_or(true);
+            let small = o.half_extents.iter().all(|h| *h <= CARRIED_MAX_HALF);
+            let near = (o.center[0] - base[0]).hypot(o.center[1] - base[1]) <= CARRIED_REACH;
+            supported || !small || !near || o.bottom() <= RESTS_ON_TOLERANCE
+        });
+    }
+
+    fn rests_on_something(&self) -> Vec<bool> {
+        self.obstacles
             .iter()
             .enumerate()
             .map(|(i, o)| {
@@ -280,15 +310,7 @@ impl Workspace {
                         && u.footprint_distance([o.center[0], o.center[1]]) <= 0.02
                 })
             })
-            .collect();
-        for (o, supported) in self.obstacles.iter_mut().zip(rests_on_something) {
-            let (bottom, top) = (o.bottom(), o.top());
-            if supported || bottom <= 0.0 || top <= 0.0 {
-                continue;
-            }
-            o.center[2] = top * 0.5;
-            o.half_extents[2] = top * 0.5;
-        }
+            .collect()
     }
 }
 
@@ -496,5 +518,26 @@ mod tests {
         let mut alone = Workspace { obstacles: vec![boxed("basket_1", [0.35, 0.4, 0.81], [0.13, 0.11, 0.06])] };
         alone.settle_on_floor();
         assert!(alone.obstacles[0].bottom().abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_carried_cup_is_no_obstacle_and_furniture_stays() {
+        let mut ws = Workspace {
+            obstacles: vec![
+                // the cup in the hand, in mid-air beside the base
+                boxed("cup_1", [0.35, -0.2, 1.0], [0.04, 0.04, 0.05]),
+                // a cup standing on the counter
+                boxed("cup_2", [0.5, 0.3, 0.85], [0.04, 0.04, 0.05]),
+                boxed("counter_1", [0.6, 0.0, 0.4], [0.3, 0.8, 0.4]),
+                // a desk top seen from close (a slab, too large to carry)
+                boxed("desk_1", [-0.5, 0.0, 0.70], [0.2, 0.6, 0.02]),
+                // a small box in mid-air far off
+                boxed("lamp_1", [3.0, 0.0, 1.2], [0.1, 0.1, 0.1]),
+            ],
+        };
+        ws.drop_carried([0.0, 0.0]);
+        ws.settle_on_floor();
+        let ids: Vec<&str> = ws.obstacles.iter().map(|o| o.id.as_str()).collect();
+        assert_eq!(ids, ["cup_2", "counter_1", "desk_1", "lamp_1"]);
     }
 }

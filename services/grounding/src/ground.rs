@@ -485,6 +485,9 @@ impl Grounder {
             match session.tracks.get_mut(key) {
                 Some(t) => {
                     let outcome = t.step(m, stamp, trk);
+                    if outcome != UpdateOutcome::Accepted && in_view(frame, &t.x, self.settings.lift.max_depth_m) {
+                        t.missed_in_view = t.missed_in_view.saturating_add(1);
+                    }
                     if outcome != UpdateOutcome::Accepted {
                         tracing::debug!(entity = %key, outcome = ?outcome, stale_for = t.stale_for, "track not updated");
                     }
@@ -496,7 +499,7 @@ impl Grounder {
                         seen_truncated = t.last.lifted.truncated,
                         "track box"
                     );
-                    if t.stale_for > trk.max_stale_frames && t.attached.is_none() {
+                    if t.missed_in_view > trk.max_stale_frames && t.attached.is_none() {
                         let retired = Retired {
                             key: key.clone(),
                             id: t.id,
@@ -797,6 +800,18 @@ fn add_alias(aliases: &mut BTreeMap<String, Vec<String>>, name: &str, phrase: &s
     }
 }
 
+/// Whether the camera of `frame` looks at `p` (world): in front of it within
+/// `max_depth` m, projecting inside the image.
+fn in_view(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> bool {
+    let c = frame.camera_pose.inverse_transform_point(&(*p).into());
+    let k = &frame.intrinsics;
+    if !(c.z > 0.1 && c.z < max_depth) {
+        return false;
+    }
+    let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+    (0.0..f64::from(k.width)).contains(&u) && (0.0..f64::from(k.height)).contains(&v)
+}
+
 fn track_estimate(t: &Track) -> Lifted {
     let mut l = t.last.lifted.clone();
     l.obb = Obb::new(t.x, t.half_extents, l.obb.rotation);
@@ -918,6 +933,40 @@ mod tests {
 
     fn q(r: &str, phrase: &str) -> pb::EntityQuery {
         pb::EntityQuery { r#ref: r.to_owned(), phrase: phrase.to_owned(), ..Default::default() }
+    }
+
+    #[test]
+    fn only_what_the_camera_looks_at_can_be_missed() {
+        // camera at 1.2 m looking along world +x (optical z = world x,
+        // optical x = world -y, optical y = world -z)
+        let r = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, 0.0, 1.0, //
+            -1.0, 0.0, 0.0, //
+            0.0, -1.0, 0.0,
+        ));
+        let frame = Frame {
+            stamp_nanos: 0,
+            intrinsics: crate::frame::Intrinsics {
+                width: 640,
+                height: 480,
+                fx: 600.0,
+                fy: 600.0,
+                cx: 320.0,
+                cy: 240.0,
+            },
+            camera_pose: Isometry3::from_parts(
+                nalgebra::Translation3::new(0.0, 0.0, 1.2),
+                nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+            ),
+            colour: crate::frame::Colour::None,
+            depth: crate::frame::U16Image { width: 640, height: 480, data: vec![0; 640 * 480] },
+            instance_ids: None,
+            labels: vec![],
+        };
+        assert!(in_view(&frame, &Vector3::new(1.0, 0.0, 1.0), 6.0), "ahead");
+        assert!(!in_view(&frame, &Vector3::new(-1.0, 0.0, 1.0), 6.0), "behind");
+        assert!(!in_view(&frame, &Vector3::new(1.0, 2.0, 1.0), 6.0), "far to the left, outside ±28°");
+        assert!(!in_view(&frame, &Vector3::new(7.0, 0.0, 1.0), 6.0), "beyond the depth range");
     }
 
     #[test]

@@ -95,6 +95,10 @@ pub struct Track {
     pub last: Measurement,
     /// Frames since last accepted.
     pub stale_for: u32,
+    /// Of those, frames in which the camera looked where the track is (its
+    /// centre projected into the image): only these retire a track, so
+    /// what is merely out of view (a table behind the robot) is kept.
+    pub missed_in_view: u32,
     /// Whether this frame's measurement was rejected as inconsistent.
     pub inconsistent: bool,
     /// Stamp of the last update, ns.
@@ -150,6 +154,7 @@ impl Track {
             extents_truncated: m.lifted.truncated,
             last: m,
             stale_for: 0,
+            missed_in_view: 0,
             inconsistent: false,
             stamp_nanos,
             pending: None,
@@ -186,11 +191,15 @@ impl Track {
         };
         let d2 = self.mahalanobis2(&m.lifted, stamp_nanos, p);
         let cut = m.lifted.truncated && !self.extents_truncated;
-        let near = d2 <= p.gate_chi2 || cybo_geom::gap_distance(&self.world_box(), &m.lifted.aabb) <= p.jump_agree_m;
+        let gap = cybo_geom::gap_distance(&self.world_box(), &m.lifted.aabb);
+        let near = d2 <= p.gate_chi2 || gap <= p.jump_agree_m;
         // a view much smaller than the box is a part of it, cut by something
         // the lift could not tell (a desk seen between the things on it)
         let partial = m.lifted.truncated || !self.covers(&m.lifted);
-        if partial && near {
+        // parts add up only where they touch what is known: a cut view of
+        // the next cup along is not more of this one (the gate of a cut
+        // view is wide)
+        if partial && near && (gap <= 0.0 || !self.extents_truncated) {
             if self.extents_truncated {
                 // Seen in part again (furniture wider than the view, say):
                 // each view bounds the entity from below, so the box grows to
@@ -211,7 +220,9 @@ impl Track {
             }
             return UpdateOutcome::Accepted;
         }
-        if d2 <= p.gate_chi2 {
+        // (a cut view that does not touch a box of cut views is something else)
+        let apart = partial && self.extents_truncated && gap > 0.0;
+        if d2 <= p.gate_chi2 && !apart {
             let s = self.p + m.lifted.covariance;
             let Some(si) = s.try_inverse() else {
                 self.miss(p);
@@ -270,6 +281,7 @@ impl Track {
         self.last = m;
         self.last.lifted.obb.rotation = rotation;
         self.stale_for = 0;
+        self.missed_in_view = 0;
         self.inconsistent = false;
         self.pending = None;
         self.hits += 1;
@@ -448,6 +460,20 @@ pub(crate) mod tests {
         assert!(t.extents_truncated);
         let after = t.world_box();
         assert!((after.min - b.min).norm() < 1e-9 && (after.max - b.max).norm() < 1e-9, "{after:?} vs {b:?}");
+    }
+
+    #[test]
+    fn a_cut_view_of_the_next_cup_along_is_not_more_of_this_one() {
+        let p = TrackingParams::default();
+        // a cup at the image's bottom border, seen cut
+        let mut t = Track::new(1, measurement([-0.47, -0.03, 0.85], [0.04, 0.04, 0.05], true), 0);
+        let before = t.world_box();
+        // the coffee cup 15 cm along, also cut: within the wide gate of a
+        // cut view, but not touching this cup's box
+        let next = measurement([-0.45, -0.18, 0.85], [0.04, 0.04, 0.05], true);
+        assert_ne!(t.step(Some(next), 100_000_000, &p), UpdateOutcome::Accepted);
+        let after = t.world_box();
+        assert!((after.min - before.min).norm() < 1e-9 && (after.max - before.max).norm() < 1e-9, "{after:?}");
     }
 
     #[test]
