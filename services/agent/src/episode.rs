@@ -1421,7 +1421,6 @@ mod tests {
         let grounded = |objects: Vec<pb::ObjectState>, target: bool| pb::GroundResponse {
             target: target.then(pb::TargetHandle::default),
             workspace: Some(pb::WorkspaceState { objects, ..Default::default() }),
-            ..Default::default()
         };
         let missing = ungrounded(&place, &grounded(vec![object("cup_1")], true));
         assert_eq!(missing, Some(("destination", "tray".to_owned(), "tray_1".to_owned())));
