@@ -447,13 +447,17 @@ impl Grounder {
                 let temp =
                     track.map_or(0.5, |t| (-t.mahalanobis2(&c.lifted, stamp, trk) / trk.gate_chi2.max(1e-9)).exp());
                 let s = combine(sem, rel, geo, temp, sel).total;
-                tracing::trace!(phrase = %spec.phrase, k, sem, rel, geo, temp, total = s, "candidate");
+                tracing::trace!(phrase = %spec.phrase, k, sem, rel, geo, temp, total = s, at = ?c.lifted.centroid.as_slice(), "candidate");
                 // the relations say which instance the entity is; once it is
                 // tracked, a candidate well inside the track's gate is it
                 // (the reference may be badly seen from here: the desk under
                 // a bottle, from close up)
                 let tracked = track.is_some() && temp >= TRACKED_TEMPORAL_SCORE;
-                if (rel >= sel.min_relation_score || tracked) && s >= sel.min_score && best.is_none_or(|(_, b)| s > b) {
+                if (rel >= sel.min_relation_score || tracked)
+                    && geo >= sel.min_geometry_score
+                    && s >= sel.min_score
+                    && best.is_none_or(|(_, b)| s > b)
+                {
                     best = Some((k, s));
                 }
             }

@@ -45,6 +45,11 @@ pub struct SelectionParams {
     /// A candidate whose S_rel is below this is not the entity the relations
     /// describe (e.g. the cup right of the bottle for "left of the bottle").
     pub min_relation_score: f64,
+    /// A candidate whose S_geo is below this is not the entity at all,
+    /// whatever else it scores: a ghost mask on a desk top lifts to a flat
+    /// patch no bottle could be (S_geo 0.01 was selected for a long-unseen
+    /// bottle, whose wide gate gave it a fair temporal score).
+    pub min_geometry_score: f64,
     /// Vertical tolerance of "on", m (plus 2σ of the estimates).
     pub on_eps_z_m: f64,
     /// Scale of the left/right/front/behind sigmoid, m.
@@ -82,6 +87,7 @@ impl Default for SelectionParams {
             w_temp: 0.15,
             min_score: 0.3,
             min_relation_score: 0.25,
+            min_geometry_score: 0.1,
             on_eps_z_m: 0.03,
             direction_scale_m: 0.05,
             closest_scale_m: 0.15,
