@@ -1,0 +1,36 @@
+//! End to end, in process: the six services on ephemeral loopback ports,
+//! the closed loop on the simulated body, and the simulator's ground truth
+//! as the judge. One fixed seed per task that the system solves today
+//! (issue 8 asks for all eight; the others are listed in the README's
+//! status with why they fail).
+
+use anyhow::Context;
+use cybo_agent::episode::EpisodeOptions;
+use cybo_cli::run as r;
+
+async fn reaches_ground_truth_success(scene: &str, instruction: &str, seed: u64) -> anyhow::Result<()> {
+    let up = cybo_cli::up::start(&r::ephemeral(cybo_runtime::Config::default())).await?;
+    let endpoints = r::endpoints(|s| up.addr(s)).context("a service did not start")?;
+    let opts = EpisodeOptions { scene: Some(scene.to_owned()), seed, ..Default::default() };
+    let task_id = format!("e2e-{scene}-{seed}");
+    let report = r::run_task(&endpoints, &task_id, instruction, &opts, &r::Printer { quiet: true }).await;
+    up.shutdown().await?;
+    let report = report?;
+    anyhow::ensure!(report.success(), "{scene} seed {seed}:\n{}", r::outcome_text(&report, 0.0));
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grasp_bottle_succeeds() -> anyhow::Result<()> {
+    reaches_ground_truth_success("grasp-bottle", "Grasp the bottle", 1).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fetch_bottle_succeeds() -> anyhow::Result<()> {
+    reaches_ground_truth_success("fetch-bottle", "Fetch the bottle from the table", 2).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn place_basket_succeeds() -> anyhow::Result<()> {
+    reaches_ground_truth_success("place-basket", "Put the bottle in the basket", 3).await
+}
