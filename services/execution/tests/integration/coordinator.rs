@@ -38,6 +38,33 @@ fn a_far_target_without_a_clear_stance_is_walked_to_for_a_closer_look() {
     panic!("did not arrive: {:?}", sim.state.pose2());
 }
 
+#[test]
+fn a_walk_blocked_just_short_of_its_stance_has_arrived() {
+    // the table's near edge is really nearer than the workspace says: the
+    // base stops at x = 0.75, about 14 cm short of the stance (x ≈ 0.89,
+    // 0.26 m clear of the perceived edge at 1.15), and the walk ends there
+    // instead of pushing on until the timeout
+    let mut sim = KinSim::new(standing(0.0, 0.0, 0.0), vec![table()], vec![cup(1.25, 0.0)]);
+    sim.stop_x = Some(0.75);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let t = sim.object("obj_1").clone();
+    ex.begin(&walk_to_target(), Some(&t), None, &sim.world(), &sim.state).unwrap();
+    for i in 0..600 {
+        let out = walk_tick(&mut ex, &mut sim, Some(&t));
+        match out.status {
+            ExecStatus::Running => continue,
+            ExecStatus::Succeeded => {
+                let p = sim.state.pose2();
+                assert!((p.x - 0.75).abs() < 1e-9, "stopped at {p:?}");
+                assert!(i < 150, "took {i} ticks");
+                return;
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    panic!("never arrived: {:?}", sim.state.pose2());
+}
+
 /// One nominal tick of a walk, applied to the body.
 fn walk_tick(ex: &mut Executor, sim: &mut KinSim, target: Option<&TargetHandle>) -> TickOutput {
     let world = sim.world();

@@ -21,6 +21,8 @@ pub(crate) struct KinSim {
     pub furniture: Vec<Obstacle>,
     pub arms: [G1Arm; 2],
     pub freeze_arms: bool,
+    /// The base cannot go past this x (a table edge nearer than perceived).
+    pub stop_x: Option<f64>,
 }
 
 pub(crate) fn standing(x: f64, y: f64, yaw: f64) -> RobotState {
@@ -52,6 +54,7 @@ impl KinSim {
             furniture,
             arms: [G1Arm::new(Side::Left, false), G1Arm::new(Side::Right, false)],
             freeze_arms: false,
+            stop_x: None,
         }
     }
 
@@ -90,6 +93,9 @@ impl KinSim {
         let yaw = pose.yaw + v.wz * dt;
         s.base_position[0] += (cs * v.vx - sn * v.vy) * dt;
         s.base_position[1] += (sn * v.vx + cs * v.vy) * dt;
+        if let Some(x) = self.stop_x {
+            s.base_position[0] = s.base_position[0].min(x);
+        }
         let q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
         s.base_orientation = [q.w, q.i, q.j, q.k];
         // arms: the setpoint due at the next tick (the last one if the list ends earlier)

@@ -73,15 +73,33 @@ impl PlannerService for Fake {
 #[tonic::async_trait]
 impl GroundingService for Fake {
     async fn ground(&self, r: Request<pb::GroundRequest>) -> R<pb::GroundResponse> {
-        // Every entity is "found" at a fixed place, so the loop keeps ticking.
-        let target = r.into_inner().queries.first().map(|q| pb::TargetHandle {
+        // Every entity is "found" at a fixed place (the target as a handle,
+        // every queried entity in the workspace state, so a PLACE finds its
+        // destination), and the loop keeps ticking.
+        let queries = r.into_inner().queries;
+        let centroid = Some(pb::Vec3 { x: 1.0, y: 0.0, z: 0.8 });
+        let extent = Some(pb::Vec3 { x: 0.05, y: 0.05, z: 0.1 });
+        let target = queries.first().map(|q| pb::TargetHandle {
             r#ref: q.r#ref.clone(),
-            centroid: Some(pb::Vec3 { x: 1.0, y: 0.0, z: 0.8 }),
-            extent: Some(pb::Vec3 { x: 0.05, y: 0.05, z: 0.1 }),
+            centroid,
+            extent,
             confidence: 0.9,
             ..Default::default()
         });
-        Ok(Response::new(pb::GroundResponse { target, ..Default::default() }))
+        let objects = queries
+            .iter()
+            .map(|q| pb::ObjectState {
+                r#ref: q.r#ref.clone(),
+                phrase: q.phrase.clone(),
+                centroid,
+                extent,
+                confidence: 0.9,
+                visible: true,
+                ..Default::default()
+            })
+            .collect();
+        let workspace = Some(pb::WorkspaceState { objects, ..Default::default() });
+        Ok(Response::new(pb::GroundResponse { target, workspace, ..Default::default() }))
     }
     async fn reset(&self, _r: Request<pb::ResetGroundingRequest>) -> R<pb::ResetGroundingResponse> {
         Ok(Response::new(pb::ResetGroundingResponse::default()))
