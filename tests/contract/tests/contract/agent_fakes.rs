@@ -99,7 +99,7 @@ impl GroundingService for Fake {
             })
             .collect();
         let workspace = Some(pb::WorkspaceState { objects, ..Default::default() });
-        Ok(Response::new(pb::GroundResponse { target, workspace, ..Default::default() }))
+        Ok(Response::new(pb::GroundResponse { target, workspace }))
     }
     async fn reset(&self, _r: Request<pb::ResetGroundingRequest>) -> R<pb::ResetGroundingResponse> {
         Ok(Response::new(pb::ResetGroundingResponse::default()))
