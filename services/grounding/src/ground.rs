@@ -670,6 +670,11 @@ const SURVEY_MIN_SCORE: f64 = 0.5;
 const SURVEY_SAME_BOX_IOU: f64 = 0.25;
 /// Centroids this close (m) are one object, whatever the phrase.
 const SURVEY_SAME_CENTROID_M: f64 = 0.06;
+/// Head nouns of furniture: two of them whose boxes overlap by this share
+/// of the smaller one are one piece (a desk that also answers "coffee table").
+const SURVEY_FURNITURE_NOUNS: &[&str] =
+    &["table", "desk", "counter", "shelf", "cabinet", "bench", "sofa", "bed", "dresser", "nightstand"];
+const SURVEY_FURNITURE_OVERLAP: f64 = 0.3;
 
 /// Volume of the intersection of two boxes, m³.
 fn overlap_volume(a: &Aabb, b: &Aabb) -> f64 {
@@ -736,12 +741,20 @@ fn expand_survey(
     // two views cut by the image border show different parts of one big
     // thing (a table turned past): overlapping boxes named by the same noun
     // are the same object (a tray on the table is not the table)
+    // and two pieces of furniture do not stand inside each other: a desk
+    // answering "coffee table" too is one desk
     let same_place = |a: &Lifted, a_name: &str, b: &Lifted, b_phrase: &str| {
         let noun = |p: &str| p.rsplit([' ', '_']).next().unwrap_or(p).to_owned();
-        let same_noun = phrase_from_ref(a_name).is_some_and(|p| noun(&p) == noun(b_phrase));
+        let a_phrase = phrase_from_ref(a_name);
+        let same_noun = a_phrase.as_deref().is_some_and(|p| noun(p) == noun(b_phrase));
+        let furniture = |p: &str| SURVEY_FURNITURE_NOUNS.contains(&noun(p).as_str());
+        let overlap = overlap_volume(&a.aabb, &b.aabb);
         aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU
             || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
-            || (same_noun && (a.truncated || b.truncated) && overlap_volume(&a.aabb, &b.aabb) > 0.0)
+            || (same_noun && (a.truncated || b.truncated) && overlap > 0.0)
+            || (a_phrase.as_deref().is_some_and(furniture)
+                && furniture(b_phrase)
+                && overlap >= SURVEY_FURNITURE_OVERLAP * a.aabb.volume().min(b.aabb.volume()))
     };
     let mut named: Vec<(String, Lifted)> = Vec::new();
     let mut placed_in_spec = vec![false; specs.len()];
