@@ -953,6 +953,41 @@ mod tests {
     }
 
     #[test]
+    fn a_desk_that_also_answers_coffee_table_is_one_desk_and_a_tray_on_it_is_not() {
+        let spec = |phrase: &str| EntitySpec {
+            plan_ref: None,
+            phrase: phrase.to_owned(),
+            category: None,
+            attributes: vec![],
+            relations: vec![],
+            role: pb::EntityRole::Target,
+            all_instances: true,
+            only: None,
+        };
+        let cand = |c: [f64; 3], half: [f64; 3]| LiftedCandidate {
+            index: 0,
+            lifted: crate::track::tests::measurement(c, half, true).lifted,
+            colour: None,
+        };
+        let specs = [spec("desk"), spec("coffee table"), spec("tray")];
+        let phrases: Vec<String> = specs.iter().map(|s| s.phrase.clone()).collect();
+        // two cut views of one desk under two phrases: its top, and its
+        // front face with the top's near part (IoU 0.05, centres 0.4 m
+        // apart, but over half the top's box inside the other), and a tray
+        // standing on it
+        let lifted = vec![
+            vec![cand([0.55, 0.1, 0.72], [0.25, 0.45, 0.03])],
+            vec![cand([0.45, -0.1, 0.375], [0.2, 0.5, 0.375])],
+            vec![cand([0.40, -0.45, 0.78], [0.15, 0.1, 0.03])],
+        ];
+        let mut session = Session::default();
+        let out = expand_survey(&mut session, &specs, &phrases, &lifted);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["desk_1", "tray_1"], "{out:?}");
+        assert_eq!(session.aliases.get("desk_1").map(Vec::as_slice), Some(&["coffee table".to_owned()][..]));
+    }
+
+    #[test]
     fn only_what_the_camera_looks_at_can_be_missed() {
         // camera at 1.2 m looking along world +x (optical z = world x,
         // optical x = world -y, optical y = world -z)
