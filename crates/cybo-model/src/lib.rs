@@ -29,6 +29,7 @@ pub use verdict::{
 };
 pub use workspace::{
     Aabb, EffectorState, HandSide, MaskRef, Obb, ObjectState, PairRelation, Pose, Quat, Stamp, Vec3, WorkspaceState,
+    same_phrase,
 };
 
 /// Parses a plan from JSON and validates it. Syntax and type errors name

@@ -10,6 +10,13 @@
 //! the supervisor never has to re-check it.
 
 use cybo_proto::v1 as pb;
+
+/// Whether two entity phrases name the same thing: equal up to case and
+/// runs of white space. The one rule the agent and execution use to find a
+/// subtask's destination by phrase in the workspace state.
+pub fn same_phrase(a: &str, b: &str) -> bool {
+    a.split_whitespace().map(str::to_lowercase).eq(b.split_whitespace().map(str::to_lowercase))
+}
 use serde::{Deserialize, Serialize};
 
 use crate::validate::ValidationErrors;
@@ -633,6 +640,14 @@ impl From<&WorkspaceState> for pb::WorkspaceState {
 pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn phrases_match_up_to_case_and_spacing_only() {
+        assert!(same_phrase("Coffee  Table", "coffee table"));
+        assert!(same_phrase(" tray", "tray "));
+        assert!(!same_phrase("coffee table", "table"));
+        assert!(!same_phrase("coffeetable", "coffee table"));
+    }
 
     fn coord() -> impl Strategy<Value = f64> {
         -10.0f64..10.0

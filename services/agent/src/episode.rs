@@ -1110,7 +1110,7 @@ fn ungrounded(st: &Subtask, g: &pb::GroundResponse) -> Option<(&'static str, Str
     let found = g.workspace.as_ref().is_some_and(|ws| {
         ws.objects.iter().any(|o| match &d.r#ref {
             Some(r) => &o.r#ref == r,
-            None => o.phrase.eq_ignore_ascii_case(&d.phrase),
+            None => cybo_model::same_phrase(&o.phrase, &d.phrase),
         })
     });
     (!found).then(|| ("destination", d.phrase.clone(), d.r#ref.clone().unwrap_or_default()))

@@ -393,17 +393,12 @@ fn object_handle(o: &pb::ObjectState, field: &str) -> Res<TargetHandle> {
     Ok(t)
 }
 
-fn normalise(p: &str) -> String {
-    p.split_whitespace().collect::<Vec<_>>().join(" ").to_lowercase()
-}
-
 /// The destination entity of a subtask in the workspace: by ref, else by phrase.
 fn destination_of(st: &cybo_model::Subtask, ws: &pb::WorkspaceState) -> Res<Option<TargetHandle>> {
     let Some(d) = &st.destination else { return Ok(None) };
-    let phrase = normalise(&d.phrase);
     let found = ws.objects.iter().enumerate().find(|(_, o)| match &d.r#ref {
         Some(r) => &o.r#ref == r,
-        None => normalise(&o.phrase) == phrase,
+        None => cybo_model::same_phrase(&o.phrase, &d.phrase),
     });
     found.map(|(i, o)| object_handle(o, &format!("workspace.objects[{i}]"))).transpose()
 }

@@ -191,11 +191,12 @@ impl Track {
         };
         let d2 = self.mahalanobis2(&m.lifted, stamp_nanos, p);
         let cut = m.lifted.truncated && !self.extents_truncated;
-        let gap = cybo_geom::gap_distance(&self.world_box(), &m.lifted.aabb);
+        let known = self.world_box();
+        let gap = cybo_geom::gap_distance(&known, &m.lifted.aabb);
         let near = d2 <= p.gate_chi2 || gap <= p.jump_agree_m;
         // a view much smaller than the box is a part of it, cut by something
         // the lift could not tell (a desk seen between the things on it)
-        let partial = m.lifted.truncated || !self.covers(&m.lifted);
+        let partial = m.lifted.truncated || !self.covers(&known, &m.lifted);
         // parts add up only where they touch what is known: a cut view of
         // the next cup along is not more of this one (the gate of a cut
         // view is wide)
@@ -204,8 +205,8 @@ impl Track {
                 // Seen in part again (furniture wider than the view, say):
                 // each view bounds the entity from below, so the box grows to
                 // the union of what has been seen, in world axes.
-                let (b, seen) = (self.world_box(), m.lifted.aabb);
-                let u = cybo_geom::Aabb::new(b.min.inf(&seen.min), b.max.sup(&seen.max));
+                let seen = m.lifted.aabb;
+                let u = cybo_geom::Aabb::new(known.min.inf(&seen.min), known.max.sup(&seen.max));
                 self.x = u.center();
                 self.half_extents = u.half_extents();
                 self.accept(m, UnitQuaternion::identity());
@@ -267,11 +268,10 @@ impl Track {
         UpdateOutcome::Rejected
     }
 
-    /// Whether view `l` spans the box along every world axis: at least
-    /// `CUT_VIEW_SLACK` of the union of cut views (which bound the entity
-    /// from below), or `PART_VIEW_SHARE` of a box seen whole.
-    fn covers(&self, l: &Lifted) -> bool {
-        let b = self.world_box();
+    /// Whether view `l` spans the track's world box `b` along every world
+    /// axis: at least `CUT_VIEW_SLACK` of a union of cut views (which bound
+    /// the entity from below), or `PART_VIEW_SHARE` of a box seen whole.
+    fn covers(&self, b: &cybo_geom::Aabb, l: &Lifted) -> bool {
         let share = if self.extents_truncated { CUT_VIEW_SLACK } else { PART_VIEW_SHARE };
         (0..3).all(|i| l.aabb.max[i] - l.aabb.min[i] >= share * (b.max[i] - b.min[i]))
     }
