@@ -908,7 +908,15 @@ impl Executor {
                     self.carry_orientation[side_index(r.side)] = None;
                 }
             }
-            tracing::debug!(phase = ?stage.phase, error = worst_err, took = state.stamp - a.stage_started, "stage done");
+            tracing::debug!(
+                phase = ?stage.phase,
+                error = worst_err,
+                took = state.stamp - a.stage_started,
+                goal = ?stage.goal,
+                target = ?target.as_ref().map(|t| t.centroid),
+                offset = ?a.arms.first().and_then(|r| r.held_offset).map(|o| [o.x, o.y, o.z]),
+                "stage done"
+            );
             a.stage += 1;
             a.stage_started = state.stamp;
             a.best_error = f64::INFINITY;

@@ -362,18 +362,29 @@ pub fn robot_from_pb(r: &pb::RobotState, field: &str) -> Res<RobotState> {
     Ok(state)
 }
 
+/// Size and yaw of an entity as one box: the oriented box's own extents
+/// with its yaw, else the world-axes `extent` with yaw 0 (`extent` is the
+/// axis-aligned box's: with the oriented box's yaw it would describe a box
+/// turned twice — a table seen at 90° came out 1.2 m deep and 0.6 m wide).
+fn box_of(obb: Option<&pb::OrientedBox>, extent: Option<&pb::Vec3>, field: &str) -> Res<([f64; 3], f64)> {
+    match obb.filter(|b| b.half_extents.is_some()) {
+        Some(b) => {
+            let h = vec3(&format!("{field}.obb.half_extents"), b.half_extents.as_ref())?;
+            Ok(([2.0 * h[0], 2.0 * h[1], 2.0 * h[2]], yaw_of(b.orientation.as_ref())))
+        }
+        None => Ok((vec3(&format!("{field}.extent"), extent)?, 0.0)),
+    }
+}
+
 fn handle_from_pb(h: &pb::TargetHandle, ws: &pb::WorkspaceState, field: &str) -> Res<TargetHandle> {
-    let yaw = ws
-        .objects
-        .iter()
-        .find(|o| o.r#ref == h.r#ref)
-        .and_then(|o| o.obb.as_ref())
-        .map(|b| yaw_of(b.orientation.as_ref()))
-        .unwrap_or(0.0);
+    let (extent, yaw) = match ws.objects.iter().find(|o| o.r#ref == h.r#ref).and_then(|o| o.obb.as_ref()) {
+        Some(b) => box_of(Some(b), h.extent.as_ref(), "workspace.objects[target]")?,
+        None => (vec3(&format!("{field}.extent"), h.extent.as_ref())?, 0.0),
+    };
     let t = TargetHandle {
         ref_id: h.r#ref.clone(),
         centroid: vec3(&format!("{field}.centroid"), h.centroid.as_ref())?,
-        extent: vec3(&format!("{field}.extent"), h.extent.as_ref())?,
+        extent,
         yaw,
         confidence: h.confidence,
     };
@@ -382,11 +393,12 @@ fn handle_from_pb(h: &pb::TargetHandle, ws: &pb::WorkspaceState, field: &str) ->
 }
 
 fn object_handle(o: &pb::ObjectState, field: &str) -> Res<TargetHandle> {
+    let (extent, yaw) = box_of(o.obb.as_ref(), o.extent.as_ref(), field)?;
     let t = TargetHandle {
         ref_id: o.r#ref.clone(),
         centroid: vec3(&format!("{field}.centroid"), o.centroid.as_ref())?,
-        extent: vec3(&format!("{field}.extent"), o.extent.as_ref())?,
-        yaw: o.obb.as_ref().map(|b| yaw_of(b.orientation.as_ref())).unwrap_or(0.0),
+        extent,
+        yaw,
         confidence: o.confidence,
     };
     t.validate(field)?;
@@ -614,4 +626,44 @@ where
 {
     let options = ServeOptions::from(&config.server);
     cybo_runtime::serve(listener, routes(&config), SERVICE_NAMES, &options, shutdown).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(x: f64, y: f64, z: f64) -> pb::Vec3 {
+        pb::Vec3 { x, y, z }
+    }
+
+    #[test]
+    fn a_turned_table_is_one_box_and_the_place_point_is_on_it() -> Res<()> {
+        // a 0.6 m (x) by 1.2 m (y) table whose gravity-aligned box came out
+        // turned by 90°: local half extents (0.6, 0.3), world extent (0.6, 1.2)
+        let q = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        let o = pb::ObjectState {
+            r#ref: "table_1".into(),
+            centroid: Some(v(2.5, 0.0, 0.375)),
+            extent: Some(v(0.6, 1.2, 0.75)),
+            obb: Some(pb::OrientedBox {
+                center: Some(v(2.5, 0.0, 0.375)),
+                half_extents: Some(v(0.6, 0.3, 0.375)),
+                orientation: Some(pb::Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+            }),
+            confidence: 0.9,
+            ..Default::default()
+        };
+        let t = object_handle(&o, "workspace.objects[0]")?;
+        assert_eq!(t.extent, [1.2, 0.6, 0.75]);
+        // from a stance in front of its near edge (x = 2.2), the object goes
+        // down on the table, inset from that edge
+        let [x, y] = crate::primitives::place_point(&t, &nalgebra::Vector3::new(1.6, 0.0, 0.8));
+        assert!((x - (2.2 + crate::primitives::PLACE_INSET)).abs() < 1e-9, "x = {x}");
+        assert!(y.abs() < 1e-9, "y = {y}");
+        // without an oriented box the world extent is taken with yaw 0
+        let plain = pb::ObjectState { obb: None, ..o };
+        let t = object_handle(&plain, "workspace.objects[0]")?;
+        assert_eq!((t.extent, t.yaw), ([0.6, 1.2, 0.75], 0.0));
+        Ok(())
+    }
 }

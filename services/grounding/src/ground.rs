@@ -424,6 +424,20 @@ impl Grounder {
                 .fold(f64::INFINITY, f64::min);
             let category = spec.category_or_noun();
             let track = session.tracks.get(&keys[i].0);
+            // other tracked furniture answering this phrase (the other
+            // table): a view of it is not this entity unless it lies in this
+            // entity's own gate. (Furniture only: a movable object can be
+            // tracked under two names, its survey name and the plan's.)
+            let rivals: Vec<Aabb> = if track.is_some() && is_furniture_phrase(&spec.phrase) {
+                session
+                    .tracks
+                    .iter()
+                    .filter(|(k, _)| **k != keys[i].0 && answers_phrase(session, k, &spec.phrase))
+                    .map(|(_, t)| t.world_box())
+                    .collect()
+            } else {
+                Vec::new()
+            };
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in cands.iter().enumerate() {
                 if spec.only.is_some_and(|only| only != k) {
@@ -453,6 +467,10 @@ impl Grounder {
                 // (the reference may be badly seen from here: the desk under
                 // a bottle, from close up)
                 let tracked = track.is_some() && temp >= TRACKED_TEMPORAL_SCORE;
+                if !tracked && rivals.iter().any(|b| is_view_of(b, &c.lifted)) {
+                    tracing::trace!(phrase = %spec.phrase, k, "candidate is another tracked instance");
+                    continue;
+                }
                 if (rel >= sel.min_relation_score || tracked)
                     && geo >= sel.min_geometry_score
                     && s >= sel.min_score
@@ -472,7 +490,13 @@ impl Grounder {
             }
         }
 
-        follow_hands(session, robot);
+        let preferred: Vec<&str> = specs
+            .iter()
+            .zip(&keys)
+            .filter(|(s, _)| s.role == pb::EntityRole::Target)
+            .map(|(_, (k, _))| k.as_str())
+            .collect();
+        follow_hands(session, robot, &preferred);
 
         // Tracking.
         for (i, spec) in specs.iter().enumerate() {
@@ -484,6 +508,7 @@ impl Grounder {
                     lifted: c.lifted.clone(),
                     origin: MaskOrigin { stamp_nanos: stamp, phrase: spec.phrase.clone(), candidate: c.index },
                     colour: c.colour,
+                    eye: Some(frame.camera_pose.translation.vector),
                 })
             });
             match session.tracks.get_mut(key) {
@@ -522,13 +547,14 @@ impl Grounder {
                 None => {
                     if let Some(m) = m {
                         let reid = session.graveyard.iter().position(|g| &g.key == key && reidentifies(g, &m, trk));
-                        let track = match reid.and_then(|p| session.graveyard.remove(p)) {
+                        let mut track = match reid.and_then(|p| session.graveyard.remove(p)) {
                             Some(g) => Track::revive(&g, m, stamp),
                             None => {
                                 session.next_track += 1;
                                 Track::new(session.next_track, m, stamp)
                             }
                         };
+                        track.fixed = is_furniture_phrase(&spec.phrase) || is_furniture_phrase(&spec.category_or_noun());
                         session.tracks.insert(key.clone(), track);
                     }
                 }
@@ -676,6 +702,17 @@ const SURVEY_FURNITURE_NOUNS: &[&str] =
     &["table", "desk", "counter", "shelf", "cabinet", "bench", "sofa", "bed", "dresser", "nightstand"];
 const SURVEY_FURNITURE_OVERLAP: f64 = 0.3;
 
+/// The last word of a phrase or ref (`coffee table` → `table`).
+fn head_noun(p: &str) -> &str {
+    p.rsplit([' ', '_']).next().unwrap_or(p)
+}
+
+/// Whether a phrase names furniture (its head noun is one of
+/// `SURVEY_FURNITURE_NOUNS`).
+fn is_furniture_phrase(p: &str) -> bool {
+    SURVEY_FURNITURE_NOUNS.contains(&head_noun(p))
+}
+
 /// Volume of the intersection of two boxes, m³.
 fn overlap_volume(a: &Aabb, b: &Aabb) -> f64 {
     let lo = a.min.sup(&b.min);
@@ -744,10 +781,9 @@ fn expand_survey(
     // and two pieces of furniture do not stand inside each other: a desk
     // answering "coffee table" too is one desk
     let same_place = |a: &Lifted, a_name: &str, b: &Lifted, b_phrase: &str| {
-        let noun = |p: &str| p.rsplit([' ', '_']).next().unwrap_or(p).to_owned();
         let a_phrase = phrase_from_ref(a_name);
-        let same_noun = a_phrase.as_deref().is_some_and(|p| noun(p) == noun(b_phrase));
-        let furniture = |p: &str| SURVEY_FURNITURE_NOUNS.contains(&noun(p).as_str());
+        let same_noun = a_phrase.as_deref().is_some_and(|p| head_noun(p) == head_noun(b_phrase));
+        let furniture = is_furniture_phrase;
         let overlap = overlap_volume(&a.aabb, &b.aabb);
         aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU
             || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
@@ -805,6 +841,23 @@ fn expand_survey(
         }
     }
     out
+}
+
+/// Whether the object tracked as `key` answers `phrase`: by its name
+/// (`table_1` answers "table") or as an alias the survey recorded.
+fn answers_phrase(session: &Session, key: &str, phrase: &str) -> bool {
+    phrase_from_ref(key).is_some_and(|p| p == phrase)
+        || session.aliases.get(key).is_some_and(|a| a.iter().any(|p| p == phrase))
+}
+
+/// Margin (m) around a tracked box within which a view's centroid is a view of it.
+const VIEW_OF_MARGIN_M: f64 = 0.02;
+
+/// Whether view `l` shows the object whose box is `b`: its centroid lies
+/// in the box (with a small margin) or the boxes overlap as one object's do.
+fn is_view_of(b: &Aabb, l: &Lifted) -> bool {
+    let m = Vector3::repeat(VIEW_OF_MARGIN_M);
+    Aabb::new(b.min - m, b.max + m).contains_point(&l.centroid) || aabb_iou(b, &l.aabb) >= SURVEY_SAME_BOX_IOU
 }
 
 fn add_alias(aliases: &mut BTreeMap<String, Vec<String>>, name: &str, phrase: &str) {
@@ -866,10 +919,14 @@ const ATTACH_RADIUS_M: f64 = 0.08;
 const HOLD_CLOSURE: f64 = 0.6;
 
 /// Held objects follow the hands: a hand that opens (and reports nothing
-/// held) lets go of its track; a closed hand (or one reporting an object)
-/// takes the nearest track within [`ATTACH_RADIUS_M`] of its grasp point,
-/// one per hand; every held track's prediction then moves with its hand.
-fn follow_hands(session: &mut Session, robot: &RobotView) {
+/// held) lets go of its tracks; a closed hand (or one reporting an object)
+/// takes a track within [`ATTACH_RADIUS_M`] of its grasp point — the
+/// subtask's target (`preferred`) when it is one of them, else the nearest
+/// (an apple in a basket can be nearer the grasp point than the basket),
+/// together with every other track of the same object (the survey's name
+/// and the plan's for one basket: same phrase, overlapping boxes); every held
+/// track's prediction then moves with its hand.
+fn follow_hands(session: &mut Session, robot: &RobotView, preferred: &[&str]) {
     let holding = |h: &HandView| h.has_object || h.closure >= HOLD_CLOSURE;
     for t in session.tracks.values_mut() {
         if let Some((i, _)) = t.attached
@@ -889,15 +946,37 @@ fn follow_hands(session: &mut Session, robot: &RobotView) {
             tracks = ?session.tracks.iter().map(|(k, t)| (k, (t.x - g).norm())).collect::<Vec<_>>(),
             "closed hand"
         );
-        let nearest = session
+        let within: Vec<(&String, f64)> = session
             .tracks
-            .values_mut()
-            .filter(|t| t.attached.is_none())
-            .map(|t| ((t.x - g).norm(), t))
-            .filter(|(d, _)| *d <= ATTACH_RADIUS_M)
-            .min_by(|a, b| a.0.total_cmp(&b.0));
-        if let Some((_, t)) = nearest {
-            t.attach(i, &h.pose);
+            .iter()
+            .filter(|(_, t)| t.attached.is_none())
+            .map(|(k, t)| (k, (t.x - g).norm()))
+            .filter(|(_, d)| *d <= ATTACH_RADIUS_M)
+            .collect();
+        let chosen = within
+            .iter()
+            .find(|(k, _)| preferred.contains(&k.as_str()))
+            .or_else(|| within.iter().min_by(|a, b| a.1.total_cmp(&b.1)))
+            .map(|(k, _)| (*k).clone());
+        let Some(chosen) = chosen else { continue };
+        let (phrase, held_box) = match session.tracks.get(&chosen) {
+            Some(t) => (t.last.origin.phrase.clone(), t.world_box()),
+            None => continue,
+        };
+        let same: Vec<String> = within
+            .iter()
+            .filter(|(k, _)| **k != chosen)
+            .filter(|(k, _)| {
+                session.tracks.get(*k).is_some_and(|t| {
+                    t.last.origin.phrase == phrase && aabb_iou(&t.world_box(), &held_box) >= SURVEY_SAME_BOX_IOU
+                })
+            })
+            .map(|(k, _)| (*k).clone())
+            .collect();
+        for k in std::iter::once(&chosen).chain(same.iter()) {
+            if let Some(t) = session.tracks.get_mut(k) {
+                t.attach(i, &h.pose);
+            }
         }
     }
     for t in session.tracks.values_mut() {
@@ -1035,19 +1114,50 @@ mod tests {
             has_object: false,
         };
         // an open hand at the cup holds nothing
-        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 0.0)] });
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 0.0)] }, &[]);
         assert!(session.tracks.values().all(|t| t.attached.is_none()));
         // closed: the cup (not the desk) is held, and moves with the hand
-        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 1.0)] });
-        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(-0.19, 1.0)] });
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.31, 1.0)] }, &[]);
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(-0.19, 1.0)] }, &[]);
         let x = session.tracks["cup_1"].x;
         assert!((x - Vector3::new(-0.20, 0.0, 0.80)).norm() < 1e-9, "{x:?}");
         assert!(session.tracks["desk_1"].attached.is_none());
         assert_eq!(session.tracks["desk_1"].x, Vector3::new(0.50, 0.0, 0.37));
         // opened: let go, and stays where it was left
-        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.5, 0.0)] });
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.5, 0.0)] }, &[]);
         assert!(session.tracks["cup_1"].attached.is_none());
         assert!((session.tracks["cup_1"].x - x).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_hand_holds_its_target_under_every_name_and_not_the_apple_inside() {
+        let mut session = Session::default();
+        let named = |c: [f64; 3], half: [f64; 3], phrase: &str| {
+            let mut m = crate::track::tests::measurement(c, half, false);
+            m.origin.phrase = phrase.into();
+            m
+        };
+        // a basket known under the survey's name and the plan's, with an
+        // apple at its centre (the grasp point is nearest the apple)
+        session.tracks.insert("basket_1".into(), Track::new(1, named([0.32, 0.0, 0.80], [0.13, 0.10, 0.06], "basket"), 0));
+        session.tracks.insert("obj_1".into(), Track::new(2, named([0.33, 0.0, 0.80], [0.13, 0.10, 0.06], "basket"), 0));
+        session.tracks.insert("apple_1".into(), Track::new(3, named([0.30, 0.0, 0.79], [0.04, 0.04, 0.04], "apple"), 0));
+        let hand = |x: f64| HandView {
+            side: pb::HandSide::Right,
+            pose: Isometry3::translation(x, 0.0, 0.80),
+            closure: 1.0,
+            has_object: true,
+        };
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.30)] }, &["obj_1"]);
+        assert!(session.tracks["obj_1"].attached.is_some(), "the target is held");
+        assert!(session.tracks["basket_1"].attached.is_some(), "so is its other name");
+        assert!(session.tracks["apple_1"].attached.is_none(), "the apple is another object");
+        // without a target the nearest is taken (the old behaviour)
+        for t in session.tracks.values_mut() {
+            t.attached = None;
+        }
+        follow_hands(&mut session, &RobotView { base: None, hands: vec![hand(0.30)] }, &[]);
+        assert!(session.tracks["apple_1"].attached.is_some());
     }
 
     #[test]

@@ -76,6 +76,8 @@ pub struct Measurement {
     pub origin: MaskOrigin,
     /// Mean colour of the mask (0–255), when the frame had RGB8.
     pub colour: Option<[f64; 3]>,
+    /// Where the camera was (world), when known.
+    pub eye: Option<Vector3<f64>>,
 }
 
 /// The filtered state of one entity.
@@ -111,7 +113,27 @@ pub struct Track {
     /// prediction follows the hand, so a carried object keeps its place in
     /// the hand while the camera looks elsewhere or the base walks.
     pub attached: Option<(usize, Vector3<f64>)>,
+    /// Furniture: it does not move, so out-of-gate views never make it
+    /// jump (a view of the other table is not this table moved); a wrong
+    /// track is retired by misses in view instead.
+    pub fixed: bool,
+    /// Median depth (m) of the whole view the extents came from: a box
+    /// seen whole from 4.5 m can be 0.2 m off, and a close view that cuts
+    /// it is then worth more than the box.
+    pub extents_depth_m: f64,
 }
+
+/// A cut view at most this share of the box's source depth re-anchors the
+/// box on the face it sees.
+const REANCHOR_DEPTH_RATIO: f64 = 0.5;
+/// The most a cut view moves a box seen whole, m.
+const REANCHOR_MAX_M: f64 = 0.3;
+/// A face seen this much (m) behind the box's face moves the box.
+const REANCHOR_TOL_M: f64 = 0.02;
+/// The view direction must be this aligned (cosine) with an axis for the
+/// view's near face along it to be the object's face (across the view, a
+/// cut is the image border's).
+const REANCHOR_AXIS_COS: f64 = 0.7;
 
 /// A whole view replaces the extents of cut views when it spans at least
 /// this share of their union along every world axis.
@@ -140,6 +162,7 @@ impl Track {
     /// a wrongly turned box overstates what was seen (a desk's cut view at a
     /// 0.2 rad yaw reached 12 cm in front of the desk).
     pub fn new(id: u64, mut m: Measurement, stamp_nanos: i64) -> Self {
+        let m_depth = if m.lifted.truncated { 0.0 } else { m.lifted.median_depth_m };
         let (x, half_extents) = if m.lifted.truncated {
             m.lifted.obb.rotation = UnitQuaternion::identity();
             (m.lifted.aabb.center(), m.lifted.aabb.half_extents())
@@ -160,6 +183,8 @@ impl Track {
             pending: None,
             hits: 1,
             attached: None,
+            fixed: false,
+            extents_depth_m: m_depth,
         }
     }
 
@@ -214,7 +239,13 @@ impl Track {
                 // A view cut by the image border shows part of a box already
                 // seen whole: its centroid is biased towards the image
                 // centre, so it is not filtered in; the known box moves just
-                // enough to contain what is seen (a partial view bounds it).
+                // enough to contain what is seen (a partial view bounds it),
+                // and a much closer one puts the face it sees where it sees it.
+                if let Some(eye) = m.eye
+                    && m.lifted.median_depth_m < REANCHOR_DEPTH_RATIO * self.extents_depth_m
+                {
+                    self.reanchor(&m.lifted.aabb, &eye);
+                }
                 self.contain(&m.lifted.aabb);
                 let rotation = self.last.lifted.obb.rotation;
                 self.accept(m, rotation);
@@ -233,6 +264,7 @@ impl Track {
             self.x += k * (m.lifted.centroid - self.x);
             self.p = (Matrix3::identity() - k) * self.p;
             self.p = (self.p + self.p.transpose()) * 0.5;
+            self.extents_depth_m = m.lifted.median_depth_m;
             // a whole view: it replaces extents that came from cut views only
             if self.extents_truncated {
                 self.half_extents = m.lifted.obb.half_extents;
@@ -244,6 +276,12 @@ impl Track {
             let rotation = m.lifted.obb.rotation;
             self.accept(m, rotation);
             return UpdateOutcome::Accepted;
+        }
+        if self.fixed {
+            self.pending = None;
+            self.miss(p);
+            self.inconsistent = true;
+            return UpdateOutcome::Rejected;
         }
         let z = m.lifted.centroid;
         let count = match self.pending {
@@ -291,6 +329,33 @@ impl Track {
     /// measurement's rotation).
     pub fn world_box(&self) -> cybo_geom::Aabb {
         cybo_geom::Obb::new(self.x, self.half_extents, self.last.lifted.obb.rotation).aabb()
+    }
+
+    /// Moves the box so its face toward the camera is where a close cut
+    /// view `seen` (from `eye`) shows it: the space between the camera and a
+    /// seen surface is empty. Only along the horizontal axis the camera looks
+    /// along (across it a cut view ends at the image border, not at a face),
+    /// by at most [`REANCHOR_MAX_M`].
+    pub fn reanchor(&mut self, seen: &cybo_geom::Aabb, eye: &Vector3<f64>) {
+        let b = self.world_box();
+        let dir = seen.center() - eye;
+        let horizontal = (dir.x * dir.x + dir.y * dir.y).sqrt();
+        if horizontal < 1e-6 {
+            return;
+        }
+        for i in 0..2 {
+            if dir[i].abs() / horizontal < REANCHOR_AXIS_COS {
+                continue;
+            }
+            let shift = if eye[i] < seen.min[i] && seen.min[i] > b.min[i] + REANCHOR_TOL_M {
+                (seen.min[i] - b.min[i]).min(REANCHOR_MAX_M)
+            } else if eye[i] > seen.max[i] && seen.max[i] < b.max[i] - REANCHOR_TOL_M {
+                -(b.max[i] - seen.max[i]).min(REANCHOR_MAX_M)
+            } else {
+                0.0
+            };
+            self.x[i] += shift;
+        }
     }
 
     /// Moves the box (centre `x`, `half_extents` at the last rotation) the
@@ -418,6 +483,7 @@ pub(crate) mod tests {
             },
             origin: MaskOrigin::default(),
             colour: None,
+            eye: None,
         }
     }
 
@@ -460,6 +526,51 @@ pub(crate) mod tests {
         assert!(t.extents_truncated);
         let after = t.world_box();
         assert!((after.min - b.min).norm() < 1e-9 && (after.max - b.max).norm() < 1e-9, "{after:?} vs {b:?}");
+    }
+
+    #[test]
+    fn a_close_cut_view_puts_a_far_box_where_its_face_is_seen() {
+        let p = TrackingParams::default();
+        // a table seen whole from 4.5 m, 18 cm nearer than it is (its near
+        // face is at x = 2.23, the far view put it at 2.05)
+        let mut far = measurement([2.345, 0.15, 0.37], [0.295, 0.6, 0.38], false);
+        far.lifted.median_depth_m = 4.5;
+        far.lifted.covariance = Matrix3::identity() * 0.05f64.powi(2);
+        let mut t = Track::new(1, far, 0);
+        // from 1 m: its front face and legs, cut by the image border
+        let mut close = measurement([2.26, 0.25, 0.19], [0.03, 0.35, 0.19], true);
+        close.lifted.median_depth_m = 1.0;
+        close.eye = Some(Vector3::new(1.25, 0.2, 1.2));
+        let mut same_depth = close.clone();
+        assert_eq!(t.step(Some(close), 100_000_000, &p), UpdateOutcome::Accepted);
+        let b = t.world_box();
+        assert!((b.min.x - 2.23).abs() < 1e-9, "the near face is where it was seen: {b:?}");
+        assert!((t.half_extents - Vector3::new(0.295, 0.6, 0.38)).norm() < 1e-12, "the size is kept");
+        assert!((b.center().y - 0.15).abs() < 1e-9, "across the view nothing moves: {b:?}");
+        // a view from as far as the box's own does not move it
+        let mut u = Track::new(2, measurement([2.345, 0.15, 0.37], [0.295, 0.6, 0.38], false), 0);
+        u.extents_depth_m = 1.5;
+        same_depth.lifted.median_depth_m = 1.0;
+        assert_eq!(u.step(Some(same_depth), 100_000_000, &p), UpdateOutcome::Accepted);
+        assert!((u.world_box().min.x - 2.05).abs() < 1e-9, "{:?}", u.world_box());
+    }
+
+    #[test]
+    fn furniture_does_not_jump_to_the_other_table() {
+        let p = TrackingParams::default();
+        let mut t = Track::new(1, measurement([2.3, 0.0, 0.37], [0.3, 0.6, 0.38], false), 0);
+        t.fixed = true;
+        for k in 1..=5 {
+            let other = measurement([-1.7, 0.0, 0.37], [0.3, 0.6, 0.38], false);
+            assert_eq!(t.step(Some(other), k * 100_000_000, &p), UpdateOutcome::Rejected);
+        }
+        assert!((t.x - Vector3::new(2.3, 0.0, 0.37)).norm() < 1e-9, "{:?}", t.x);
+        // a movable object does jump
+        t.fixed = false;
+        let outcomes: Vec<_> = (6..=8)
+            .map(|k| t.step(Some(measurement([-1.7, 0.0, 0.37], [0.3, 0.6, 0.38], false)), k * 100_000_000, &p))
+            .collect();
+        assert_eq!(outcomes.last(), Some(&UpdateOutcome::Jumped), "{outcomes:?}");
     }
 
     #[test]

@@ -377,6 +377,19 @@ impl<'a> Builder<'a> {
         let found: Vec<&Entity> = self.scene.find(&np.head, &np.attributes);
         let found: Vec<&Entity> =
             found.into_iter().filter(|e| usable_ref(&e.r#ref) && !is_person(&e.category)).collect();
+        // "the other table": not the one the object rests on, nor the one
+        // the robot stands at
+        let found: Vec<&Entity> = if np.other {
+            let here = [self.last.as_ref().and_then(|o| o.support.as_deref()), self.at.as_deref()];
+            let others: Vec<&Entity> =
+                found.iter().copied().filter(|e| !here.contains(&Some(e.r#ref.as_str()))).collect();
+            if others.is_empty() && !found.is_empty() {
+                return Err(self.scene_err(format!("there is no other {} than the one here", np.head)));
+            }
+            others
+        } else {
+            found
+        };
         if let Some(e) = found.first() {
             return Ok(Place::known(e));
         }

@@ -24,6 +24,8 @@ pub(crate) struct Np {
     pub pronoun: bool,
     /// "me", "us": the person speaking.
     pub speaker: bool,
+    /// "the other table", "another tray": not the one the object is on.
+    pub other: bool,
 }
 
 /// Where a place goes: into a container or onto a support.
@@ -467,7 +469,9 @@ pub(crate) fn np(text: &str) -> Np {
         Some((i, p)) => (&text[..i], Some(Box::new(np(&text[i + p.len()..])))),
         None => (text, None),
     };
-    let words: Vec<&str> = main.split(' ').filter(|w| !w.is_empty() && !DETERMINERS.contains(w)).collect();
+    let all_words: Vec<&str> = main.split(' ').filter(|w| !w.is_empty() && !DETERMINERS.contains(w)).collect();
+    let other = all_words.iter().any(|w| matches!(*w, "other" | "another"));
+    let words: Vec<&str> = all_words.into_iter().filter(|w| !matches!(*w, "other" | "another")).collect();
     let joined = words.join(" ");
     let pronoun = matches!(joined.as_str(), "it" | "them" | "that one" | "this one");
     let speaker = matches!(joined.as_str(), "me" | "us" | "myself");
@@ -481,6 +485,7 @@ pub(crate) fn np(text: &str) -> Np {
             on,
             pronoun: false,
             speaker: false,
+            other: false,
         };
     }
     let head_word = words.last().copied().unwrap_or("");
@@ -495,7 +500,7 @@ pub(crate) fn np(text: &str) -> Np {
     if let Some(last) = phrase_words.last_mut() {
         *last = singular(last);
     }
-    Np { text: phrase_words.join(" "), head, attributes, on, pronoun, speaker }
+    Np { text: phrase_words.join(" "), head, attributes, on, pronoun, speaker, other }
 }
 
 #[cfg(test)]
