@@ -713,6 +713,15 @@ fn is_furniture_phrase(p: &str) -> bool {
     SURVEY_FURNITURE_NOUNS.contains(&head_noun(p))
 }
 
+/// Boxes whose volumes differ by more than this factor are not one object
+/// by their centroids alone (an apple at the centre of the basket it is in).
+const SURVEY_SAME_SIZE_RATIO: f64 = 4.0;
+
+fn similar_size(a: &Aabb, b: &Aabb) -> bool {
+    let (va, vb) = (a.volume(), b.volume());
+    va.min(vb) * SURVEY_SAME_SIZE_RATIO >= va.max(vb)
+}
+
 /// Volume of the intersection of two boxes, m³.
 fn overlap_volume(a: &Aabb, b: &Aabb) -> f64 {
     let lo = a.min.sup(&b.min);
@@ -744,8 +753,8 @@ const TRACKED_TEMPORAL_SCORE: f64 = 0.5;
 /// One physical object often answers several prompts (an alias, a
 /// lookalike): candidates are taken in order of segmentation score, and one
 /// whose box overlaps an object already named (in this frame or by a
-/// track) is the same object — it keeps that name if its phrase is the
-/// same, and is dropped otherwise. So looking again from another pitch, or
+/// track) is the same object — it keeps that name (a new phrase becomes an
+/// alias; a second view of it in one frame is dropped). So looking again from another pitch, or
 /// prompting "cup" and "mug", does not duplicate objects.
 fn expand_survey(
     session: &mut Session,
@@ -786,7 +795,7 @@ fn expand_survey(
         let furniture = is_furniture_phrase;
         let overlap = overlap_volume(&a.aabb, &b.aabb);
         aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU
-            || (a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M
+            || ((a.centroid - b.centroid).norm() <= SURVEY_SAME_CENTROID_M && similar_size(&a.aabb, &b.aabb))
             || (same_noun && (a.truncated || b.truncated) && overlap > 0.0)
             || (a_phrase.as_deref().is_some_and(furniture)
                 && furniture(b_phrase)
@@ -805,10 +814,17 @@ fn expand_survey(
         let known = session.tracks.iter().find(|(k, t)| same_place(&track_estimate(t), k, c, &spec.phrase));
         let name = match known {
             Some((key, _)) if phrase_from_ref(key).is_some_and(|p| p == spec.phrase) => key.clone(),
+            // known under another phrase: this view is of it too (the near
+            // table answering "table" in a frame where "coffee table" missed
+            // it), so it is reported under its name — else what rests on it
+            // has no support in this frame
             Some((key, _)) => {
                 let key = key.clone();
                 add_alias(&mut session.aliases, &key, &spec.phrase);
-                continue;
+                if named.iter().any(|(n, _)| *n == key) {
+                    continue;
+                }
+                key
             }
             None => {
                 let near = session.tracks.iter().find(|(key, t)| {
@@ -1064,6 +1080,48 @@ mod tests {
         let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
         assert_eq!(named, ["desk_1", "tray_1"], "{out:?}");
         assert_eq!(session.aliases.get("desk_1").map(Vec::as_slice), Some(&["coffee table".to_owned()][..]));
+    }
+
+    #[test]
+    fn an_apple_in_a_basket_is_two_objects_and_a_table_seen_under_its_alias_keeps_its_name() {
+        let spec = |phrase: &str| EntitySpec {
+            plan_ref: None,
+            phrase: phrase.to_owned(),
+            category: None,
+            attributes: vec![],
+            relations: vec![],
+            role: pb::EntityRole::Target,
+            all_instances: true,
+            only: None,
+        };
+        let cand = |c: [f64; 3], half: [f64; 3]| LiftedCandidate {
+            index: 0,
+            lifted: crate::track::tests::measurement(c, half, false).lifted,
+            colour: None,
+        };
+        let specs = [spec("apple"), spec("coffee table"), spec("table"), spec("basket")];
+        let phrases: Vec<String> = specs.iter().map(|s| s.phrase.clone()).collect();
+        let table = cand([-1.7, 0.0, 0.375], [0.3, 0.6, 0.375]);
+        let basket = cand([-1.75, 0.2, 0.815], [0.13, 0.10, 0.06]);
+        // the apple's centre 1 cm from the basket's
+        let apple = cand([-1.75, 0.2, 0.805], [0.0375, 0.0375, 0.0375]);
+        let mut session = Session::default();
+        let first = vec![vec![apple.clone()], vec![table.clone()], vec![], vec![basket.clone()]];
+        let out = expand_survey(&mut session, &specs, &phrases, &first);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["apple_1", "coffee_table_1", "basket_1"], "{out:?}");
+        for (k, l) in [("apple_1", &apple), ("coffee_table_1", &table), ("basket_1", &basket)] {
+            let m = Measurement { lifted: l.lifted.clone(), origin: MaskOrigin::default(), colour: None, eye: None };
+            session.tracks.insert(k.into(), Track::new(1, m, 0));
+        }
+        // next frame "coffee table" misses the table and "table" sees it:
+        // it is the coffee table, reported under its name (what rests on it
+        // needs it in the frame)
+        let second = vec![vec![apple], vec![], vec![table], vec![basket]];
+        let out = expand_survey(&mut session, &specs, &phrases, &second);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["apple_1", "coffee_table_1", "basket_1"], "{out:?}");
+        assert_eq!(session.aliases.get("coffee_table_1").map(Vec::as_slice), Some(&["table".to_owned()][..]));
     }
 
     #[test]

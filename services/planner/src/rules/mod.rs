@@ -109,6 +109,10 @@ pub(crate) struct Builder<'a> {
     pub next_obj: u32,
     /// The location key of the current stance.
     pub at: Option<String>,
+    /// The object the current stance was chosen for, when it was one: a
+    /// stance at a desk for the cup at one end does not reach (or see) the
+    /// bottle at the other, so the next pick walks again.
+    pub near: Option<String>,
     pub held: Vec<Held>,
     /// The last object mentioned, for "it".
     pub last: Option<Obj>,
@@ -125,6 +129,7 @@ impl<'a> Builder<'a> {
             next_id: 1,
             next_obj: 1,
             at: None,
+            near: None,
             held: Vec::new(),
             last: None,
             moved: Vec::new(),
@@ -408,10 +413,11 @@ impl<'a> Builder<'a> {
     /// Walks to `loc` unless already there.
     fn approach_obj(&mut self, obj: &Obj) -> Result<(), RulesError> {
         let loc = obj.location();
-        if self.at.as_deref() != Some(loc.as_str()) {
+        if self.at.as_deref() != Some(loc.as_str()) || self.near.as_deref() != Some(obj.r#ref.as_str()) {
             let carrying = self.held.first().map(|h| (h.obj.clone(), h.hand));
             self.push(templates::approach_object(obj, carrying.as_ref()));
             self.at = Some(loc);
+            self.near = Some(obj.r#ref.clone());
         }
         Ok(())
     }
@@ -423,6 +429,8 @@ impl<'a> Builder<'a> {
             self.push(templates::approach_place(place, carrying.as_ref()));
             self.at = Some(loc);
         }
+        // (the place's own approach moves the stance to the destination)
+        self.near = None;
         Ok(())
     }
 
@@ -431,6 +439,7 @@ impl<'a> Builder<'a> {
             let carrying = self.held.first().map(|h| (h.obj.clone(), h.hand));
             self.push(templates::approach_person(person, carrying.as_ref()));
             self.at = Some(person.r#ref.clone());
+            self.near = None;
         }
         Ok(())
     }
