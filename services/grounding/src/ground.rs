@@ -466,6 +466,16 @@ impl Grounder {
                 // tracked, a candidate well inside the track's gate is it
                 // (the reference may be badly seen from here: the desk under
                 // a bottle, from close up)
+                // a detection below SAM3's own threshold may confirm a track
+                // where it is, never move it (a can answering "bottle" at
+                // 0.34 took a bottle's track, whose gate had grown while the
+                // bottle was hidden, 15 cm to the can)
+                if c.lifted.score < WEAK_DETECTION_SCORE
+                    && track.is_some_and(|t| (c.lifted.centroid - t.x).norm() > WEAK_DETECTION_MOVE_M)
+                {
+                    tracing::trace!(phrase = %spec.phrase, k, "weak detection away from the track");
+                    continue;
+                }
                 let tracked = track.is_some() && temp >= TRACKED_TEMPORAL_SCORE;
                 if !tracked && rivals.iter().any(|b| is_view_of(b, &c.lifted)) {
                     tracing::trace!(phrase = %spec.phrase, k, "candidate is another tracked instance");
@@ -739,6 +749,13 @@ fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
     let union = vol(a) + vol(b) - inter;
     if union <= 0.0 { 0.0 } else { inter / union }
 }
+
+/// Segmentation scores below this (SAM3's default confidence threshold) are
+/// weak detections: lookalikes and ghosts score there.
+const WEAK_DETECTION_SCORE: f64 = 0.5;
+/// A weak detection farther than this (m) from its entity's track does not
+/// update it.
+const WEAK_DETECTION_MOVE_M: f64 = 0.05;
 
 /// A candidate whose temporal score against the entity's track is at least
 /// this (its squared Mahalanobis distance within ~70 % of the gate) is the

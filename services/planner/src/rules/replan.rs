@@ -87,6 +87,26 @@ pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &S
         r.reground(st)?;
         r.retry(st, false);
         format!("target not reliably seen: re-ground it with the bare phrase, then retry subtask {id}")
+    } else if failed && action == Some(Action::Place) && has(PredicateKey::GripperOpen) {
+        // the hand never opened: the object is still in it, so it is not
+        // picked again (a closed hand cannot) but taken to the destination
+        // again, or to another one when the retries are spent
+        let (obj, hand) = held.clone().ok_or_else(|| err(format!("subtask {id} holds no object")))?;
+        let spent = feedback.retries >= st.max_retry;
+        match if spent { r.alternative(st) } else { None } {
+            Some(place) => {
+                let mut again = templates::place(&obj, &place, hand);
+                again.subtask_id = st.subtask_id;
+                r.approach_for(&place, &obj, hand);
+                r.retry(&again, true);
+                format!("placing failed with {} still in hand and the retry budget spent: use {} instead", obj.r#ref, place.r#ref)
+            }
+            None => {
+                r.reposition(st, held.as_ref())?;
+                r.retry(st, true);
+                format!("placing failed with {} still in hand: approach the destination again, then retry subtask {id}", obj.r#ref)
+            }
+        }
     } else if failed && action == Some(Action::Place) {
         let (obj, hand) = held.clone().ok_or_else(|| err(format!("subtask {id} holds no object")))?;
         let spent = feedback.retries >= st.max_retry;

@@ -77,6 +77,36 @@ fn failed_place_with_budget_spent_uses_another_container() -> anyhow::Result<()>
 }
 
 #[test]
+fn a_place_that_never_opened_the_hand_goes_back_to_the_destination_without_a_re_pick() -> anyhow::Result<()> {
+    let s = Scene::from(&scene("tabletop_sorting")?);
+    let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
+    let place = id_of(&plan, Action::Place, 0)?;
+    let old_dest = plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
+    let completed: Vec<u32> =
+        plan.subtasks.iter().take_while(|st| st.subtask_id != place).map(|st| st.subtask_id).collect();
+    let max_old = plan.subtasks.iter().map(|st| st.subtask_id).max().unwrap_or(0);
+    let inserted = |p: &Plan| -> Vec<(SubtaskType, Option<Action>)> {
+        p.subtasks.iter().filter(|st| st.subtask_id > max_old).map(|st| (st.kind, st.manipulation.action)).collect()
+    };
+    // within the budget: walk to the same container again and place
+    let fb = feedback(&plan, place, pb::SubtaskStatus::Failed, &[PredicateKey::Inside, PredicateKey::GripperOpen], 0);
+    let r = rules::replan::replan(&plan, &fb, &completed, &s)?;
+    assert_kept(&plan, &r.plan, &completed);
+    assert_eq!(inserted(&r.plan), [(SubtaskType::Locomotion, None)], "{}", r.rationale);
+    let dest = r.plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
+    assert_eq!(dest, old_dest);
+    assert!(r.rationale.contains("still in hand"), "{}", r.rationale);
+    // spent: another container, still no pick
+    let fb = feedback(&plan, place, pb::SubtaskStatus::Failed, &[PredicateKey::Inside, PredicateKey::GripperOpen], 2);
+    let r = rules::replan::replan(&plan, &fb, &completed, &s)?;
+    assert_kept(&plan, &r.plan, &completed);
+    assert!(inserted(&r.plan).iter().all(|(_, a)| *a != Some(Action::Pick)), "{}", r.rationale);
+    let dest = r.plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
+    assert_ne!(dest, old_dest, "{}", r.rationale);
+    Ok(())
+}
+
+#[test]
 fn failed_place_within_budget_keeps_the_container() -> anyhow::Result<()> {
     let s = Scene::from(&scene("tabletop_sorting")?);
     let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
