@@ -615,6 +615,9 @@ impl Episode<'_> {
         let wire = pb::Subtask::from(st);
         let mut queries = entity_queries(st);
         add_supports(&mut queries, &self.scene);
+        if st.kind == SubtaskType::Manipulation {
+            add_neighbours(&mut queries, &self.scene);
+        }
         self.clients
             .supervisor
             .reset(pb::ResetSupervisorRequest { session_id: self.task_id.clone(), subtask_id: Some(st.subtask_id) })
@@ -1208,6 +1211,32 @@ pub fn add_supports(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary
     }
 }
 
+/// Adds a query for every other object the survey saw resting where a
+/// queried one rests (the bottle beside the cup on the desk, the cup
+/// already in the tray): an arm carrying something across the desk must
+/// know what stands in its way, though no predicate names it (a cup carried
+/// to a tray swept the bottle between them off the desk).
+pub fn add_neighbours(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary) {
+    let queried: Vec<String> = queries.iter().map(|q| q.r#ref.clone()).collect();
+    let supports: Vec<String> = queried
+        .iter()
+        .filter_map(|r| scene.entities.iter().find(|e| &e.r#ref == r))
+        .flat_map(|e| e.support.iter().cloned().chain(std::iter::once(e.r#ref.clone())))
+        .collect();
+    for e in &scene.entities {
+        let Some(s) = &e.support else { continue };
+        if supports.contains(s) && !queries.iter().any(|q| q.r#ref == e.r#ref) {
+            queries.push(pb::EntityQuery {
+                r#ref: e.r#ref.clone(),
+                phrase: e.phrases.first().cloned().unwrap_or_else(|| e.category.replace('_', " ")),
+                category: (!e.category.is_empty()).then(|| e.category.clone()),
+                role: pb::EntityRole::Relation as i32,
+                ..Default::default()
+            });
+        }
+    }
+}
+
 /// Furniture names of the survey vocabulary: things that stand on the floor.
 const FURNITURE: &[&str] = &["desk", "coffee table", "counter", "shelf", "table"];
 
@@ -1355,6 +1384,34 @@ mod tests {
             base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx, ..Default::default() }), gait_id: 0 }),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_manipulation_also_grounds_what_stands_beside_its_objects() {
+        let entity = |r: &str, support: Option<&str>| pb::SceneEntity {
+            r#ref: r.to_owned(),
+            category: r.trim_end_matches("_1").to_owned(),
+            phrases: vec![],
+            support: support.map(str::to_owned),
+            container: false,
+        };
+        let scene = pb::SceneSummary {
+            entities: vec![
+                entity("desk_1", None),
+                entity("cup_1", Some("desk_1")),
+                entity("bottle_1", Some("desk_1")),
+                entity("tray_1", Some("desk_1")),
+                entity("can_1", Some("tray_1")),
+                entity("apple_1", Some("shelf_1")),
+                entity("shelf_1", None),
+            ],
+        };
+        let q = |r: &str| pb::EntityQuery { r#ref: r.to_owned(), phrase: r.to_owned(), ..Default::default() };
+        // carrying the cup to the tray
+        let mut queries = vec![q("cup_1"), q("tray_1")];
+        add_neighbours(&mut queries, &scene);
+        let refs: Vec<&str> = queries.iter().map(|q| q.r#ref.as_str()).collect();
+        assert_eq!(refs, ["cup_1", "tray_1", "bottle_1", "can_1"]);
     }
 
     #[test]

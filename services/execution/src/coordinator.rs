@@ -670,12 +670,16 @@ impl Executor {
             pelvis: Vector3::from(input.state.base_position),
             holding: a.staged_holding,
         };
-        if let Some(fresh) = stages(m.action, &scene)
+        if let Some(mut fresh) = stages(m.action, &scene)
             && fresh.len() == a.stages.len()
-            && let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage))
-            && new.phase == old.phase
+            && fresh.get(a.stage).map(|s| s.phase) == a.stages.get(a.stage).map(|s| s.phase)
         {
-            old.goal = new.goal;
+            if a.staged_holding || a.holding {
+                clear_the_way(&mut fresh, a.stage, t, input.world);
+            }
+            if let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage)) {
+                old.goal = new.goal;
+            }
         }
     }
 
@@ -1268,6 +1272,39 @@ fn obstacle_refs<'a>(world: &'a Workspace, ignore: &[&str]) -> Vec<&'a Obstacle>
         .collect()
 }
 
+/// Margin (m) by which a carried object's bottom clears what it passes over.
+const CARRY_CLEARANCE_M: f64 = 0.04;
+/// The highest a hand is sent to carry something over things, m (world z).
+const CARRY_MAX_HAND_Z: f64 = 1.25;
+
+/// Raises the carry from the lift to over the destination (the `Clear` and
+/// `OverDestination` stages) so that the carried object's bottom passes
+/// `CARRY_CLEARANCE_M` above everything under its way there: the way up was
+/// planned against the destination only, and a cup carried to a tray swept
+/// a 22 cm bottle standing between them off the desk.
+fn clear_the_way(stages: &mut [Stage], at: usize, carried: &TargetHandle, world: &Workspace) {
+    let over_at = stages.iter().position(|s| s.phase == Phase::OverDestination);
+    let Some(Goal::HandTo { position: over, .. }) = over_at.and_then(|i| stages.get(i)).map(|s| s.goal) else {
+        return;
+    };
+    if !matches!(stages.get(at).map(|s| s.phase), Some(Phase::Clear | Phase::OverDestination)) {
+        return;
+    }
+    let from = [carried.centroid[0], carried.centroid[1]];
+    let half = 0.5 * carried.extent[0].max(carried.extent[1]);
+    let skip = [carried.ref_id.as_str()];
+    let Some(top) = world.tallest_under(from, [over.x, over.y], half, &skip) else { return };
+    let above_bottom = carried.center().z - carried.bottom();
+    let need = (top + CARRY_CLEARANCE_M + above_bottom).min(CARRY_MAX_HAND_Z);
+    for s in stages.iter_mut().take(over_at.map_or(0, |i| i + 1)).skip(at) {
+        match &mut s.goal {
+            Goal::RaiseTo { z, .. } => *z = z.max(need),
+            Goal::HandTo { position, .. } if s.phase == Phase::OverDestination => position.z = position.z.max(need),
+            _ => {}
+        }
+    }
+}
+
 /// Top of the furniture under the target (the highest box top not above
 /// its bottom whose footprint holds its centroid), else the target's bottom.
 pub fn support_top(world: &Workspace, t: &TargetHandle) -> f64 {
@@ -1333,4 +1370,70 @@ fn joint_ramp(
         vel.push(v);
     }
     (pos, vel)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::types::Action;
+
+    fn handle(id: &str, centroid: [f64; 3], extent: [f64; 3]) -> TargetHandle {
+        TargetHandle { ref_id: id.into(), centroid, extent, yaw: 0.0, confidence: 0.9 }
+    }
+
+    fn obstacle(id: &str, center: [f64; 3], half_extents: [f64; 3]) -> Obstacle {
+        Obstacle { id: id.into(), center, half_extents, yaw: 0.0 }
+    }
+
+    fn carry_heights(world: &Workspace) -> (f64, f64) {
+        // a lifted cup, carried to a tray 26 cm along the desk
+        let cup = handle("cup_1", [0.36, -0.10, 0.96], [0.08, 0.08, 0.10]);
+        let tray = handle("tray_1", [0.32, -0.36, 0.78], [0.36, 0.26, 0.06]);
+        let scene = Scene {
+            target: &cup,
+            destination: Some(&tray),
+            support_top: 0.75,
+            pelvis: Vector3::new(-0.2, -0.2, 0.79),
+            holding: true,
+        };
+        let mut st = stages(Action::Place, &scene).unwrap_or_default();
+        let at = st.iter().position(|s| s.phase == Phase::Clear).unwrap_or(0);
+        clear_the_way(&mut st, at, &cup, world);
+        let clear = st.iter().find_map(|s| match s.goal {
+            Goal::RaiseTo { z, .. } if s.phase == Phase::Clear => Some(z),
+            _ => None,
+        });
+        let over = st.iter().find_map(|s| match s.goal {
+            Goal::HandTo { position, .. } if s.phase == Phase::OverDestination => Some(position.z),
+            _ => None,
+        });
+        (clear.unwrap_or(f64::NAN), over.unwrap_or(f64::NAN))
+    }
+
+    #[test]
+    fn a_carried_cup_goes_over_the_bottle_between_it_and_the_tray() {
+        let desk = obstacle("desk_1", [0.5, 0.0, 0.375], [0.3, 0.7, 0.375]);
+        let tray = obstacle("tray_1", [0.32, -0.36, 0.78], [0.18, 0.13, 0.03]);
+        let bottle = obstacle("bottle_1", [0.38, -0.22, 0.86], [0.033, 0.033, 0.11]);
+        let (clear, over) = carry_heights(&Workspace { obstacles: vec![desk.clone(), tray.clone()] });
+        // only the tray's rim to clear: the usual height
+        assert!(clear < 0.95 && (clear - over).abs() < 1e-9, "{clear} {over}");
+        let (clear, over) = carry_heights(&Workspace { obstacles: vec![desk, tray, bottle] });
+        // the bottle's top (0.97) + the margin + the cup's half height
+        assert!((clear - (0.97 + CARRY_CLEARANCE_M + 0.05)).abs() < 1e-9, "{clear}");
+        assert!((over - clear).abs() < 1e-9, "{over}");
+    }
+
+    #[test]
+    fn tallest_under_looks_only_along_the_way() {
+        let ws = Workspace {
+            obstacles: vec![
+                obstacle("near", [0.5, 0.0, 0.9], [0.05, 0.05, 0.1]),
+                obstacle("aside", [0.5, 0.5, 1.5], [0.05, 0.05, 0.1]),
+            ],
+        };
+        assert_eq!(ws.tallest_under([0.0, 0.0], [1.0, 0.0], 0.04, &[]), Some(1.0));
+        assert_eq!(ws.tallest_under([0.0, 0.0], [1.0, 0.0], 0.04, &["near"]), None);
+        assert_eq!(ws.tallest_under([0.0, 0.3], [1.0, 0.3], 0.04, &[]), None);
+    }
 }

@@ -228,6 +228,9 @@ pub fn stages(action: Action, scene: &Scene<'_>) -> Option<Vec<Stage>> {
             });
             v.push(Stage { phase: Phase::Release, goal: Goal::Hand { closure: 0.0, duration: 0.4 }, closure: 0.0 });
             v.push(Stage { phase: Phase::Retreat, goal: Goal::Raise { dz: 0.08, tolerance: 0.03 }, closure: 0.0 });
+            // and out of the camera's way: a hand hovering over a tray hid
+            // the cup just put in it, so the placement could not be checked
+            v.push(Stage { phase: Phase::Retract, goal: Goal::Rest, closure: 0.0 });
         }
         Action::Release => {
             v.push(Stage { phase: Phase::Release, goal: Goal::Hand { closure: 0.0, duration: 0.4 }, closure: 0.0 });
@@ -332,7 +335,7 @@ mod tests {
         );
         assert_eq!(
             phases(Action::Place)[4..],
-            [Phase::Lift, Phase::Clear, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat]
+            [Phase::Lift, Phase::Clear, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat, Phase::Retract]
         );
         assert_eq!(phases(Action::Handover)[5..], [Phase::Present, Phase::WaitTake, Phase::Release, Phase::Retract]);
         assert_eq!(phases(Action::Reach), vec![Phase::Reach]);

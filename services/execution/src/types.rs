@@ -298,6 +298,26 @@ impl Workspace {
         });
     }
 
+    /// The highest top (m) of the boxes whose footprint comes within
+    /// `half_width` of the straight line from `from` to `to` (world xy),
+    /// skipping `skip` (ids); `None` when nothing is under the line.
+    pub fn tallest_under(&self, from: [f64; 2], to: [f64; 2], half_width: f64, skip: &[&str]) -> Option<f64> {
+        let len = (to[0] - from[0]).hypot(to[1] - from[1]);
+        let steps = ((len / 0.02).ceil() as usize).clamp(1, 500);
+        self.obstacles
+            .iter()
+            .filter(|o| !skip.contains(&o.id.as_str()))
+            .filter(|o| {
+                (0..=steps).any(|k| {
+                    let f = k as f64 / steps as f64;
+                    let p = [from[0] + (to[0] - from[0]) * f, from[1] + (to[1] - from[1]) * f];
+                    o.footprint_distance(p) <= half_width
+                })
+            })
+            .map(Obstacle::top)
+            .reduce(f64::max)
+    }
+
     fn rests_on_something(&self) -> Vec<bool> {
         self.obstacles
             .iter()

@@ -364,6 +364,7 @@ impl Grounder {
                             &self.settings.lift,
                             &mut scratch,
                         )
+                        .inspect_err(|e| tracing::trace!(phrase = %pc.phrase, k, error = %e, "lift failed"))
                         .ok()?;
                         Some(LiftedCandidate { index: k as u32, lifted: l, colour: mean_colour(frame, &c.mask) })
                     })
@@ -467,12 +468,10 @@ impl Grounder {
                 // (the reference may be badly seen from here: the desk under
                 // a bottle, from close up)
                 // a detection below SAM3's own threshold may confirm a track
-                // where it is, never move it (a can answering "bottle" at
-                // 0.34 took a bottle's track, whose gate had grown while the
-                // bottle was hidden, 15 cm to the can)
-                if c.lifted.score < WEAK_DETECTION_SCORE
-                    && track.is_some_and(|t| (c.lifted.centroid - t.x).norm() > WEAK_DETECTION_MOVE_M)
-                {
+                // where its box is, never move it (a can answering "bottle"
+                // at 0.34 took a bottle's track, whose gate had grown while
+                // the bottle was hidden, 15 cm to the can)
+                if c.lifted.score < WEAK_DETECTION_SCORE && track.is_some_and(|t| !is_view_of(&t.world_box(), &c.lifted)) {
                     tracing::trace!(phrase = %spec.phrase, k, "weak detection away from the track");
                     continue;
                 }
@@ -751,11 +750,9 @@ fn aabb_iou(a: &Aabb, b: &Aabb) -> f64 {
 }
 
 /// Segmentation scores below this (SAM3's default confidence threshold) are
-/// weak detections: lookalikes and ghosts score there.
+/// weak detections: lookalikes and ghosts score there. One that is not a
+/// view of its entity's tracked box ([`is_view_of`]) does not update it.
 const WEAK_DETECTION_SCORE: f64 = 0.5;
-/// A weak detection farther than this (m) from its entity's track does not
-/// update it.
-const WEAK_DETECTION_MOVE_M: f64 = 0.05;
 
 /// A candidate whose temporal score against the entity's track is at least
 /// this (its squared Mahalanobis distance within ~70 % of the gate) is the

@@ -126,6 +126,9 @@ pub struct Track {
 /// A cut view at most this share of the box's source depth re-anchors the
 /// box on the face it sees.
 const REANCHOR_DEPTH_RATIO: f64 = 0.5;
+/// Only a box seen whole from at least this far (m) is re-anchored: from
+/// nearer, its faces are as good as a cut view's.
+const REANCHOR_MIN_SOURCE_M: f64 = 2.5;
 /// The most a cut view moves a box seen whole, m.
 const REANCHOR_MAX_M: f64 = 0.3;
 /// A face seen this much (m) behind the box's face moves the box.
@@ -242,9 +245,14 @@ impl Track {
                 // enough to contain what is seen (a partial view bounds it),
                 // and a much closer one puts the face it sees where it sees it.
                 if let Some(eye) = m.eye
+                    && self.extents_depth_m >= REANCHOR_MIN_SOURCE_M
                     && m.lifted.median_depth_m < REANCHOR_DEPTH_RATIO * self.extents_depth_m
                 {
                     self.reanchor(&m.lifted.aabb, &eye);
+                    // once per halving of the distance: a close view cut by
+                    // the bottom of the image does not end at a face, and
+                    // re-anchoring on it every frame walked a desk away
+                    self.extents_depth_m = m.lifted.median_depth_m;
                 }
                 self.contain(&m.lifted.aabb);
                 let rotation = self.last.lifted.obb.rotation;
@@ -547,6 +555,14 @@ pub(crate) mod tests {
         assert!((b.min.x - 2.23).abs() < 1e-9, "the near face is where it was seen: {b:?}");
         assert!((t.half_extents - Vector3::new(0.295, 0.6, 0.38)).norm() < 1e-12, "the size is kept");
         assert!((b.center().y - 0.15).abs() < 1e-9, "across the view nothing moves: {b:?}");
+        // a view from as near whose face looks 7 cm farther (the image
+        // bottom cut it) does not move it again: once per halving
+        let mut cut_low = same_depth.clone();
+        cut_low.lifted.aabb = Aabb::new(Vector3::new(2.30, -0.1, 0.0), Vector3::new(2.36, 0.6, 0.38));
+        cut_low.lifted.centroid = cut_low.lifted.aabb.center();
+        assert_eq!(t.step(Some(cut_low), 150_000_000, &p), UpdateOutcome::Accepted);
+        let again = t.world_box();
+        assert!((again.min - b.min).norm() < 1e-9, "{again:?} vs {b:?}");
         // a view from as far as the box's own does not move it
         let mut u = Track::new(2, measurement([2.345, 0.15, 0.37], [0.295, 0.6, 0.38], false), 0);
         u.extents_depth_m = 1.5;
