@@ -34,3 +34,13 @@ async fn fetch_bottle_succeeds() -> anyhow::Result<()> {
 async fn place_basket_succeeds() -> anyhow::Result<()> {
     reaches_ground_truth_success("place-basket", "Put the bottle in the basket", 3).await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deliver_basket_succeeds() -> anyhow::Result<()> {
+    reaches_ground_truth_success("deliver-basket", "Take the basket to the other table", 1).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn place_coffee_succeeds() -> anyhow::Result<()> {
+    reaches_ground_truth_success("place-coffee", "Put the coffee on the coffee table", 2).await
+}

@@ -335,7 +335,15 @@ mod tests {
         );
         assert_eq!(
             phases(Action::Place)[4..],
-            [Phase::Lift, Phase::Clear, Phase::OverDestination, Phase::Lower, Phase::Release, Phase::Retreat, Phase::Retract]
+            [
+                Phase::Lift,
+                Phase::Clear,
+                Phase::OverDestination,
+                Phase::Lower,
+                Phase::Release,
+                Phase::Retreat,
+                Phase::Retract
+            ]
         );
         assert_eq!(phases(Action::Handover)[5..], [Phase::Present, Phase::WaitTake, Phase::Release, Phase::Retract]);
         assert_eq!(phases(Action::Reach), vec![Phase::Reach]);

@@ -471,7 +471,9 @@ impl Grounder {
                 // where its box is, never move it (a can answering "bottle"
                 // at 0.34 took a bottle's track, whose gate had grown while
                 // the bottle was hidden, 15 cm to the can)
-                if c.lifted.score < WEAK_DETECTION_SCORE && track.is_some_and(|t| !is_view_of(&t.world_box(), &c.lifted)) {
+                if c.lifted.score < WEAK_DETECTION_SCORE
+                    && track.is_some_and(|t| !is_view_of(&t.world_box(), &c.lifted))
+                {
                     tracing::trace!(phrase = %spec.phrase, k, "weak detection away from the track");
                     continue;
                 }
@@ -563,7 +565,8 @@ impl Grounder {
                                 Track::new(session.next_track, m, stamp)
                             }
                         };
-                        track.fixed = is_furniture_phrase(&spec.phrase) || is_furniture_phrase(&spec.category_or_noun());
+                        track.fixed =
+                            is_furniture_phrase(&spec.phrase) || is_furniture_phrase(&spec.category_or_noun());
                         session.tracks.insert(key.clone(), track);
                     }
                 }
@@ -1211,9 +1214,13 @@ mod tests {
         };
         // a basket known under the survey's name and the plan's, with an
         // apple at its centre (the grasp point is nearest the apple)
-        session.tracks.insert("basket_1".into(), Track::new(1, named([0.32, 0.0, 0.80], [0.13, 0.10, 0.06], "basket"), 0));
+        session
+            .tracks
+            .insert("basket_1".into(), Track::new(1, named([0.32, 0.0, 0.80], [0.13, 0.10, 0.06], "basket"), 0));
         session.tracks.insert("obj_1".into(), Track::new(2, named([0.33, 0.0, 0.80], [0.13, 0.10, 0.06], "basket"), 0));
-        session.tracks.insert("apple_1".into(), Track::new(3, named([0.30, 0.0, 0.79], [0.04, 0.04, 0.04], "apple"), 0));
+        session
+            .tracks
+            .insert("apple_1".into(), Track::new(3, named([0.30, 0.0, 0.79], [0.04, 0.04, 0.04], "apple"), 0));
         let hand = |x: f64| HandView {
             side: pb::HandSide::Right,
             pose: Isometry3::translation(x, 0.0, 0.80),

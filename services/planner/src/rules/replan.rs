@@ -99,12 +99,18 @@ pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &S
                 again.subtask_id = st.subtask_id;
                 r.approach_for(&place, &obj, hand);
                 r.retry(&again, true);
-                format!("placing failed with {} still in hand and the retry budget spent: use {} instead", obj.r#ref, place.r#ref)
+                format!(
+                    "placing failed with {} still in hand and the retry budget spent: use {} instead",
+                    obj.r#ref, place.r#ref
+                )
             }
             None => {
                 r.reposition(st, held.as_ref())?;
                 r.retry(st, true);
-                format!("placing failed with {} still in hand: approach the destination again, then retry subtask {id}", obj.r#ref)
+                format!(
+                    "placing failed with {} still in hand: approach the destination again, then retry subtask {id}",
+                    obj.r#ref
+                )
             }
         }
     } else if failed && action == Some(Action::Place) {
