@@ -675,6 +675,9 @@ impl Executor {
             && fresh.get(a.stage).map(|s| s.phase) == a.stages.get(a.stage).map(|s| s.phase)
         {
             if a.staged_holding || a.holding {
+                if let Some(d) = a.destination.as_ref() {
+                    free_spot(&mut fresh, t, d, input.world);
+                }
                 clear_the_way(&mut fresh, a.stage, t, input.world);
             }
             if let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage)) {
@@ -1272,6 +1275,83 @@ fn obstacle_refs<'a>(world: &'a Workspace, ignore: &[&str]) -> Vec<&'a Obstacle>
         .collect()
 }
 
+/// Grid points per side searched for a free spot in a container.
+const FREE_SPOT_GRID: usize = 7;
+/// Gap (m) kept between an object put into a container and its walls.
+const FREE_SPOT_WALL_M: f64 = 0.01;
+
+/// Moves the place point inside a low destination (a tray, a basket) off
+/// what already stands in it: among points of its floor that keep the
+/// carried object inside and clear of the objects in it, the one nearest
+/// the planned point (the centre, where a cup already stood, toppled the
+/// bottle put onto it).
+/// `OverDestination` and `Lower` move together; nothing moves when the
+/// destination is empty or nowhere is freer.
+fn free_spot(stages: &mut [Stage], carried: &TargetHandle, dest: &TargetHandle, world: &Workspace) {
+    if dest.extent[2] > crate::primitives::LOW_DESTINATION_M {
+        return;
+    }
+    let Some(Goal::HandTo { position: over, .. }) =
+        stages.iter().find(|s| s.phase == Phase::OverDestination).map(|s| s.goal)
+    else {
+        return;
+    };
+    let (s, c) = dest.yaw.sin_cos();
+    let to_local = |p: [f64; 2]| {
+        let (dx, dy) = (p[0] - dest.centroid[0], p[1] - dest.centroid[1]);
+        [c * dx + s * dy, -s * dx + c * dy]
+    };
+    let inside = |p: [f64; 2]| {
+        let l = to_local(p);
+        l[0].abs() <= 0.5 * dest.extent[0] && l[1].abs() <= 0.5 * dest.extent[1]
+    };
+    let others: Vec<([f64; 2], f64)> = world
+        .obstacles
+        .iter()
+        .filter(|o| o.id != carried.ref_id && o.id != dest.ref_id)
+        .filter(|o| inside([o.center[0], o.center[1]]) && o.bottom() < dest.centroid[2] + 0.5 * dest.extent[2])
+        .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
+        .collect();
+    if others.is_empty() {
+        return;
+    }
+    let clearance = |p: [f64; 2]| {
+        others.iter().map(|(q, r)| (p[0] - q[0]).hypot(p[1] - q[1]) - r).fold(f64::INFINITY, f64::min)
+    };
+    let r = 0.5 * carried.extent[0].max(carried.extent[1]);
+    let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
+    let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
+    let here = [over.x, over.y];
+    let need = r + FREE_SPOT_WALL_M;
+    if clearance(here) >= need {
+        return;
+    }
+    // the free point nearest the planned one (the far corner of a tray can
+    // be out of reach), else the freest
+    let n = FREE_SPOT_GRID;
+    let grid = (0..n * n).map(|k| {
+        let lx = hx * (2.0 * (k / n) as f64 / (n - 1) as f64 - 1.0);
+        let ly = hy * (2.0 * (k % n) as f64 / (n - 1) as f64 - 1.0);
+        [dest.centroid[0] + c * lx - s * ly, dest.centroid[1] + s * lx + c * ly]
+    });
+    let dist = |p: &[f64; 2]| (p[0] - here[0]).hypot(p[1] - here[1]);
+    let points: Vec<([f64; 2], f64)> = grid.map(|p| (p, clearance(p))).collect();
+    let best = points
+        .iter()
+        .filter(|(_, cl)| *cl >= need)
+        .min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0)))
+        .or_else(|| points.iter().max_by(|a, b| a.1.total_cmp(&b.1)))
+        .map(|(p, _)| *p);
+    let Some(best) = best else { return };
+    let (dx, dy) = (best[0] - here[0], best[1] - here[1]);
+    for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
+        if let Goal::HandTo { position, .. } = &mut st.goal {
+            position.x += dx;
+            position.y += dy;
+        }
+    }
+}
+
 /// Margin (m) by which a carried object's bottom clears what it passes over.
 const CARRY_CLEARANCE_M: f64 = 0.04;
 /// The highest a hand is sent to carry something over things, m (world z).
@@ -1422,6 +1502,44 @@ mod tests {
         // the bottle's top (0.97) + the margin + the cup's half height
         assert!((clear - (0.97 + CARRY_CLEARANCE_M + 0.05)).abs() < 1e-9, "{clear}");
         assert!((over - clear).abs() < 1e-9, "{over}");
+    }
+
+    #[test]
+    fn a_bottle_goes_into_the_tray_beside_the_cup_already_in_it() {
+        let bottle = handle("bottle_1", [0.36, 0.1, 1.0], [0.065, 0.065, 0.22]);
+        let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
+        let scene = Scene {
+            target: &bottle,
+            destination: Some(&tray),
+            support_top: 0.75,
+            pelvis: Vector3::new(-0.2, -0.2, 0.79),
+            holding: true,
+        };
+        let goals = |st: &[Stage]| -> Vec<[f64; 2]> {
+            st.iter()
+                .filter_map(|s| match s.goal {
+                    Goal::HandTo { position, .. } => Some([position.x, position.y]),
+                    _ => None,
+                })
+                .collect()
+        };
+        let fresh = stages(Action::Place, &scene).unwrap_or_default();
+        // an empty tray: its centre
+        let mut st = fresh.clone();
+        free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![] });
+        assert_eq!(goals(&st), goals(&fresh));
+        // a cup at its centre: the bottle goes beside it, inside the tray
+        let cup = obstacle("cup_1", [0.40, -0.40, 0.83], [0.04, 0.04, 0.05]);
+        let mut st = fresh.clone();
+        free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![cup] });
+        let g = goals(&st);
+        assert_eq!(g.len(), 2, "over and lower");
+        for p in &g {
+            let (dx, dy) = (p[0] - 0.40, p[1] + 0.40);
+            assert!(dx.hypot(dy) >= 0.04 + 0.0325 + 0.01 - 1e-9, "{p:?} is off the cup");
+            assert!(dx.abs() <= 0.18 - 0.0325 - 0.01 + 1e-9 && dy.abs() <= 0.13 - 0.0325 - 0.01 + 1e-9, "{p:?} in the tray");
+        }
+        assert!((g[0][0] - g[1][0]).abs() < 1e-12 && (g[0][1] - g[1][1]).abs() < 1e-12, "lowered where it was held over");
     }
 
     #[test]
