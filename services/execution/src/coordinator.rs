@@ -1315,9 +1315,8 @@ fn free_spot(stages: &mut [Stage], carried: &TargetHandle, dest: &TargetHandle, 
     if others.is_empty() {
         return;
     }
-    let clearance = |p: [f64; 2]| {
-        others.iter().map(|(q, r)| (p[0] - q[0]).hypot(p[1] - q[1]) - r).fold(f64::INFINITY, f64::min)
-    };
+    let clearance =
+        |p: [f64; 2]| others.iter().map(|(q, r)| (p[0] - q[0]).hypot(p[1] - q[1]) - r).fold(f64::INFINITY, f64::min);
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
     let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
     let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
@@ -1537,9 +1536,15 @@ mod tests {
         for p in &g {
             let (dx, dy) = (p[0] - 0.40, p[1] + 0.40);
             assert!(dx.hypot(dy) >= 0.04 + 0.0325 + 0.01 - 1e-9, "{p:?} is off the cup");
-            assert!(dx.abs() <= 0.18 - 0.0325 - 0.01 + 1e-9 && dy.abs() <= 0.13 - 0.0325 - 0.01 + 1e-9, "{p:?} in the tray");
+            assert!(
+                dx.abs() <= 0.18 - 0.0325 - 0.01 + 1e-9 && dy.abs() <= 0.13 - 0.0325 - 0.01 + 1e-9,
+                "{p:?} in the tray"
+            );
         }
-        assert!((g[0][0] - g[1][0]).abs() < 1e-12 && (g[0][1] - g[1][1]).abs() < 1e-12, "lowered where it was held over");
+        assert!(
+            (g[0][0] - g[1][0]).abs() < 1e-12 && (g[0][1] - g[1][1]).abs() < 1e-12,
+            "lowered where it was held over"
+        );
     }
 
     #[test]

@@ -1064,9 +1064,9 @@ mod tests {
         pb::EntityQuery { r#ref: r.to_owned(), phrase: phrase.to_owned(), ..Default::default() }
     }
 
-    #[test]
-    fn a_desk_that_also_answers_coffee_table_is_one_desk_and_a_tray_on_it_is_not() {
-        let spec = |phrase: &str| EntitySpec {
+    /// A survey query for `phrase` (every instance).
+    fn survey_spec(phrase: &str) -> EntitySpec {
+        EntitySpec {
             plan_ref: None,
             phrase: phrase.to_owned(),
             category: None,
@@ -1075,13 +1075,17 @@ mod tests {
             role: pb::EntityRole::Target,
             all_instances: true,
             only: None,
-        };
-        let cand = |c: [f64; 3], half: [f64; 3]| LiftedCandidate {
-            index: 0,
-            lifted: crate::track::tests::measurement(c, half, true).lifted,
-            colour: None,
-        };
-        let specs = [spec("desk"), spec("coffee table"), spec("tray")];
+        }
+    }
+
+    fn survey_candidate(c: [f64; 3], half: [f64; 3], truncated: bool) -> LiftedCandidate {
+        LiftedCandidate { index: 0, lifted: crate::track::tests::measurement(c, half, truncated).lifted, colour: None }
+    }
+
+    #[test]
+    fn a_desk_that_also_answers_coffee_table_is_one_desk_and_a_tray_on_it_is_not() {
+        let cand = |c: [f64; 3], half: [f64; 3]| survey_candidate(c, half, true);
+        let specs = [survey_spec("desk"), survey_spec("coffee table"), survey_spec("tray")];
         let phrases: Vec<String> = specs.iter().map(|s| s.phrase.clone()).collect();
         // two cut views of one desk under two phrases: its top, and its
         // front face with the top's near part (IoU 0.05, centres 0.4 m
@@ -1101,22 +1105,8 @@ mod tests {
 
     #[test]
     fn an_apple_in_a_basket_is_two_objects_and_a_table_seen_under_its_alias_keeps_its_name() {
-        let spec = |phrase: &str| EntitySpec {
-            plan_ref: None,
-            phrase: phrase.to_owned(),
-            category: None,
-            attributes: vec![],
-            relations: vec![],
-            role: pb::EntityRole::Target,
-            all_instances: true,
-            only: None,
-        };
-        let cand = |c: [f64; 3], half: [f64; 3]| LiftedCandidate {
-            index: 0,
-            lifted: crate::track::tests::measurement(c, half, false).lifted,
-            colour: None,
-        };
-        let specs = [spec("apple"), spec("coffee table"), spec("table"), spec("basket")];
+        let cand = |c: [f64; 3], half: [f64; 3]| survey_candidate(c, half, false);
+        let specs = [survey_spec("apple"), survey_spec("coffee table"), survey_spec("table"), survey_spec("basket")];
         let phrases: Vec<String> = specs.iter().map(|s| s.phrase.clone()).collect();
         let table = cand([-1.7, 0.0, 0.375], [0.3, 0.6, 0.375]);
         let basket = cand([-1.75, 0.2, 0.815], [0.13, 0.10, 0.06]);

@@ -50,14 +50,23 @@ fn assert_kept(old: &Plan, new: &Plan, completed: &[u32]) {
     cybo_model::validate_plan(new).unwrap_or_else(|e| panic!("replanned plan invalid: {e}"));
 }
 
-#[test]
-fn failed_place_with_budget_spent_uses_another_container() -> anyhow::Result<()> {
+/// The sorting scene, its plan, its first PLACE, that PLACE's destination
+/// and the subtasks completed before it.
+struct FirstPlace(Scene, Plan, u32, Option<String>, Vec<u32>);
+
+fn sorting_first_place() -> anyhow::Result<FirstPlace> {
     let s = Scene::from(&scene("tabletop_sorting")?);
     let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
     let place = id_of(&plan, Action::Place, 0)?;
     let old_dest = plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
     let completed: Vec<u32> =
         plan.subtasks.iter().take_while(|st| st.subtask_id != place).map(|st| st.subtask_id).collect();
+    Ok(FirstPlace(s, plan, place, old_dest, completed))
+}
+
+#[test]
+fn failed_place_with_budget_spent_uses_another_container() -> anyhow::Result<()> {
+    let FirstPlace(s, plan, place, old_dest, completed) = sorting_first_place()?;
     let fb = feedback(&plan, place, pb::SubtaskStatus::Failed, &[PredicateKey::Inside], 2);
     let r = rules::replan::replan(&plan, &fb, &completed, &s)?;
     assert_kept(&plan, &r.plan, &completed);
@@ -78,12 +87,7 @@ fn failed_place_with_budget_spent_uses_another_container() -> anyhow::Result<()>
 
 #[test]
 fn a_place_that_never_opened_the_hand_goes_back_to_the_destination_without_a_re_pick() -> anyhow::Result<()> {
-    let s = Scene::from(&scene("tabletop_sorting")?);
-    let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
-    let place = id_of(&plan, Action::Place, 0)?;
-    let old_dest = plan.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
-    let completed: Vec<u32> =
-        plan.subtasks.iter().take_while(|st| st.subtask_id != place).map(|st| st.subtask_id).collect();
+    let FirstPlace(s, plan, place, old_dest, completed) = sorting_first_place()?;
     let max_old = plan.subtasks.iter().map(|st| st.subtask_id).max().unwrap_or(0);
     let inserted = |p: &Plan| -> Vec<(SubtaskType, Option<Action>)> {
         p.subtasks.iter().filter(|st| st.subtask_id > max_old).map(|st| (st.kind, st.manipulation.action)).collect()
