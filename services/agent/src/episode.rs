@@ -1217,10 +1217,9 @@ pub fn add_supports(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary
 /// know what stands in its way, though no predicate names it (a cup carried
 /// to a tray swept the bottle between them off the desk).
 pub fn add_neighbours(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSummary) {
-    let queried: Vec<String> = queries.iter().map(|q| q.r#ref.clone()).collect();
-    let supports: Vec<String> = queried
+    let supports: Vec<String> = queries
         .iter()
-        .filter_map(|r| scene.entities.iter().find(|e| &e.r#ref == r))
+        .filter_map(|q| scene.entities.iter().find(|e| e.r#ref == q.r#ref))
         .flat_map(|e| e.support.iter().cloned().chain(std::iter::once(e.r#ref.clone())))
         .collect();
     for e in &scene.entities {

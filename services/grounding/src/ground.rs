@@ -425,6 +425,7 @@ impl Grounder {
                 .fold(f64::INFINITY, f64::min);
             let category = spec.category_or_noun();
             let track = session.tracks.get(&keys[i].0);
+            let track_box = track.map(Track::world_box);
             // other tracked furniture answering this phrase (the other
             // table): a view of it is not this entity unless it lies in this
             // entity's own gate. (Furniture only: a movable object can be
@@ -471,9 +472,7 @@ impl Grounder {
                 // where its box is, never move it (a can answering "bottle"
                 // at 0.34 took a bottle's track, whose gate had grown while
                 // the bottle was hidden, 15 cm to the can)
-                if c.lifted.score < WEAK_DETECTION_SCORE
-                    && track.is_some_and(|t| !is_view_of(&t.world_box(), &c.lifted))
-                {
+                if c.lifted.score < WEAK_DETECTION_SCORE && track_box.is_some_and(|b| !is_view_of(&b, &c.lifted)) {
                     tracing::trace!(phrase = %spec.phrase, k, "weak detection away from the track");
                     continue;
                 }

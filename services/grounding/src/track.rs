@@ -549,7 +549,7 @@ pub(crate) mod tests {
         let mut close = measurement([2.26, 0.25, 0.19], [0.03, 0.35, 0.19], true);
         close.lifted.median_depth_m = 1.0;
         close.eye = Some(Vector3::new(1.25, 0.2, 1.2));
-        let mut same_depth = close.clone();
+        let same_depth = close.clone();
         assert_eq!(t.step(Some(close), 100_000_000, &p), UpdateOutcome::Accepted);
         let b = t.world_box();
         assert!((b.min.x - 2.23).abs() < 1e-9, "the near face is where it was seen: {b:?}");
@@ -563,12 +563,16 @@ pub(crate) mod tests {
         assert_eq!(t.step(Some(cut_low), 150_000_000, &p), UpdateOutcome::Accepted);
         let again = t.world_box();
         assert!((again.min - b.min).norm() < 1e-9, "{again:?} vs {b:?}");
-        // a view from as far as the box's own does not move it
-        let mut u = Track::new(2, measurement([2.345, 0.15, 0.37], [0.295, 0.6, 0.38], false), 0);
-        u.extents_depth_m = 1.5;
-        same_depth.lifted.median_depth_m = 1.0;
-        assert_eq!(u.step(Some(same_depth), 100_000_000, &p), UpdateOutcome::Accepted);
-        assert!((u.world_box().min.x - 2.05).abs() < 1e-9, "{:?}", u.world_box());
+        // not re-anchored: a far box seen from not much nearer (3 m, then
+        // 2 m), and a box seen whole from nearer than 2.5 m (2 m, then 0.5 m)
+        for (source, view) in [(3.0, 2.0), (2.0, 0.5)] {
+            let mut u = Track::new(2, measurement([2.345, 0.15, 0.37], [0.295, 0.6, 0.38], false), 0);
+            u.extents_depth_m = source;
+            let mut v = same_depth.clone();
+            v.lifted.median_depth_m = view;
+            assert_eq!(u.step(Some(v), 100_000_000, &p), UpdateOutcome::Accepted);
+            assert!((u.world_box().min.x - 2.05).abs() < 1e-9, "{source} {view}: {:?}", u.world_box());
+        }
     }
 
     #[test]
