@@ -208,11 +208,17 @@ pub struct PhysicsSpec {
     pub friction: f64,
     /// Restitution of every surface.
     pub restitution: f64,
+    /// Fastest a penetration is pushed apart, m/s. A held object follows
+    /// the hand kinematically and can be moved into a bottle or a basket's
+    /// wall within one substep; at the engine's default (10 m/s) the
+    /// overlap flung a 0.4 kg bottle off the table, where a hand pushing
+    /// into it would only shove it.
+    pub max_corrective_velocity: f64,
 }
 
 impl Default for PhysicsSpec {
     fn default() -> Self {
-        Self { max_substep: 0.005, gravity: 9.81, friction: 0.8, restitution: 0.0 }
+        Self { max_substep: 0.005, gravity: 9.81, friction: 0.8, restitution: 0.0, max_corrective_velocity: 1.0 }
     }
 }
 
@@ -778,6 +784,7 @@ impl SceneSpec {
         check_nonneg("physics.gravity", p.gravity)?;
         check_nonneg("physics.friction", p.friction)?;
         check_prob("physics.restitution", p.restitution)?;
+        finite_pos("physics.max_corrective_velocity", p.max_corrective_velocity)?;
         let g = &self.grasp;
         finite_pos("grasp.tolerance", g.tolerance)?;
         check_prob("grasp.base_failure", g.base_failure)?;

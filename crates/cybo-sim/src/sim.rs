@@ -14,6 +14,10 @@ use crate::scene::{
     EntityInfo, EntityKind, Layout, PERSON_RADIUS, PersonParams, ROBOT_RADIUS, SceneSpec, Shape, rect_point_distance,
 };
 
+/// A base step that brings it nearer an obstacle it touches by less than
+/// this (m) moves along the obstacle, not into it.
+const SLIDE_TOLERANCE_M: f64 = 1e-6;
+
 /// Who holds an object.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Holder {
@@ -170,7 +174,9 @@ pub struct RobotObservation {
     pub hands: [HandObservation; 2],
     /// Camera pitch, rad.
     pub camera_pitch: f64,
-    /// What the base ran into during the last step.
+    /// What the base touched during the last step: it was stopped there,
+    /// or slid along it (a step into furniture keeps its part along the
+    /// surface; the `Collision` event is only for a stop).
     pub collision: Option<String>,
     /// E-stop latched.
     pub estopped: bool,
@@ -356,7 +362,11 @@ impl Sim {
             };
             entities.push(Entity { info: info.clone(), pose: *pose, body: handle, holder: None });
         }
-        let params = rp::IntegrationParameters { dt: spec.physics.max_substep as f32, ..Default::default() };
+        let params = rp::IntegrationParameters {
+            dt: spec.physics.max_substep as f32,
+            normalized_max_corrective_velocity: spec.physics.max_corrective_velocity as f32,
+            ..Default::default()
+        };
         let phys = Physics {
             pipeline: rp::PhysicsPipeline::new(),
             params,
@@ -488,7 +498,17 @@ impl Sim {
     fn substep(&mut self, h: f64) {
         // Base.
         let (nx, ny, nyaw) = self.body.propose_base(h);
-        if let Some(with) = self.base_blocked(nx, ny) {
+        if let Some(with) = self.base_blocked(nx, ny)
+            && let Some((sx, sy)) = self.slide(&with, nx, ny)
+        {
+            // in contact, the step goes on along the surface (a side-step
+            // along a desk's edge is not stopped by the desk): a contact,
+            // not a stop
+            self.collision = Some(with);
+            self.body.x = sx;
+            self.body.y = sy;
+            self.body.yaw = nyaw;
+        } else if let Some(with) = self.base_blocked(nx, ny) {
             self.body.vel = [0.0, 0.0, self.body.vel[2]];
             self.body.yaw = nyaw;
             if self.collision.is_none() {
@@ -533,6 +553,36 @@ impl Sim {
         }
     }
 
+    /// Collide and slide: the proposed step `(x, y)` less its part into the
+    /// furniture or person `with`, when that is free; `None` when nothing
+    /// of it is left or the remainder is blocked too.
+    fn slide(&self, with: &str, x: f64, y: f64) -> Option<(f64, f64)> {
+        let e = self.entities.iter().find(|e| e.info.id == with)?;
+        let c = Vector2::new(e.pose.translation.x, e.pose.translation.y);
+        let dist = |p: &Vector2<f64>| match e.info.kind {
+            EntityKind::Furniture => {
+                let h = e.info.shape.half_extents();
+                rect_point_distance(c, e.pose.rotation.euler_angles().2, Vector2::new(h.x, h.y), p)
+            }
+            _ => (p - c).norm(),
+        };
+        let cur = Vector2::new(self.body.x, self.body.y);
+        let eps = 1e-5;
+        let grad = Vector2::new(
+            dist(&(cur + Vector2::new(eps, 0.0))) - dist(&(cur - Vector2::new(eps, 0.0))),
+            dist(&(cur + Vector2::new(0.0, eps))) - dist(&(cur - Vector2::new(0.0, eps))),
+        );
+        let n = grad.try_normalize(1e-12)?;
+        let step = Vector2::new(x, y) - cur;
+        let into = step.dot(&n).min(0.0);
+        let along = step - n * into;
+        if along.norm() < 1e-9 {
+            return None;
+        }
+        let p = cur + along;
+        self.base_blocked(p.x, p.y).is_none().then_some((p.x, p.y))
+    }
+
     fn base_blocked(&self, x: f64, y: f64) -> Option<String> {
         let p = Vector2::new(x, y);
         let cur = Vector2::new(self.body.x, self.body.y);
@@ -552,7 +602,8 @@ impl Sim {
                     let d_new = rect_point_distance(c, yaw, Vector2::new(h.x, h.y), &p);
                     if d_new < ROBOT_RADIUS {
                         let d_old = rect_point_distance(c, yaw, Vector2::new(h.x, h.y), &cur);
-                        if d_new <= d_old {
+                        // moving along it (or away) is not blocked
+                        if d_new < d_old - SLIDE_TOLERANCE_M {
                             return Some(e.info.id.clone());
                         }
                     }
@@ -560,7 +611,7 @@ impl Sim {
                 EntityKind::Person => {
                     let c = Vector2::new(e.pose.translation.x, e.pose.translation.y);
                     let d_new = (p - c).norm();
-                    if d_new < ROBOT_RADIUS + PERSON_RADIUS && d_new <= (cur - c).norm() {
+                    if d_new < ROBOT_RADIUS + PERSON_RADIUS && d_new < (cur - c).norm() - SLIDE_TOLERANCE_M {
                         return Some(e.info.id.clone());
                     }
                 }

@@ -678,6 +678,10 @@ impl Episode<'_> {
             .map_err(upstream("execution", "Begin"))?;
         let begun_at = self.now_sec;
         let mut uncertain_ticks = 0u32;
+        // consecutive ticks held still for a better look: bounded, since a
+        // target out of view stays uncertain however long the body waits
+        // (execution turns toward it)
+        let mut held = 0u32;
         let mut last_status = pb::SubtaskStatus::Unspecified;
         let mut last_failing: Vec<String> = Vec::new();
         let mut first = true;
@@ -773,8 +777,10 @@ impl Episode<'_> {
                         );
                         self.reground(refs).await?;
                         uncertain_ticks = 0;
+                        held = 0;
                     }
-                    if uncertain_ticks <= self.opts.reobserve_ticks && st.kind == SubtaskType::Manipulation {
+                    if held < self.opts.reobserve_ticks && st.kind == SubtaskType::Manipulation {
+                        held += 1;
                         let cmd = self.hold_command("re-observe").await?;
                         self.step_body(cmd).await?;
                         continue;
@@ -782,6 +788,7 @@ impl Episode<'_> {
                     Some(v)
                 } else {
                     uncertain_ticks = 0;
+                    held = 0;
                     Some(v)
                 }
             };

@@ -228,13 +228,13 @@ fn held_offset(hand_world: &Vector3<f64>, t: &TargetHandle) -> Vector3<f64> {
 enum Mode {
     /// `restance`: a walk to have a closer look at a far target; on arrival
     /// the stance is chosen again from what is seen from there.
-    /// `progress`: the least path remaining so far and when it was reached
+    /// `progress`: the pose the base last moved (or turned) from and when
     /// (a walk blocked just short of its goal ends there).
     Walk {
         follower: PathFollower,
         then_manipulate: bool,
         restance: bool,
-        progress: (f64, f64),
+        progress: (crate::types::Pose2, f64),
     },
     Manipulate,
     Finished(ExecStatus),
@@ -253,6 +253,11 @@ struct Active {
     /// Whether the arm held the object when the stages were built (their
     /// shape depends on it).
     staged_holding: bool,
+    /// The free point of the destination chosen for the put-down (see
+    /// [`free_spot`]), kept while the place lasts: a later refresh that no
+    /// longer sees what stood at the planned point (a bottle hidden by the
+    /// carried can) must not send the can back onto it.
+    free_point: Option<[f64; 2]>,
     /// The stage whose goal was last built from the latest grounding.
     refreshed: Option<usize>,
     stage: usize,
@@ -361,6 +366,7 @@ impl Executor {
             arms: Vec::new(),
             stages: Vec::new(),
             staged_holding: false,
+            free_point: None,
             refreshed: None,
             stage: 0,
             stage_started: state.stamp,
@@ -484,11 +490,41 @@ impl Executor {
                         }
                         None => active.mode = Mode::Finished(ExecStatus::NeedsRecovery(Reason::NoStance)),
                     }
+                } else if let Some(yaw) =
+                    self.face_first(m.action, t, destination, state, holding_side.is_some(), sides[0])
+                {
+                    // within reach but out of the camera's view (the last
+                    // place left the body facing the tray): turn to face it
+                    // first, or it cannot be seen, confirmed or grasped
+                    tracing::debug!(yaw, "turning to face the target first");
+                    active.mode = turn_in_place(state, yaw, &self.cfg.follower);
+                    info.approach = true;
                 }
             }
         }
         self.active = Some(active);
         Ok(info)
+    }
+
+    /// The heading to turn to before a manipulation whose object of
+    /// interest (the destination of a place while holding, else the
+    /// target) lies outside the camera's view; `None` when it is in view or
+    /// the action does not look at it.
+    fn face_first(
+        &self,
+        action: Action,
+        target: &TargetHandle,
+        destination: Option<&TargetHandle>,
+        state: &RobotState,
+        holding: bool,
+        side: Side,
+    ) -> Option<f64> {
+        let look = match action {
+            Action::Retract | Action::Release | Action::Lift => return None,
+            Action::Place if holding => destination?,
+            _ => target,
+        };
+        crate::nav::facing_yaw([look.centroid[0], look.centroid[1]], side, state.pose2(), &self.cfg.nav)
     }
 
     /// One tick.
@@ -588,8 +624,12 @@ impl Executor {
             let mut cmd = follower.step(state.pose2(), a.holding, clip, self.cfg.tick_dt);
             // blocked just short of the goal (a table's edge was seen a few
             // centimetres too far off): this is as close as the base gets
-            if cmd.remaining < progress.0 - BLOCKED_PROGRESS_M {
-                *progress = (cmd.remaining, state.stamp);
+            // the base has moved (or turned) since the last reference pose
+            let here = state.pose2();
+            let moved = here.dist([progress.0.x, progress.0.y]) >= BLOCKED_PROGRESS_M
+                || crate::types::wrap_angle(here.yaw - progress.0.yaw).abs() >= BLOCKED_TURN_RAD;
+            if moved {
+                *progress = (here, state.stamp);
             } else if !cmd.arrived && cmd.remaining <= BLOCKED_SHORT_M && state.stamp - progress.1 > BLOCKED_AFTER_S {
                 tracing::debug!(remaining = cmd.remaining, "walk blocked short of its goal: arrived");
                 cmd.arrived = true;
@@ -676,9 +716,10 @@ impl Executor {
         {
             if a.staged_holding || a.holding {
                 if let Some(d) = a.destination.as_ref() {
-                    free_spot(&mut fresh, t, d, input.world);
+                    a.free_point = free_spot(&mut fresh, t, d, input.world, a.free_point);
                 }
                 clear_the_way(&mut fresh, a.stage, t, input.world);
+                lift_over_neighbours(&mut fresh, a.stage, t, input.world);
             }
             if let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage)) {
                 old.goal = new.goal;
@@ -940,6 +981,13 @@ impl Executor {
             }
         } else if moving_goal && state.stamp - a.best_at > self.cfg.stall_time {
             // stalled out of tolerance: reposition once more, else unreachable
+            tracing::debug!(
+                phase = ?stage.phase,
+                error = worst_err,
+                goal = ?stage.goal,
+                halfspaces = ?hs_world.iter().map(|h| (h.point, [h.normal.x, h.normal.y, h.normal.z], h.offset)).collect::<Vec<_>>(),
+                "stage stalled"
+            );
             if a.repositions < self.cfg.max_repositions
                 && let Some(goal) = self.reposition_goal(a, input)
             {
@@ -1027,7 +1075,7 @@ impl Executor {
                     follower: PathFollower::new(path, goal.yaw, self.cfg.follower.clone(), forced),
                     then_manipulate,
                     restance: false,
-                    progress: (f64::INFINITY, state.stamp),
+                    progress: (state.pose2(), state.stamp),
                 }
             }
             Err(error) => {
@@ -1151,7 +1199,11 @@ impl Executor {
     fn halfspaces_world(&self, a: &Active, world: &Workspace) -> Vec<WorldHalfSpace> {
         let Some(t) = a.target.as_ref() else { return Vec::new() };
         let mut out = Vec::new();
-        let top = support_top(world, t);
+        // carried over its destination, the object's support is what the
+        // destination stands on: the hand goes down into a basket, not
+        // only to its rim (the rim held an orange 9 cm over the floor)
+        let except: Vec<&str> = a.destination.iter().filter(|_| a.holding).map(|d| d.ref_id.as_str()).collect();
+        let top = support_top_except(world, t, &except);
         if top.is_finite() {
             out.push(WorldHalfSpace {
                 point: BodyPoint::Hand,
@@ -1229,10 +1281,12 @@ pub const CLOSER_LOOK_BEYOND_M: f64 = 1.5;
 /// point releases from there (the drop is that short).
 const LOWER_STALL_RELEASE_M: f64 = 0.09;
 
-/// A walk whose path remaining has not shrunk by this much (m) …
+/// A walk whose base has not moved this far (m) or turned this much (rad) …
 const BLOCKED_PROGRESS_M: f64 = 0.01;
+const BLOCKED_TURN_RAD: f64 = 0.02;
 /// … for this long (s) while within this distance of its goal (m) has
-/// arrived: the base is blocked there.
+/// arrived: the base is blocked there. (A turn in place moves no closer
+/// and is not blocked.)
 const BLOCKED_AFTER_S: f64 = 1.0;
 const BLOCKED_SHORT_M: f64 = 0.3;
 
@@ -1262,6 +1316,19 @@ fn closer_look(
         .then(|| crate::types::Pose2 { x, y, yaw: dy.atan2(dx) })
 }
 
+/// A walk that only turns where the base stands, to heading `yaw`, then
+/// manipulates.
+fn turn_in_place(state: &RobotState, yaw: f64, cfg: &crate::nav::FollowerConfig) -> Mode {
+    let here = state.pose2();
+    let path = crate::nav::Path { points: vec![[here.x, here.y], [here.x, here.y]] };
+    Mode::Walk {
+        follower: PathFollower::new(path, yaw, cfg.clone(), None),
+        then_manipulate: true,
+        restance: false,
+        progress: (state.pose2(), state.stamp),
+    }
+}
+
 /// Bottom height below which a box stands on the floor, m: only those block
 /// the base (a basket on a desk does not; the desk does).
 pub const FLOOR_OBSTACLE_MAX_BOTTOM: f64 = 0.3;
@@ -1277,8 +1344,16 @@ fn obstacle_refs<'a>(world: &'a Workspace, ignore: &[&str]) -> Vec<&'a Obstacle>
 
 /// Grid points per side searched for a free spot in a container.
 const FREE_SPOT_GRID: usize = 7;
-/// Gap (m) kept between an object put into a container and its walls.
-const FREE_SPOT_WALL_M: f64 = 0.01;
+/// Gap (m) kept between an object put into a container and the walls of
+/// its perceived box: that box is a centimetre or two larger than the
+/// container each side, and the wall is a centimetre thick (an orange put
+/// 6 mm inside the perceived box of a basket landed on its rim).
+const FREE_SPOT_WALL_M: f64 = 0.03;
+/// Gap (m) kept between an object put into a container and the objects
+/// already in it: their tracks are a centimetre or two off, the carried one
+/// hangs tilted in the hand, and the lowering wanders by as much (a can
+/// lowered 2 cm from a bottle knocked it off the table).
+const FREE_SPOT_GAP_M: f64 = 0.035;
 
 /// Moves the place point inside a low destination (a tray, a basket) off
 /// what already stands in it: among points of its floor that keep the
@@ -1287,15 +1362,36 @@ const FREE_SPOT_WALL_M: f64 = 0.01;
 /// bottle put onto it).
 /// `OverDestination` and `Lower` move together; nothing moves when the
 /// destination is empty or nowhere is freer.
-fn free_spot(stages: &mut [Stage], carried: &TargetHandle, dest: &TargetHandle, world: &Workspace) {
+fn free_spot(
+    stages: &mut [Stage],
+    carried: &TargetHandle,
+    dest: &TargetHandle,
+    world: &Workspace,
+    chosen: Option<[f64; 2]>,
+) -> Option<[f64; 2]> {
     if dest.extent[2] > crate::primitives::LOW_DESTINATION_M {
-        return;
+        return None;
     }
     let Some(Goal::HandTo { position: over, .. }) =
         stages.iter().find(|s| s.phase == Phase::OverDestination).map(|s| s.goal)
     else {
-        return;
+        return None;
     };
+    let best = free_point(carried, dest, world, [over.x, over.y]).or(chosen)?;
+    let (dx, dy) = (best[0] - over.x, best[1] - over.y);
+    for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
+        if let Goal::HandTo { position, .. } = &mut st.goal {
+            position.x += dx;
+            position.y += dy;
+        }
+    }
+    Some(best)
+}
+
+/// The point of `dest`'s floor (world xy) nearest `here` where `carried`
+/// stands clear of what already stands in it; `None` when nothing is in the
+/// way at `here` (or nothing stands in it).
+fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, here: [f64; 2]) -> Option<[f64; 2]> {
     let (s, c) = dest.yaw.sin_cos();
     let to_local = |p: [f64; 2]| {
         let (dx, dy) = (p[0] - dest.centroid[0], p[1] - dest.centroid[1]);
@@ -1313,17 +1409,16 @@ fn free_spot(stages: &mut [Stage], carried: &TargetHandle, dest: &TargetHandle, 
         .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
         .collect();
     if others.is_empty() {
-        return;
+        return None;
     }
     let clearance =
         |p: [f64; 2]| others.iter().map(|(q, r)| (p[0] - q[0]).hypot(p[1] - q[1]) - r).fold(f64::INFINITY, f64::min);
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
     let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
     let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
-    let here = [over.x, over.y];
-    let need = r + FREE_SPOT_WALL_M;
+    let need = r + FREE_SPOT_GAP_M;
     if clearance(here) >= need {
-        return;
+        return None;
     }
     // the free point nearest the planned one (the far corner of a tray can
     // be out of reach), else the freest
@@ -1341,14 +1436,8 @@ fn free_spot(stages: &mut [Stage], carried: &TargetHandle, dest: &TargetHandle, 
         .min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0)))
         .or_else(|| points.iter().max_by(|a, b| a.1.total_cmp(&b.1)))
         .map(|(p, _)| *p);
-    let Some(best) = best else { return };
-    let (dx, dy) = (best[0] - here[0], best[1] - here[1]);
-    for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
-        if let Goal::HandTo { position, .. } = &mut st.goal {
-            position.x += dx;
-            position.y += dy;
-        }
-    }
+    tracing::debug!(from = ?here, to = ?best, others = ?others, carried_radius = r, "free spot in the container");
+    best
 }
 
 /// Margin (m) by which a carried object's bottom clears what it passes over.
@@ -1384,13 +1473,49 @@ fn clear_the_way(stages: &mut [Stage], at: usize, carried: &TargetHandle, world:
     }
 }
 
+/// How far (m, horizontally) from a lifted object the things standing on
+/// its support are lifted over.
+const LIFT_CLEAR_RADIUS_M: f64 = 1.0;
+
+/// Raises a `Lift` stage (a relative rise) so that the lifted object's
+/// bottom clears, by `CARRY_CLEARANCE_M`, everything standing on its
+/// support within [`LIFT_CLEAR_RADIUS_M`] (a bottle in a tray included):
+/// the next walk carries it at that height with the hand out over the
+/// table, and a can lifted 18 cm swept the bottle out of the tray beside
+/// it. The hand goes no higher than `CARRY_MAX_HAND_Z`.
+fn lift_over_neighbours(stages: &mut [Stage], at: usize, lifted: &TargetHandle, world: &Workspace) {
+    let Some(Stage { phase: Phase::Lift, goal: Goal::Raise { dz, tolerance }, .. }) = stages.get_mut(at) else {
+        return;
+    };
+    let support = support_top(world, lifted);
+    let c = [lifted.centroid[0], lifted.centroid[1]];
+    let top = world
+        .obstacles
+        .iter()
+        .filter(|o| o.id != lifted.ref_id)
+        .filter(|o| o.bottom() >= support - 0.03 && o.bottom() <= support + 0.12 && o.top() > support)
+        .filter(|o| (o.center[0] - c[0]).hypot(o.center[1] - c[1]) <= LIFT_CLEAR_RADIUS_M)
+        .map(Obstacle::top)
+        .reduce(f64::max);
+    let Some(top) = top else { return };
+    // the lift ends within its tolerance of the goal: below it, at worst
+    let need = top + CARRY_CLEARANCE_M + *tolerance - lifted.bottom();
+    let room = CARRY_MAX_HAND_Z - lifted.center().z;
+    *dz = dz.max(need.min(room));
+}
+
 /// Top of the furniture under the target (the highest box top not above
 /// its bottom whose footprint holds its centroid), else the target's bottom.
 pub fn support_top(world: &Workspace, t: &TargetHandle) -> f64 {
+    support_top_except(world, t, &[])
+}
+
+/// [`support_top`] without the boxes in `except`.
+fn support_top_except(world: &Workspace, t: &TargetHandle, except: &[&str]) -> f64 {
     world
         .obstacles
         .iter()
-        .filter(|o| o.id != t.ref_id)
+        .filter(|o| o.id != t.ref_id && !except.contains(&o.id.as_str()))
         .filter(|o| o.footprint_distance([t.centroid[0], t.centroid[1]]) <= 0.02 && o.top() <= t.bottom() + 0.05)
         .map(|o| o.top())
         .fold(None, |acc: Option<f64>, v| Some(acc.map_or(v, |a| a.max(v))))
@@ -1525,19 +1650,20 @@ mod tests {
         let fresh = stages(Action::Place, &scene).unwrap_or_default();
         // an empty tray: its centre
         let mut st = fresh.clone();
-        free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![] });
+        assert_eq!(free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![] }, None), None);
         assert_eq!(goals(&st), goals(&fresh));
         // a cup at its centre: the bottle goes beside it, inside the tray
         let cup = obstacle("cup_1", [0.40, -0.40, 0.83], [0.04, 0.04, 0.05]);
         let mut st = fresh.clone();
-        free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![cup] });
+        let chosen = free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![cup.clone()] }, None);
         let g = goals(&st);
         assert_eq!(g.len(), 2, "over and lower");
         for p in &g {
             let (dx, dy) = (p[0] - 0.40, p[1] + 0.40);
-            assert!(dx.hypot(dy) >= 0.04 + 0.0325 + 0.01 - 1e-9, "{p:?} is off the cup");
+            assert!(dx.hypot(dy) >= 0.04 + 0.0325 + FREE_SPOT_GAP_M - 1e-9, "{p:?} is off the cup");
             assert!(
-                dx.abs() <= 0.18 - 0.0325 - 0.01 + 1e-9 && dy.abs() <= 0.13 - 0.0325 - 0.01 + 1e-9,
+                dx.abs() <= 0.18 - 0.0325 - FREE_SPOT_WALL_M + 1e-9
+                    && dy.abs() <= 0.13 - 0.0325 - FREE_SPOT_WALL_M + 1e-9,
                 "{p:?} in the tray"
             );
         }
@@ -1545,6 +1671,58 @@ mod tests {
             (g[0][0] - g[1][0]).abs() < 1e-12 && (g[0][1] - g[1][1]).abs() < 1e-12,
             "lowered where it was held over"
         );
+        assert_eq!(chosen, Some(g[0]));
+        // a later refresh that no longer sees the cup (hidden by the bottle
+        // held over it) keeps the point chosen
+        let mut later = fresh.clone();
+        assert_eq!(free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![] }, chosen), chosen);
+        assert_eq!(goals(&later), g);
+    }
+
+    #[test]
+    fn an_orange_carried_over_a_basket_is_supported_by_the_table_under_it() {
+        let table = obstacle("table_1", [0.6, 0.0, 0.375], [0.3, 0.7, 0.375]);
+        let basket = obstacle("basket_1", [0.45, 0.47, 0.81], [0.13, 0.11, 0.06]);
+        let orange = handle("orange_1", [0.48, 0.38, 0.91], [0.075, 0.075, 0.075]);
+        let ws = Workspace { obstacles: vec![table, basket] };
+        // just over the rim, the rim is under it ...
+        assert!((support_top(&ws, &orange) - 0.87).abs() < 1e-9);
+        // ... but what it is put into is not what it stands on
+        assert!((support_top_except(&ws, &orange, &["basket_1"]) - 0.75).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_lift_clears_the_bottle_standing_in_the_tray_beside_it() {
+        let can = handle("can_1", [0.40, 0.16, 0.81], [0.066, 0.066, 0.12]);
+        let lift =
+            || vec![Stage { phase: Phase::Lift, goal: Goal::Raise { dz: 0.18, tolerance: 0.025 }, closure: 1.0 }];
+        let dz = |st: &[Stage]| match st[0].goal {
+            Goal::Raise { dz, .. } => dz,
+            _ => f64::NAN,
+        };
+        let table = obstacle("table_1", [0.6, 0.0, 0.375], [0.3, 0.7, 0.375]);
+        let tray = obstacle("tray_1", [0.5, -0.54, 0.78], [0.18, 0.13, 0.03]);
+        let bottle = obstacle("bottle_1", [0.43, -0.5, 0.87], [0.033, 0.033, 0.11]);
+        // only the tray (0.81) on the table: 18 cm is enough
+        let mut st = lift();
+        lift_over_neighbours(&mut st, 0, &can, &Workspace { obstacles: vec![table.clone(), tray.clone()] });
+        assert!((dz(&st) - 0.18).abs() < 1e-12, "{}", dz(&st));
+        // a bottle in it, its top at 0.98: the can's bottom (0.75) goes
+        // above it by the clearance and the lift's tolerance
+        let mut st = lift();
+        let ws = Workspace { obstacles: vec![table.clone(), tray.clone(), bottle.clone()] };
+        lift_over_neighbours(&mut st, 0, &can, &ws);
+        assert!((dz(&st) - (0.98 + CARRY_CLEARANCE_M + 0.025 - 0.75)).abs() < 1e-9, "{}", dz(&st));
+        // not a lift stage: untouched
+        let mut other =
+            vec![Stage { phase: Phase::Retreat, goal: Goal::Raise { dz: 0.08, tolerance: 0.03 }, closure: 0.0 }];
+        lift_over_neighbours(&mut other, 0, &can, &ws);
+        assert!((dz(&other) - 0.08).abs() < 1e-12);
+        // farther than the radius: not lifted over
+        let far = obstacle("bottle_2", [0.43, 1.3, 0.87], [0.033, 0.033, 0.11]);
+        let mut st = lift();
+        lift_over_neighbours(&mut st, 0, &can, &Workspace { obstacles: vec![table, tray, far] });
+        assert!((dz(&st) - 0.18).abs() < 1e-12, "{}", dz(&st));
     }
 
     #[test]

@@ -28,6 +28,11 @@ pub struct NavConfig {
     /// horizontally; 0.12 m at 0.30 m is 22°), near enough to the
     /// shoulder's line (±0.10 m) for a forward reach.
     pub lateral_offset: f64,
+    /// Largest bearing of a target from the heading (rad) at which a
+    /// manipulation starts; beyond it the base first turns in place to face
+    /// it as a stance would. The head camera sees ±27.6° horizontally and
+    /// has no yaw of its own: a target it does not see cannot be confirmed.
+    pub view_half_angle: f64,
     /// Radius of the robot's footprint disc, m.
     pub robot_radius: f64,
     /// Extra clearance kept from furniture, m.
@@ -47,6 +52,8 @@ impl Default for NavConfig {
             // the far end is for goals the torso leans toward
             reach_range: [0.22, 0.46],
             lateral_offset: 0.12,
+            // a stance's target is at 22°; a can 0.4 m off is 5° wide
+            view_half_angle: 0.42,
             // about half the G1's shoulder width (and the simulated body's footprint)
             robot_radius: 0.22,
             // perceived footprints are a few cm off: paths and stances keep this much more
@@ -56,6 +63,25 @@ impl Default for NavConfig {
             max_cells: 400,
         }
     }
+}
+
+/// The heading from which `side`'s hand works on `target` (world xy) as
+/// from a stance ([`stance_pose`]: the target `lateral_offset` toward the
+/// arm's side) without moving from `here`; `None` when the target's bearing
+/// is already within `view_half_angle` or the target is under the pelvis.
+pub fn facing_yaw(target: [f64; 2], side: Side, here: Pose2, cfg: &NavConfig) -> Option<f64> {
+    let (dx, dy) = (target[0] - here.x, target[1] - here.y);
+    let d = dx.hypot(dy);
+    if d < 0.05 {
+        return None;
+    }
+    let bearing = wrap_angle(dy.atan2(dx) - here.yaw);
+    if bearing.abs() <= cfg.view_half_angle {
+        return None;
+    }
+    let lateral = (side.sign() * cfg.lateral_offset).clamp(-0.9 * d, 0.9 * d);
+    let along = (d * d - lateral * lateral).sqrt();
+    Some(wrap_angle(dy.atan2(dx) - lateral.atan2(along)))
 }
 
 /// Distance from `p` to the nearest footprint among `obstacles` (negative inside).

@@ -584,7 +584,7 @@ impl Grounder {
             // stale while the camera cannot see it (it is still reported
             // not visible).
             let stale_for = if t.attached.is_some() { 0 } else { t.stale_for };
-            let confidence = t.last.lifted.confidence * trk.stale_confidence_decay.powi(stale_for as i32);
+            let confidence = t.reported_confidence(trk.stale_confidence_decay);
             let mask = pb::MaskRef {
                 stamp: Some(pb::Stamp { nanos: t.last.origin.stamp_nanos }),
                 phrase: t.last.origin.phrase.clone(),

@@ -121,6 +121,9 @@ pub struct Track {
     /// seen whole from 4.5 m can be 0.2 m off, and a close view that cuts
     /// it is then worth more than the box.
     pub extents_depth_m: f64,
+    /// The best confidence of the measurements accepted so far: a held
+    /// object keeps it (see [`Track::reported_confidence`]).
+    pub best_confidence: f64,
 }
 
 /// A cut view at most this share of the box's source depth re-anchors the
@@ -178,7 +181,6 @@ impl Track {
             p: m.lifted.covariance,
             half_extents,
             extents_truncated: m.lifted.truncated,
-            last: m,
             stale_for: 0,
             missed_in_view: 0,
             inconsistent: false,
@@ -188,6 +190,8 @@ impl Track {
             attached: None,
             fixed: false,
             extents_depth_m: m_depth,
+            best_confidence: m.lifted.confidence,
+            last: m,
         }
     }
 
@@ -324,6 +328,7 @@ impl Track {
 
     /// `m` is the last accepted measurement, its box at `rotation`.
     fn accept(&mut self, m: Measurement, rotation: UnitQuaternion<f64>) {
+        self.best_confidence = self.best_confidence.max(m.lifted.confidence);
         self.last = m;
         self.last.lifted.obb.rotation = rotation;
         self.stale_for = 0;
@@ -392,6 +397,19 @@ impl Track {
     /// at its current offset.
     pub fn attach(&mut self, hand: usize, grasp: &Isometry3<f64>) {
         self.attached = Some((hand, grasp.inverse_transform_point(&self.x.into()).coords));
+    }
+
+    /// The confidence reported for the track, `decay` per stale frame. A
+    /// held object's place is the hand's and its identity was settled
+    /// before the hand closed: it reports the best confidence it was seen
+    /// with and does not decay (the hand hides most of an apple, and a
+    /// view of what little shows says little about what is held).
+    pub fn reported_confidence(&self, decay: f64) -> f64 {
+        if self.attached.is_some() {
+            self.best_confidence.max(self.last.lifted.confidence)
+        } else {
+            self.last.lifted.confidence * decay.powi(self.stale_for as i32)
+        }
     }
 
     /// The prediction of a held track: where the hand has taken it.
@@ -605,6 +623,29 @@ pub(crate) mod tests {
         assert_ne!(t.step(Some(next), 100_000_000, &p), UpdateOutcome::Accepted);
         let after = t.world_box();
         assert!((after.min - before.min).norm() < 1e-9 && (after.max - before.max).norm() < 1e-9, "{after:?}");
+    }
+
+    #[test]
+    fn a_held_object_keeps_the_confidence_it_was_seen_with() {
+        let p = TrackingParams::default();
+        let mut t = Track::new(1, measurement([0.4, 0.1, 0.8], [0.04, 0.04, 0.04], false), 0);
+        // the hand closes round it and hides most of it: a poor view
+        let grasp = Isometry3::translation(0.4, 0.1, 0.82);
+        t.attach(0, &grasp);
+        let mut hidden = measurement([0.4, 0.1, 0.8], [0.03, 0.03, 0.03], false);
+        hidden.lifted.confidence = 0.26;
+        assert_eq!(t.step(Some(hidden.clone()), 100_000_000, &p), UpdateOutcome::Accepted);
+        assert!((t.reported_confidence(p.stale_confidence_decay) - 0.9).abs() < 1e-12);
+        // unseen while held: no decay
+        t.step(None, 200_000_000, &p);
+        assert!((t.reported_confidence(p.stale_confidence_decay) - 0.9).abs() < 1e-12);
+        // let go: the poor view is what it is, and it decays unseen
+        t.attached = None;
+        assert!((t.reported_confidence(p.stale_confidence_decay) - 0.26 * 0.9).abs() < 1e-12);
+        // never held: a poor view is reported as poor
+        let mut u = Track::new(2, measurement([0.4, 0.1, 0.8], [0.04, 0.04, 0.04], false), 0);
+        u.step(Some(hidden), 100_000_000, &p);
+        assert!((u.reported_confidence(p.stale_confidence_decay) - 0.26).abs() < 1e-12);
     }
 
     #[test]

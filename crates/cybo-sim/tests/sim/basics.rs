@@ -338,6 +338,33 @@ fn base_follows_gait_limits_with_lag_and_stops_at_furniture() {
 }
 
 #[test]
+fn a_base_against_the_table_side_steps_along_its_edge() {
+    let mut sim = Sim::builtin("grasp-bottle", 0).unwrap_or_else(|e| panic!("{e}"));
+    // up against the table's edge (x = 0.3) ...
+    let fwd = BodyCommand { base: Some(BaseCommand { vx: 0.3, vy: 0.0, wz: 0.0, gait_id: 0 }), ..Default::default() };
+    for _ in 0..60 {
+        assert!(sim.step(&fwd, 0.05).is_ok());
+    }
+    let p0 = sim.base_pose().translation.vector;
+    assert!(p0.x > 0.3 - 0.22 - 0.01, "at the edge: {p0:?}");
+    // ... a side-step pressing a little into it goes along it, not into it
+    let side =
+        BodyCommand { base: Some(BaseCommand { vx: 0.05, vy: -0.2, wz: 0.0, gait_id: 8 }), ..Default::default() };
+    for _ in 0..20 {
+        assert!(sim.step(&side, 0.05).is_ok());
+    }
+    let p1 = sim.base_pose().translation.vector;
+    assert!(p0.y - p1.y > 0.1, "slid along the edge: {p0:?} -> {p1:?}");
+    assert!(p1.x <= 0.3 - 0.22 + 1e-6, "not into the table: {p1:?}");
+    assert_eq!(sim.robot_state().collision.as_deref(), Some("table_1"), "touching it");
+    assert!(
+        !sim.events().iter().any(|e| matches!(e, cybo_sim::SimEvent::Collision { .. })),
+        "a slide is not a stop: {:?}",
+        sim.events()
+    );
+}
+
+#[test]
 fn joints_track_targets_within_limits_and_velocity() {
     let mut sim = Sim::builtin("grasp-bottle", 0).unwrap_or_else(|e| panic!("{e}"));
     let cmd = BodyCommand {

@@ -212,6 +212,35 @@ fn pick_and_place_from_afar_with_the_mpc() {
 }
 
 #[test]
+fn a_target_in_reach_but_out_of_view_is_turned_to_before_the_grasp() {
+    // the cup within the right hand's reach but 35° to the right (the last
+    // place left the body facing the tray; the camera sees ±27.6°): the
+    // base turns in place first, then grasps
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let t = sim.object("obj_1").clone();
+    let start = sim.state.pose2();
+    let info =
+        ex.begin(&manip(1, Action::Grasp, ArmRequest::Right, false), Some(&t), None, &sim.world(), &sim.state).unwrap();
+    assert!(info.approach, "a turn first");
+    let r = run(&mut ex, &mut sim, &manip(1, Action::Grasp, ArmRequest::Right, false), "obj_1", None, nominal, 400);
+    assert_eq!(r.last.status, ExecStatus::Succeeded, "{:?}", r.phases);
+    let p = sim.state.pose2();
+    assert!(p.dist([start.x, start.y]) < 0.02, "turned where it stood: {start:?} -> {p:?}");
+    let l = p.to_local([1.24, -0.05]);
+    assert!(l[1].atan2(l[0]).abs() < 0.42, "the cup is in view: {l:?}");
+    assert!(r.gaits.iter().all(|g| matches!(g, Primitive::TurnLeft | Primitive::TurnRight)), "{:?}", r.gaits);
+    assert!(sim.objects[0].attached.is_some(), "grasped");
+    // facing it already: no turn
+    let sim = KinSim::new(standing(0.95, 0.15, -0.5), vec![table()], vec![cup(1.24, -0.05)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let t = sim.object("obj_1").clone();
+    let info =
+        ex.begin(&manip(1, Action::Grasp, ArmRequest::Right, false), Some(&t), None, &sim.world(), &sim.state).unwrap();
+    assert!(!info.approach);
+}
+
+#[test]
 fn grasp_lift_release_retract_each_complete_with_the_ik_fallback() {
     let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05)]);
     let mut ex = Executor::new(cfg()).unwrap();
