@@ -9,7 +9,7 @@ use rapier3d::prelude as rp;
 use crate::camera::{Intrinsics, default_depth_k, optical_pose};
 use crate::error::{SimError, bad_command};
 use crate::render::{Frame, NoiseParams, PrimShape, Renderer, WorldPrim};
-use crate::robot::{Body, BodyCommand, GRASP_CLOSURE, RELEASE_CLOSURE};
+use crate::robot::{Body, BodyCommand, GRASP_CLOSURE, RELEASE_CLOSURE, wrap_angle};
 use crate::scene::{
     EntityInfo, EntityKind, Layout, PERSON_RADIUS, PersonParams, ROBOT_RADIUS, SceneSpec, Shape, rect_point_distance,
 };
@@ -17,6 +17,11 @@ use crate::scene::{
 /// A base step that brings it nearer an obstacle it touches by less than
 /// this (m) moves along the obstacle, not into it.
 const SLIDE_TOLERANCE_M: f64 = 1e-6;
+
+/// A person turns to face the robot within this distance of them, m …
+const PERSON_ATTEND_M: f64 = 2.5;
+/// … at this rate, rad/s.
+const PERSON_TURN_RATE: f64 = 1.0;
 
 /// Who holds an object.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -677,6 +682,20 @@ impl Sim {
     }
 
     fn people_behaviour(&mut self, h: f64) {
+        // A person turns to face the robot coming up to them (their
+        // receiving hand is in front of them): the body is a plain
+        // cylinder, which way it faces cannot be seen.
+        let robot = Vector2::new(self.body.x, self.body.y);
+        for pi in 0..self.people.len() {
+            let e = &mut self.entities[self.people[pi].entity];
+            let at = Vector2::new(e.pose.translation.x, e.pose.translation.y);
+            let d = robot - at;
+            if d.norm() <= PERSON_ATTEND_M && d.norm() > 1e-6 {
+                let yaw = e.pose.rotation.euler_angles().2;
+                let turn = wrap_angle(d.y.atan2(d.x) - yaw).clamp(-PERSON_TURN_RATE * h, PERSON_TURN_RATE * h);
+                e.pose.rotation = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw + turn);
+            }
+        }
         for pi in 0..self.people.len() {
             let hand_pt = self.person_hand(&self.people[pi]);
             let person_entity = self.people[pi].entity;

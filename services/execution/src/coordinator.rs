@@ -613,6 +613,23 @@ impl Executor {
         if a.holding || [Side::Left, Side::Right].iter().any(|s| state.hand(*s).holding == Some(true)) {
             a.holding = true;
         }
+        // taken before it was presented (the person reached for it as the
+        // robot came up): stop, open the empty hand and retract
+        if action == Some(Action::Handover)
+            && a.holding
+            && !a.arms.is_empty()
+            && a.arms.iter().all(|r| state.hand(r.side).holding == Some(false))
+            && let Some(release) = a.stages.iter().position(|s| s.phase == Phase::Release)
+            && a.stage < release
+        {
+            tracing::debug!(stage = ?a.stages.get(a.stage).map(|s| s.phase), "taken early: releasing");
+            a.mode = Mode::Manipulate;
+            a.stage = release;
+            a.refreshed = None;
+            a.stage_started = state.stamp;
+            a.best_error = f64::INFINITY;
+            a.best_at = state.stamp;
+        }
         // walking
         if let Mode::Walk { follower, then_manipulate, restance, progress } = &mut a.mode {
             for r in &mut a.arms {
@@ -1353,7 +1370,7 @@ const FREE_SPOT_WALL_M: f64 = 0.03;
 /// already in it: their tracks are a centimetre or two off, the carried one
 /// hangs tilted in the hand, and the lowering wanders by as much (a can
 /// lowered 2 cm from a bottle knocked it off the table).
-const FREE_SPOT_GAP_M: f64 = 0.035;
+const FREE_SPOT_GAP_M: f64 = 0.05;
 
 /// Moves the place point inside a low destination (a tray, a basket) off
 /// what already stands in it: among points of its floor that keep the

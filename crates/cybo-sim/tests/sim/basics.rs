@@ -365,6 +365,39 @@ fn a_base_against_the_table_side_steps_along_its_edge() {
 }
 
 #[test]
+fn a_person_turns_to_face_the_robot_coming_up_to_them() {
+    let mut sim = Sim::builtin("bring-me-a-drink", 1).unwrap_or_else(|e| panic!("{e}"));
+    let robot = sim.base_pose().translation.vector;
+    let hand_to_robot = |sim: &Sim| {
+        let h = sim.person_hand_point("person_1").unwrap_or_else(|| panic!("no person"));
+        (h.x - robot.x).hypot(h.y - robot.y)
+    };
+    // 1.5 m from the robot along +x, facing +x: away from it
+    let yaw_away = 0.0;
+    let place = |yaw: f64| {
+        Isometry3::from_parts(
+            Translation3::new(robot.x + 1.5, robot.y, 0.85),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+        )
+    };
+    assert!(sim.set_entity_pose("person_1", place(yaw_away)).is_ok());
+    let before = hand_to_robot(&sim);
+    assert!(before > 1.5 + 0.3, "the hand is on the far side: {before}");
+    stand(&mut sim, 4.0);
+    let after = hand_to_robot(&sim);
+    assert!((after - (1.5 - 0.35)).abs() < 0.02, "turned to face the robot: {after}");
+    // beyond 2.5 m a person does not turn
+    let far = Isometry3::from_parts(
+        Translation3::new(robot.x + 3.0, robot.y, 0.85),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.0),
+    );
+    assert!(sim.set_entity_pose("person_1", far).is_ok());
+    stand(&mut sim, 2.0);
+    let h = sim.person_hand_point("person_1").unwrap_or_else(|| panic!("no person"));
+    assert!((h.x - (robot.x + 3.35)).abs() < 1e-6, "{h:?}");
+}
+
+#[test]
 fn joints_track_targets_within_limits_and_velocity() {
     let mut sim = Sim::builtin("grasp-bottle", 0).unwrap_or_else(|e| panic!("{e}"));
     let cmd = BodyCommand {

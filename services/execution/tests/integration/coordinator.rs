@@ -256,6 +256,55 @@ fn grasp_lift_release_retract_each_complete_with_the_ik_fallback() {
 }
 
 #[test]
+fn a_handover_taken_on_the_way_opens_the_empty_hand_and_retracts() {
+    let person = TargetHandle {
+        ref_id: "hand_1".into(),
+        centroid: [0.3, -1.6, 1.0],
+        extent: [0.1, 0.1, 0.1],
+        yaw: 0.0,
+        confidence: 0.8,
+    };
+    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05), person]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let g = run(&mut ex, &mut sim, &manip(1, Action::Grasp, ArmRequest::Right, true), "obj_1", None, nominal, 400);
+    assert_eq!(g.last.status, ExecStatus::Succeeded);
+    let sub = manip(2, Action::Handover, ArmRequest::Auto, true);
+    let t = sim.object("obj_1").clone();
+    let d = sim.object("hand_1").clone();
+    ex.begin(&sub, Some(&t), Some(&d), &sim.world(), &sim.state).unwrap();
+    let mut phases = Vec::new();
+    for i in 0..600 {
+        if i == 5 {
+            // the person reaches for it while the robot walks up, and has it
+            sim.objects[0].attached = None;
+            sim.objects[0].handle.centroid = [0.3, -1.6, 1.0];
+        }
+        let world = sim.world();
+        let out = ex
+            .step(StepInput {
+                state: &sim.state,
+                world: &world,
+                target: Some(&t),
+                destination: Some(&d),
+                feedback: Feedback::nominal(),
+            })
+            .unwrap();
+        if phases.last() != Some(&out.phase) {
+            phases.push(out.phase);
+        }
+        sim.apply(&out, 0.1);
+        if out.status != ExecStatus::Running {
+            assert_eq!(out.status, ExecStatus::Succeeded, "{phases:?}");
+            assert!(phases.contains(&Phase::Release) && phases.contains(&Phase::Retract), "{phases:?}");
+            assert!(!phases.contains(&Phase::Present), "nothing left to present: {phases:?}");
+            assert!(sim.state.right_hand.closure < 0.1, "the hand is open");
+            return;
+        }
+    }
+    panic!("never finished: {phases:?}");
+}
+
+#[test]
 fn handover_waits_for_the_take_and_carries_while_walking() {
     let person = TargetHandle {
         ref_id: "hand_1".into(),
