@@ -1216,11 +1216,15 @@ impl Executor {
     fn halfspaces_world(&self, a: &Active, world: &Workspace) -> Vec<WorldHalfSpace> {
         let Some(t) = a.target.as_ref() else { return Vec::new() };
         let mut out = Vec::new();
-        // carried over its destination, the object's support is what the
-        // destination stands on: the hand goes down into a basket, not
-        // only to its rim (the rim held an orange 9 cm over the floor)
-        let except: Vec<&str> = a.destination.iter().filter(|_| a.holding).map(|d| d.ref_id.as_str()).collect();
-        let top = support_top_except(world, t, &except);
+        // carrying to a destination, the floor for the hand is what the
+        // destination stands on, not whatever is under the carried object
+        // (the rim held an orange 9 cm over the basket's floor; a bottle's
+        // top held a cup lifted over it): the way there is cleared by
+        // raising the carry (`clear_the_way`)
+        let top = match a.destination.as_ref() {
+            Some(d) if a.holding => support_top(world, d),
+            _ => support_top(world, t),
+        };
         if top.is_finite() {
             out.push(WorldHalfSpace {
                 point: BodyPoint::Hand,
@@ -1524,15 +1528,10 @@ fn lift_over_neighbours(stages: &mut [Stage], at: usize, lifted: &TargetHandle, 
 /// Top of the furniture under the target (the highest box top not above
 /// its bottom whose footprint holds its centroid), else the target's bottom.
 pub fn support_top(world: &Workspace, t: &TargetHandle) -> f64 {
-    support_top_except(world, t, &[])
-}
-
-/// [`support_top`] without the boxes in `except`.
-fn support_top_except(world: &Workspace, t: &TargetHandle, except: &[&str]) -> f64 {
     world
         .obstacles
         .iter()
-        .filter(|o| o.id != t.ref_id && !except.contains(&o.id.as_str()))
+        .filter(|o| o.id != t.ref_id)
         .filter(|o| o.footprint_distance([t.centroid[0], t.centroid[1]]) <= 0.02 && o.top() <= t.bottom() + 0.05)
         .map(|o| o.top())
         .fold(None, |acc: Option<f64>, v| Some(acc.map_or(v, |a| a.max(v))))
@@ -1701,11 +1700,12 @@ mod tests {
         let table = obstacle("table_1", [0.6, 0.0, 0.375], [0.3, 0.7, 0.375]);
         let basket = obstacle("basket_1", [0.45, 0.47, 0.81], [0.13, 0.11, 0.06]);
         let orange = handle("orange_1", [0.48, 0.38, 0.91], [0.075, 0.075, 0.075]);
+        let into = handle("basket_1", [0.45, 0.47, 0.81], [0.26, 0.22, 0.12]);
         let ws = Workspace { obstacles: vec![table, basket] };
         // just over the rim, the rim is under it ...
         assert!((support_top(&ws, &orange) - 0.87).abs() < 1e-9);
-        // ... but what it is put into is not what it stands on
-        assert!((support_top_except(&ws, &orange, &["basket_1"]) - 0.75).abs() < 1e-9);
+        // ... but the hand's floor is what the basket stands on
+        assert!((support_top(&ws, &into) - 0.75).abs() < 1e-9);
     }
 
     #[test]
