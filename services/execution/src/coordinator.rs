@@ -1426,7 +1426,14 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
         .obstacles
         .iter()
         .filter(|o| o.id != carried.ref_id && o.id != dest.ref_id)
-        .filter(|o| inside([o.center[0], o.center[1]]) && o.bottom() < dest.centroid[2] + 0.5 * dest.extent[2])
+        // standing in it: its bottom between the container's bottom and
+        // rim (the table under a basket has its centre under it too)
+        .filter(|o| {
+            let floor = dest.centroid[2] - 0.5 * dest.extent[2];
+            inside([o.center[0], o.center[1]])
+                && o.bottom() < dest.centroid[2] + 0.5 * dest.extent[2]
+                && o.bottom() >= floor - 0.03
+        })
         .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
         .collect();
     if others.is_empty() {
@@ -1664,9 +1671,10 @@ mod tests {
                 .collect()
         };
         let fresh = stages(Action::Place, &scene).unwrap_or_default();
-        // an empty tray: its centre
+        // an empty tray (on a desk whose centre is under it): its centre
         let mut st = fresh.clone();
-        assert_eq!(free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![] }, None), None);
+        let desk = obstacle("desk_1", [0.45, -0.35, 0.375], [0.3, 0.7, 0.375]);
+        assert_eq!(free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![desk] }, None), None);
         assert_eq!(goals(&st), goals(&fresh));
         // a cup at its centre: the bottle goes beside it, inside the tray
         let cup = obstacle("cup_1", [0.40, -0.40, 0.83], [0.04, 0.04, 0.05]);
