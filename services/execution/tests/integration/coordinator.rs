@@ -255,8 +255,9 @@ fn grasp_lift_release_retract_each_complete_with_the_ik_fallback() {
     assert!(sim.objects[0].attached.is_none());
 }
 
-#[test]
-fn a_handover_taken_on_the_way_opens_the_empty_hand_and_retracts() {
+/// The body beside the table holding the cup it has just grasped, and a
+/// person's hand 1.8 m away.
+fn holding_the_cup_for_a_person() -> (KinSim, Executor) {
     let person = TargetHandle {
         ref_id: "hand_1".into(),
         centroid: [0.3, -1.6, 1.0],
@@ -268,6 +269,12 @@ fn a_handover_taken_on_the_way_opens_the_empty_hand_and_retracts() {
     let mut ex = Executor::new(cfg()).unwrap();
     let g = run(&mut ex, &mut sim, &manip(1, Action::Grasp, ArmRequest::Right, true), "obj_1", None, nominal, 400);
     assert_eq!(g.last.status, ExecStatus::Succeeded);
+    (sim, ex)
+}
+
+#[test]
+fn a_handover_taken_on_the_way_opens_the_empty_hand_and_retracts() {
+    let (mut sim, mut ex) = holding_the_cup_for_a_person();
     let sub = manip(2, Action::Handover, ArmRequest::Auto, true);
     let t = sim.object("obj_1").clone();
     let d = sim.object("hand_1").clone();
@@ -306,17 +313,7 @@ fn a_handover_taken_on_the_way_opens_the_empty_hand_and_retracts() {
 
 #[test]
 fn handover_waits_for_the_take_and_carries_while_walking() {
-    let person = TargetHandle {
-        ref_id: "hand_1".into(),
-        centroid: [0.3, -1.6, 1.0],
-        extent: [0.1, 0.1, 0.1],
-        yaw: 0.0,
-        confidence: 0.8,
-    };
-    let mut sim = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.05), person]);
-    let mut ex = Executor::new(cfg()).unwrap();
-    let g = run(&mut ex, &mut sim, &manip(1, Action::Grasp, ArmRequest::Right, true), "obj_1", None, nominal, 400);
-    assert_eq!(g.last.status, ExecStatus::Succeeded);
+    let (mut sim, mut ex) = holding_the_cup_for_a_person();
     // the person takes it once the hand has been presented for a second
     let taken = |s: &KinSim| Feedback {
         handed_over: (s.hand_world(Side::Right) - s.object("hand_1").center()).norm() < 0.2,
