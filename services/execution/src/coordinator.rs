@@ -1612,18 +1612,24 @@ mod tests {
         Obstacle { id: id.into(), center, half_extents, yaw: 0.0 }
     }
 
-    fn carry_heights(world: &Workspace) -> (f64, f64) {
-        // a lifted cup, carried to a tray 26 cm along the desk
-        let cup = handle("cup_1", [0.36, -0.10, 0.96], [0.08, 0.08, 0.10]);
-        let tray = handle("tray_1", [0.32, -0.36, 0.78], [0.36, 0.26, 0.06]);
+    /// The stages of a PLACE of `carried`, already held, into `dest` on a
+    /// desk whose top is at 0.75 m, from a pelvis in front of it.
+    fn carried_place(carried: &TargetHandle, dest: &TargetHandle) -> Vec<Stage> {
         let scene = Scene {
-            target: &cup,
-            destination: Some(&tray),
+            target: carried,
+            destination: Some(dest),
             support_top: 0.75,
             pelvis: Vector3::new(-0.2, -0.2, 0.79),
             holding: true,
         };
-        let mut st = stages(Action::Place, &scene).unwrap_or_default();
+        stages(Action::Place, &scene).unwrap_or_default()
+    }
+
+    fn carry_heights(world: &Workspace) -> (f64, f64) {
+        // a lifted cup, carried to a tray 26 cm along the desk
+        let cup = handle("cup_1", [0.36, -0.10, 0.96], [0.08, 0.08, 0.10]);
+        let tray = handle("tray_1", [0.32, -0.36, 0.78], [0.36, 0.26, 0.06]);
+        let mut st = carried_place(&cup, &tray);
         let at = st.iter().position(|s| s.phase == Phase::Clear).unwrap_or(0);
         clear_the_way(&mut st, at, &cup, world);
         let clear = st.iter().find_map(|s| match s.goal {
@@ -1655,13 +1661,6 @@ mod tests {
     fn a_bottle_goes_into_the_tray_beside_the_cup_already_in_it() {
         let bottle = handle("bottle_1", [0.36, 0.1, 1.0], [0.065, 0.065, 0.22]);
         let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
-        let scene = Scene {
-            target: &bottle,
-            destination: Some(&tray),
-            support_top: 0.75,
-            pelvis: Vector3::new(-0.2, -0.2, 0.79),
-            holding: true,
-        };
         let goals = |st: &[Stage]| -> Vec<[f64; 2]> {
             st.iter()
                 .filter_map(|s| match s.goal {
@@ -1670,7 +1669,7 @@ mod tests {
                 })
                 .collect()
         };
-        let fresh = stages(Action::Place, &scene).unwrap_or_default();
+        let fresh = carried_place(&bottle, &tray);
         // an empty tray (on a desk whose centre is under it): its centre
         let mut st = fresh.clone();
         let desk = obstacle("desk_1", [0.45, -0.35, 0.375], [0.3, 0.7, 0.375]);

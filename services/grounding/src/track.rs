@@ -121,8 +121,9 @@ pub struct Track {
     /// seen whole from 4.5 m can be 0.2 m off, and a close view that cuts
     /// it is then worth more than the box.
     pub extents_depth_m: f64,
-    /// The best confidence of the measurements accepted so far: a held
-    /// object keeps it (see [`Track::reported_confidence`]).
+    /// The best confidence of the measurements accepted so far (never below
+    /// the last one's): a held object keeps it (see
+    /// [`Track::reported_confidence`]).
     pub best_confidence: f64,
 }
 
@@ -406,7 +407,7 @@ impl Track {
     /// view of what little shows says little about what is held).
     pub fn reported_confidence(&self, decay: f64) -> f64 {
         if self.attached.is_some() {
-            self.best_confidence.max(self.last.lifted.confidence)
+            self.best_confidence
         } else {
             self.last.lifted.confidence * decay.powi(self.stale_for as i32)
         }
