@@ -1,5 +1,8 @@
 //! The lift hot path: one entity from a 640×480 frame (after segmentation),
-//! budget ≤ 1 ms on one core. `cargo bench -p cybo-grounding --bench lift`.
+//! budget ≤ 1 ms on one core; and the sim segmenter on a tabletop frame of
+//! ten instances (the table ≈ 60 % of the image) asked ten phrases.
+//! `cargo bench -p cybo-grounding --bench lift` (`-- segment` for the
+//! segmenter alone, `-- mask_` for the mask morphology).
 
 #[path = "../tests/support/raycast.rs"]
 mod raycast;
@@ -7,24 +10,27 @@ mod raycast;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use cybo_grounding::frame::{Intrinsics, RayTable, U16Image};
+use cybo_grounding::frame::{Intrinsics, Label, RayTable, U16Image};
 use cybo_grounding::lift::{LiftParams, LiftScratch, lift};
 use cybo_grounding::mask::Mask;
+use cybo_grounding::segment::{SegmentInput, SimNoise, SimSegmenter};
 use raycast::{CX, CY, FX, FY, H, Noise, Object, W};
 
 fn bench(c: &mut Criterion) {
-    // a 12×12×20 cm box 0.8 m away fills ≈ 25k pixels; a cup at 1.1 m ≈ 4k
+    // a 12×12×20 cm box 0.8 m away fills ≈ 15k pixels; a cup at 1.1 m ≈ 3k;
+    // the table ≈ 225k, the biggest mask an episode lifts
     let cases = [
-        ("box_0.8m", Object::boxed(2, "box", &["box"], [200, 30, 30], [0.75, 0.0, 0.85], [0.06, 0.06, 0.10])),
-        ("cup_1.1m", Object::cylinder(2, "cup", &["cup"], [30, 60, 200], [1.0, 0.0, 0.80], 0.04, 0.05)),
+        ("box_0.8m", 2, Object::boxed(2, "box", &["box"], [200, 30, 30], [0.75, 0.0, 0.85], [0.06, 0.06, 0.10])),
+        ("cup_1.1m", 2, Object::cylinder(2, "cup", &["cup"], [30, 60, 200], [1.0, 0.0, 0.80], 0.04, 0.05)),
+        ("table", 1, Object::cylinder(2, "cup", &["cup"], [30, 60, 200], [1.0, 0.0, 0.80], 0.04, 0.05)),
     ];
     let rays = RayTable::new(&Intrinsics { width: W, height: H, fx: FX, fy: FY, cx: CX, cy: CY });
     let params = LiftParams::default();
-    for (name, obj) in cases {
+    for (name, id, obj) in cases {
         let scene = vec![raycast::table(1), obj];
         let pose = raycast::head([1.0, 0.0, 0.75]);
         let r = raycast::render(&scene, &pose, Noise::d435(1));
-        let mask = Mask::from_fn(W, H, (0, 0, W, H), |u, v| r.ids[(v * W + u) as usize] == 2);
+        let mask = Mask::from_fn(W, H, (0, 0, W, H), |u, v| r.ids[(v * W + u) as usize] == id);
         let depth = U16Image { width: W, height: H, data: r.depth };
         let mut scratch = LiftScratch::default();
         eprintln!("{name}: {} mask pixels", mask.area());
@@ -34,5 +40,66 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench);
+/// Ten instances on and around the table, seen from the head camera.
+fn tabletop() -> Vec<Object> {
+    vec![
+        raycast::table(1),
+        Object::cylinder(2, "cup", &["red cup", "cup"], [200, 30, 30], [0.95, -0.15, 0.80], 0.04, 0.05),
+        Object::cylinder(3, "cup", &["blue cup"], [30, 60, 200], [1.05, 0.10, 0.80], 0.04, 0.05),
+        Object::cylinder(4, "mug", &["mug"], [240, 240, 240], [0.90, 0.25, 0.80], 0.045, 0.05),
+        Object::cylinder(5, "bottle", &["water bottle", "bottle"], [40, 120, 220], [1.20, -0.30, 0.87], 0.035, 0.12),
+        Object::cylinder(6, "can", &["soda can", "can"], [220, 20, 20], [1.10, -0.05, 0.81], 0.033, 0.06),
+        Object::cylinder(7, "bowl", &["bowl"], [230, 200, 150], [1.25, 0.30, 0.78], 0.08, 0.03),
+        Object::boxed(8, "tray", &["tray"], [60, 60, 60], [1.35, 0.0, 0.76], [0.18, 0.12, 0.01]),
+        Object::boxed(9, "basket", &["basket"], [150, 100, 40], [1.40, -0.45, 0.83], [0.12, 0.10, 0.08]),
+        Object::boxed(10, "box", &["cardboard box", "box"], [180, 140, 90], [0.85, 0.45, 0.82], [0.06, 0.06, 0.07]),
+    ]
+}
+
+fn bench_segment(c: &mut Criterion) {
+    let scene = tabletop();
+    let pose = raycast::head([1.0, 0.0, 0.75]);
+    let r = raycast::render(&scene, &pose, Noise::d435(1));
+    let ids = U16Image { width: W, height: H, data: r.ids };
+    let depth = U16Image { width: W, height: H, data: r.depth };
+    let labels: Vec<Label> =
+        scene.iter().map(|o| Label { id: o.id, category: o.category.clone(), phrases: o.phrases.clone() }).collect();
+    let table_px = ids.data.iter().filter(|&&i| i == 1).count();
+    eprintln!("tabletop: table {table_px} of {} pixels", W * H);
+    let phrases: Vec<String> = ["desk", "red cup", "blue cup", "mug", "bottle", "can", "bowl", "tray", "basket", "box"]
+        .map(String::from)
+        .into();
+    let seg = SimSegmenter::new(SimNoise::default(), 0.3);
+    let mut stamp = 0i64;
+    c.bench_function("segment_sync_640x480_10x10", |b| {
+        b.iter(|| {
+            stamp += 33_000_000; // a fresh noise draw each frame, as in an episode
+            let input = SegmentInput {
+                size: (W, H),
+                image: None,
+                phrases: &phrases,
+                score_threshold: 0.0,
+                instance_ids: Some(black_box(&ids)),
+                labels: &labels,
+                stamp_nanos: stamp,
+                depth: Some(&depth),
+            };
+            seg.segment_sync(&input)
+        })
+    });
+    let table = Mask::from_fn(W, H, (0, 0, W, H), |u, v| ids.data[(v * W + u) as usize] == 1);
+    c.bench_function("mask_table_dilated_1", |b| b.iter(|| black_box(&table).dilated(1)));
+    c.bench_function("mask_table_eroded_2", |b| b.iter(|| black_box(&table).eroded(2)));
+    c.bench_function("mask_table_jittered_boundary", |b| {
+        let mut n = 0u32;
+        b.iter(|| {
+            black_box(&table).jittered_boundary(|| {
+                n = n.wrapping_add(1);
+                n.is_multiple_of(7)
+            })
+        })
+    });
+}
+
+criterion_group!(benches, bench, bench_segment);
 criterion_main!(benches);

@@ -214,9 +214,17 @@ pub struct LiftScratch {
     zs: Vec<f32>,
     tmp: Vec<f32>,
     pts: Vec<[f32; 3]>,
+    /// The organised cloud: per lattice cell (with a frame of empty cells
+    /// around the lattice), its point's index or -1.
     grid: Vec<i32>,
+    /// Per point, its cell in `grid`.
+    cell: Vec<u32>,
     md: Vec<f32>,
+    /// The inlier points (`md ≤ thr`), in cloud order.
+    inl: Vec<[f32; 3]>,
     proj: [Vec<f32>; 3],
+    /// [`occluded_boundary`]'s lattice of mask cells, framed like `grid`.
+    inside: Vec<u8>,
 }
 
 /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
@@ -299,11 +307,13 @@ pub fn lift(
     let sigma_med = p.depth_sigma(f64::from(med), fx);
     let gate = (p.median_gate_min_m.max(p.median_gate_mad_k * 1.4826 * f64::from(mad)) + 3.0 * sigma_med) as f32;
 
-    // 4. back-projection into the organised lattice
+    // 4. back-projection into the organised lattice (framed by empty cells:
+    // every cell's 8 neighbours are in the grid)
+    let gp = gw + 2;
     s.grid.clear();
-    s.grid.resize(gw * gh, -1);
+    s.grid.resize(gp * (gh + 2), -1);
     s.pts.clear();
-    let mut lattice: Vec<(u16, u16)> = Vec::with_capacity(n_valid);
+    s.cell.clear();
     for i in 0..n_valid {
         let z = s.zs[i];
         if (z - med).abs() > gate {
@@ -312,50 +322,32 @@ pub fn lift(
         let (gx, gy) = (usize::from(s.gx[i]), usize::from(s.gy[i]));
         let u = u0 as usize + gx * stride;
         let v = v0 as usize + gy * stride;
-        s.grid[gy * gw + gx] = s.pts.len() as i32;
+        let cell = (gy + 1) * gp + gx + 1;
+        s.grid[cell] = s.pts.len() as i32;
         s.pts.push([rays.rx[u] * z, rays.ry[v] * z, z]);
-        lattice.push((s.gx[i], s.gy[i]));
+        s.cell.push(cell as u32);
     }
 
     // 5. statistical outlier removal over lattice neighbours
     let k = p.sor_k.clamp(1, 8);
     s.md.clear();
     let (mut sum, mut sum2, mut cnt) = (0f64, 0f64, 0usize);
-    for (i, &(gx, gy)) in lattice.iter().enumerate() {
-        let (gx, gy) = (i64::from(gx), i64::from(gy));
-        let pi = s.pts[i];
-        let mut best = [f32::INFINITY; 8];
+    // the 8 neighbours, row by row
+    let gpi = gp as isize;
+    let around = [-gpi - 1, -gpi, -gpi + 1, -1, 1, gpi - 1, gpi, gpi + 1];
+    for (&cell, &pi) in s.cell.iter().zip(&s.pts) {
+        let mut d2s = [0f32; 8];
         let mut found = 0usize;
-        for dy in -1i64..=1 {
-            let ny = gy + dy;
-            if ny < 0 || ny >= gh as i64 {
+        for off in around {
+            let j = s.grid[(cell as usize).wrapping_add_signed(off)];
+            if j < 0 {
                 continue;
             }
-            for dx in -1i64..=1 {
-                let nx = gx + dx;
-                if (dx == 0 && dy == 0) || nx < 0 || nx >= gw as i64 {
-                    continue;
-                }
-                let j = s.grid[ny as usize * gw + nx as usize];
-                if j < 0 {
-                    continue;
-                }
-                let q = s.pts[j as usize];
-                let d2 = (pi[0] - q[0]).powi(2) + (pi[1] - q[1]).powi(2) + (pi[2] - q[2]).powi(2);
-                // insertion into the sorted k smallest
-                let mut pos = found.min(k);
-                while pos > 0 && best[pos - 1] > d2 {
-                    if pos < k {
-                        best[pos] = best[pos - 1];
-                    }
-                    pos -= 1;
-                }
-                if pos < k {
-                    best[pos] = d2;
-                }
-                found += 1;
-            }
+            let q = s.pts[j as usize];
+            d2s[found] = (pi[0] - q[0]).powi(2) + (pi[1] - q[1]).powi(2) + (pi[2] - q[2]).powi(2);
+            found += 1;
         }
+        let best = if k == 2 { smallest_2(&d2s[..found]) } else { smallest_k(&d2s[..found], k) };
         let used = found.min(k);
         let m =
             if used == 0 { f32::INFINITY } else { best[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32 };
@@ -412,11 +404,13 @@ pub fn lift(
         erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
         gravity_aligned: p.gravity_aligned,
     };
-    let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, thr, inliers);
+    s.inl.clear();
+    s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
+    let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, inliers);
     let obb_center = mean_w + axes * ((lo + hi) * 0.5);
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
     let obb = Obb::new(obb_center, (hi - lo) * 0.5, rotation);
-    let (wlo, whi) = bounds.along(&Matrix3::identity(), &rm, &t, &mean_w, s, thr, inliers);
+    let (wlo, whi) = bounds.along(&Matrix3::identity(), &rm, &t, &mean_w, s, inliers);
     let aabb = Aabb::new(mean_w + wlo, mean_w + whi);
     let centroid = aabb.center();
 
@@ -439,7 +433,7 @@ pub fn lift(
         let b = p.border_px;
         u0 <= b || v0 <= b || u1 + b >= depth.width || v1 + b >= depth.height
     });
-    let occluded_fraction = occluded_boundary(depth, m, stride, p, fx);
+    let occluded_fraction = occluded_boundary(depth, m, stride, p, fx, &mut s.inside);
     let truncated = at_border || occluded_fraction > p.occluded_truncates;
     let cov_meas = rm
         * Matrix3::from_diagonal(&Vector3::new(sigma_lat.powi(2), sigma_lat.powi(2), sigma_z.powi(2)))
@@ -469,35 +463,44 @@ pub fn lift(
 /// pixel `erode_px + 3 + stride` beyond the cell, toward the outside, is
 /// nearer by more than `max(occluder_gap_m, 3σ_z)`. Holes count like the
 /// outline (a desk's boundary around the cup standing on it).
-fn occluded_boundary(depth: &U16Image, m: &Mask, stride: usize, p: &LiftParams, fx: f64) -> f64 {
+fn occluded_boundary(depth: &U16Image, m: &Mask, stride: usize, p: &LiftParams, fx: f64, inside: &mut Vec<u8>) -> f64 {
     let (u0, v0, bw, bh, bits) = m.raw();
     let (bw, bh) = (bw as usize, bh as usize);
     let (gw, gh) = (bw.div_ceil(stride), bh.div_ceil(stride));
-    let inside = |gx: i64, gy: i64| {
-        gx >= 0 && gy >= 0 && (gx as usize) < gw && (gy as usize) < gh && {
-            bits[gy as usize * stride * bw + gx as usize * stride] != 0
+    // the lattice's mask cells, with a frame of outside cells
+    let gp = gw + 2;
+    inside.clear();
+    inside.resize(gp * (gh + 2), 0);
+    for gy in 0..gh {
+        let row = &bits[gy * stride * bw..][..bw];
+        for (o, &b) in inside[(gy + 1) * gp + 1..][..gw].iter_mut().zip(row.iter().step_by(stride)) {
+            *o = u8::from(b != 0);
         }
-    };
+    }
     let (w, h) = (depth.width as i64, depth.height as i64);
     let reach = (p.erode_px as usize + 3 + stride) as i64;
     let (mut boundary, mut occluded) = (0usize, 0usize);
-    for gy in 0..gh as i64 {
-        for gx in 0..gw as i64 {
-            if !inside(gx, gy) {
+    for gy in 0..gh {
+        let at = (gy + 1) * gp + 1;
+        let (here, up, down) = (&inside[at..][..gw], &inside[at - gp..][..gw], &inside[at + gp..][..gw]);
+        for gx in 0..gw {
+            if here[gx] == 0 {
                 continue;
             }
-            let (u, v) = (i64::from(u0) + gx * stride as i64, i64::from(v0) + gy * stride as i64);
+            // right, left, below, above
+            let out = [inside[at + gx + 1] == 0, inside[at + gx - 1] == 0, down[gx] == 0, up[gx] == 0];
+            if out == [false; 4] {
+                continue;
+            }
+            let (u, v) = (i64::from(u0) + (gx * stride) as i64, i64::from(v0) + (gy * stride) as i64);
             let d = depth.data[(v * w + u) as usize];
             if d == 0 {
                 continue;
             }
-            let mut edge = false;
+            let z = f64::from(d) * 0.001;
+            let gap = p.occluder_gap_m.max(3.0 * p.depth_sigma(z, fx));
             let mut hidden = false;
-            for (dx, dy) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
-                if inside(gx + dx, gy + dy) {
-                    continue;
-                }
-                edge = true;
+            for ((dx, dy), _) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)].into_iter().zip(out).filter(|(_, o)| *o) {
                 let (nu, nv) = (u + dx * reach, v + dy * reach);
                 if nu < 0 || nv < 0 || nu >= w || nv >= h {
                     continue;
@@ -506,17 +509,52 @@ fn occluded_boundary(depth: &U16Image, m: &Mask, stride: usize, p: &LiftParams, 
                 if dn == 0 {
                     continue;
                 }
-                let z = f64::from(d) * 0.001;
-                let gap = p.occluder_gap_m.max(3.0 * p.depth_sigma(z, fx));
                 if f64::from(dn) * 0.001 < z - gap {
                     hidden = true;
                 }
             }
-            boundary += usize::from(edge);
-            occluded += usize::from(edge && hidden);
+            boundary += 1;
+            occluded += usize::from(hidden);
         }
     }
     if boundary == 0 { 0.0 } else { occluded as f64 / boundary as f64 }
+}
+
+/// The `k` smallest of `d2s`, ascending, in the first `min(k, len)` slots:
+/// an insertion of each in turn (a NaN stops where it is put).
+fn smallest_k(d2s: &[f32], k: usize) -> [f32; 8] {
+    let mut best = [f32::INFINITY; 8];
+    for (found, &d2) in d2s.iter().enumerate() {
+        let mut pos = found.min(k);
+        while pos > 0 && best[pos - 1] > d2 {
+            if pos < k {
+                best[pos] = best[pos - 1];
+            }
+            pos -= 1;
+        }
+        if pos < k {
+            best[pos] = d2;
+        }
+    }
+    best
+}
+
+/// [`smallest_k`] for k = 2, the default, with selects in place of the
+/// insertion's data-dependent branches; equal to it for every input.
+fn smallest_2(d2s: &[f32]) -> [f32; 8] {
+    let mut best = [f32::INFINITY; 8];
+    let Some((&first, rest)) = d2s.split_first() else { return best };
+    let (mut b0, mut b1) = (first, f32::INFINITY);
+    for (i, &d2) in rest.iter().enumerate() {
+        // the insertion passes slot 1 (always, while it is free), then slot 0
+        let past1 = i == 0 || b1 > d2;
+        let past0 = b0 > d2;
+        b1 = if past1 { if past0 { b0 } else { d2 } } else { b1 };
+        b0 = if past1 && past0 { d2 } else { b0 };
+    }
+    best[0] = b0;
+    best[1] = b1;
+    best
 }
 
 /// How the box bounds are taken from the inlier projections.
@@ -528,7 +566,8 @@ struct ExtentBounds {
 }
 
 impl ExtentBounds {
-    /// Bounds `(lo, hi)` along the columns of `axes`, relative to `mean_w`.
+    /// Bounds `(lo, hi)` along the columns of `axes`, relative to `mean_w`,
+    /// from the `inliers` points of `s.inl`.
     #[allow(clippy::too_many_arguments)]
     fn along(
         &self,
@@ -537,7 +576,6 @@ impl ExtentBounds {
         t: &Vector3<f64>,
         mean_w: &Vector3<f64>,
         s: &mut LiftScratch,
-        thr: f32,
         inliers: usize,
     ) -> (Vector3<f64>, Vector3<f64>) {
         // proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w): no per-point world transform
@@ -547,9 +585,7 @@ impl ExtentBounds {
             let c = a.dot(&(t - mean_w));
             let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
             proj.clear();
-            proj.extend(
-                s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
-            );
+            proj.extend(s.inl.iter().map(|q| bx * q[0] + by * q[1] + bz * q[2] + c));
         }
         let i_lo = (self.percentile * (inliers - 1) as f64).floor() as usize;
         let i_hi = (((1.0 - self.percentile) * (inliers - 1) as f64).ceil() as usize).min(inliers - 1);
@@ -647,4 +683,518 @@ fn pca_axes(cov: &Matrix3<f64>) -> Matrix3<f64> {
     let a2 = a0.cross(&a1);
     let a2 = if a2.norm() > 1e-12 { a2.normalize() } else { Vector3::z() };
     Matrix3::from_columns(&[a0, a1, a2])
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Translation3, UnitQuaternion};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::frame::Intrinsics;
+    use crate::mask::tests::random_mask_of;
+
+    /// The lift before the framed lattices and the inliers gathered once,
+    /// kept to check that those give bit-identical results.
+    mod old {
+        use super::super::*;
+        use crate::mask::tests::reference;
+
+        /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
+        /// camera at `camera_pose` (optical frame in the world).
+        pub(super) fn lift(
+            depth: &U16Image,
+            rays: &RayTable,
+            camera_pose: &Isometry3<f64>,
+            mask: &Mask,
+            score: f64,
+            p: &LiftParams,
+            s: &mut LiftScratch,
+        ) -> Result<Lifted, LiftError> {
+            if (mask.width(), mask.height()) != (depth.width, depth.height) {
+                return Err(LiftError::SizeMismatch(mask.width(), mask.height(), depth.width, depth.height));
+            }
+            if rays.rx.len() != depth.width as usize || rays.ry.len() != depth.height as usize {
+                return Err(LiftError::SizeMismatch(
+                    rays.rx.len() as u32,
+                    rays.ry.len() as u32,
+                    depth.width,
+                    depth.height,
+                ));
+            }
+            let eroded = reference::eroded(mask, p.erode_px);
+            let area = eroded.area();
+            let used_erosion = area >= p.min_points.max(1) && p.erode_px > 0;
+            let (m, area) = if used_erosion { (&eroded, area) } else { (mask, mask.area()) };
+            if area == 0 {
+                return Err(LiftError::EmptyMask);
+            }
+            let (u0, v0, bw, bh, bits) = m.raw();
+            let mut stride = 1usize;
+            while area / (stride * stride) > p.max_points.max(1) {
+                stride += 1;
+            }
+            let (gw, gh) = ((bw as usize).div_ceil(stride), (bh as usize).div_ceil(stride));
+            let width = depth.width as usize;
+            let (zmin, zmax) = (p.min_depth_m as f32, p.max_depth_m as f32);
+
+            // 2. masked pixels with valid depth
+            s.gx.clear();
+            s.gy.clear();
+            s.zs.clear();
+            let mut looked = 0usize;
+            for gy in 0..gh {
+                let lv = gy * stride;
+                let row = &bits[lv * bw as usize..][..bw as usize];
+                let drow = &depth.data[(v0 as usize + lv) * width + u0 as usize..][..bw as usize];
+                for gx in 0..gw {
+                    let lu = gx * stride;
+                    if row[lu] == 0 {
+                        continue;
+                    }
+                    looked += 1;
+                    let d = drow[lu];
+                    if d == 0 {
+                        continue;
+                    }
+                    let z = f32::from(d) * 0.001;
+                    if z < zmin || z > zmax {
+                        continue;
+                    }
+                    s.gx.push(gx as u16);
+                    s.gy.push(gy as u16);
+                    s.zs.push(z);
+                }
+            }
+            let n_valid = s.zs.len();
+            let needed = p.min_points.max(4);
+            if n_valid < needed {
+                return Err(LiftError::TooFewPoints { found: n_valid, needed });
+            }
+            let valid_fraction = n_valid as f64 / looked.max(1) as f64;
+
+            // 3. median-depth gate (MAD-scaled)
+            s.tmp.clear();
+            s.tmp.extend_from_slice(&s.zs);
+            let med = select(&mut s.tmp, n_valid / 2);
+            for (t, z) in s.tmp.iter_mut().zip(&s.zs) {
+                *t = (z - med).abs();
+            }
+            let mad = select(&mut s.tmp, n_valid / 2);
+            let fx = rays.intrinsics().fx;
+            let sigma_med = p.depth_sigma(f64::from(med), fx);
+            let gate =
+                (p.median_gate_min_m.max(p.median_gate_mad_k * 1.4826 * f64::from(mad)) + 3.0 * sigma_med) as f32;
+
+            // 4. back-projection into the organised lattice
+            s.grid.clear();
+            s.grid.resize(gw * gh, -1);
+            s.pts.clear();
+            let mut lattice: Vec<(u16, u16)> = Vec::with_capacity(n_valid);
+            for i in 0..n_valid {
+                let z = s.zs[i];
+                if (z - med).abs() > gate {
+                    continue;
+                }
+                let (gx, gy) = (usize::from(s.gx[i]), usize::from(s.gy[i]));
+                let u = u0 as usize + gx * stride;
+                let v = v0 as usize + gy * stride;
+                s.grid[gy * gw + gx] = s.pts.len() as i32;
+                s.pts.push([rays.rx[u] * z, rays.ry[v] * z, z]);
+                lattice.push((s.gx[i], s.gy[i]));
+            }
+
+            // 5. statistical outlier removal over lattice neighbours
+            let k = p.sor_k.clamp(1, 8);
+            s.md.clear();
+            let (mut sum, mut sum2, mut cnt) = (0f64, 0f64, 0usize);
+            for (i, &(gx, gy)) in lattice.iter().enumerate() {
+                let (gx, gy) = (i64::from(gx), i64::from(gy));
+                let pi = s.pts[i];
+                let mut best = [f32::INFINITY; 8];
+                let mut found = 0usize;
+                for dy in -1i64..=1 {
+                    let ny = gy + dy;
+                    if ny < 0 || ny >= gh as i64 {
+                        continue;
+                    }
+                    for dx in -1i64..=1 {
+                        let nx = gx + dx;
+                        if (dx == 0 && dy == 0) || nx < 0 || nx >= gw as i64 {
+                            continue;
+                        }
+                        let j = s.grid[ny as usize * gw + nx as usize];
+                        if j < 0 {
+                            continue;
+                        }
+                        let q = s.pts[j as usize];
+                        let d2 = (pi[0] - q[0]).powi(2) + (pi[1] - q[1]).powi(2) + (pi[2] - q[2]).powi(2);
+                        // insertion into the sorted k smallest
+                        let mut pos = found.min(k);
+                        while pos > 0 && best[pos - 1] > d2 {
+                            if pos < k {
+                                best[pos] = best[pos - 1];
+                            }
+                            pos -= 1;
+                        }
+                        if pos < k {
+                            best[pos] = d2;
+                        }
+                        found += 1;
+                    }
+                }
+                let used = found.min(k);
+                let m = if used == 0 {
+                    f32::INFINITY
+                } else {
+                    best[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32
+                };
+                if m.is_finite() {
+                    sum += f64::from(m);
+                    sum2 += f64::from(m) * f64::from(m);
+                    cnt += 1;
+                }
+                s.md.push(m);
+            }
+            let mean = sum / cnt.max(1) as f64;
+            let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
+            let thr = (mean + p.sor_std_ratio * std).max(p.sor_min_ratio * mean) as f32;
+
+            // 6. weighted mean and covariance in the camera frame (inliers only)
+            let (mut w_sum, mut m1, mut m2) = (0f64, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
+            let origin = Vector3::new(0.0, 0.0, f64::from(med));
+            let mut inliers = 0usize;
+            let med2 = f64::from(med) * f64::from(med);
+            for (i, pt) in s.pts.iter().enumerate() {
+                if s.md[i] > thr {
+                    continue;
+                }
+                inliers += 1;
+                let z = f64::from(pt[2]);
+                let w = med2 * med2 / (z * z * z * z).max(1e-12);
+                let d = Vector3::new(f64::from(pt[0]), f64::from(pt[1]), z) - origin;
+                w_sum += w;
+                m1 += w * d;
+                m2 += w * d * d.transpose();
+            }
+            if inliers < needed {
+                return Err(LiftError::TooFewPoints { found: inliers, needed });
+            }
+            let mean_c = m1 / w_sum;
+            let cov_c = m2 / w_sum - mean_c * mean_c.transpose();
+            let mean_c = mean_c + origin;
+            let r = camera_pose.rotation.to_rotation_matrix();
+            let rm = *r.matrix();
+            let mean_w = camera_pose * nalgebra::Point3::from(mean_c);
+            let mean_w = mean_w.coords;
+            let cov_w = rm * cov_c * rm.transpose();
+
+            // 7. axes
+            let axes = if p.gravity_aligned { gravity_axes(&cov_w, p.isotropy_ratio) } else { pca_axes(&cov_w) };
+
+            // 8. percentile extents along the box axes, and along the world axes for the AABB
+            let t = camera_pose.translation.vector;
+            let zf = f64::from(med);
+            let pitch = zf / fx;
+            let bounds = ExtentBounds {
+                percentile: p.extent_percentile.clamp(0.0, 0.49),
+                margin: (p.extent_margin_px * pitch + p.extent_margin_sigmas * sigma_med) as f32,
+                erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
+                gravity_aligned: p.gravity_aligned,
+            };
+            let (lo, hi) = along(&bounds, &axes, &rm, &t, &mean_w, s, thr, inliers);
+            let obb_center = mean_w + axes * ((lo + hi) * 0.5);
+            let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
+            let obb = Obb::new(obb_center, (hi - lo) * 0.5, rotation);
+            let (wlo, whi) = along(&bounds, &Matrix3::identity(), &rm, &t, &mean_w, s, thr, inliers);
+            let aabb = Aabb::new(mean_w + wlo, mean_w + whi);
+            let centroid = aabb.center();
+
+            // 9. principal axis and normal from the full covariance
+            let pca = pca_axes(&cov_w);
+            let eig = sorted_eigenvalues(&cov_w);
+            let principal_axis = pca.column(0).into_owned();
+            let normal = (eig[2] < p.flat_ratio * eig[1]).then(|| {
+                let n = pca.column(2).into_owned();
+                let to_cam = t - centroid;
+                if n.dot(&to_cam) < 0.0 { -n } else { n }
+            });
+
+            // 10. confidence and measurement covariance
+            let support = (inliers as f64 / p.support_points_full.max(1) as f64).min(1.0);
+            let confidence = (score.clamp(0.0, 1.0) * valid_fraction * support).clamp(0.0, 1.0);
+            let sigma_z = p.sigma_floor_m + p.depth_sigma(zf, fx);
+            let sigma_lat = p.sigma_floor_m + zf / fx;
+            let at_border = mask.bbox().is_some_and(|(u0, v0, u1, v1)| {
+                let b = p.border_px;
+                u0 <= b || v0 <= b || u1 + b >= depth.width || v1 + b >= depth.height
+            });
+            let occluded_fraction = occluded_boundary(depth, m, stride, p, fx);
+            let truncated = at_border || occluded_fraction > p.occluded_truncates;
+            let cov_meas = rm
+                * Matrix3::from_diagonal(&Vector3::new(sigma_lat.powi(2), sigma_lat.powi(2), sigma_z.powi(2)))
+                * rm.transpose()
+                + if truncated { Matrix3::identity() * p.truncated_sigma_m.powi(2) } else { Matrix3::zeros() };
+
+            Ok(Lifted {
+                centroid,
+                aabb,
+                obb,
+                principal_axis,
+                normal,
+                confidence,
+                score,
+                valid_fraction,
+                support_points: inliers,
+                outliers_removed: n_valid - inliers,
+                median_depth_m: zf,
+                covariance: cov_meas,
+                truncated,
+                occluded_fraction,
+            })
+        }
+
+        /// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
+        /// valid depth) that have something nearer the camera just outside: the
+        /// pixel `erode_px + 3 + stride` beyond the cell, toward the outside, is
+        /// nearer by more than `max(occluder_gap_m, 3σ_z)`. Holes count like the
+        /// outline (a desk's boundary around the cup standing on it).
+        fn occluded_boundary(depth: &U16Image, m: &Mask, stride: usize, p: &LiftParams, fx: f64) -> f64 {
+            let (u0, v0, bw, bh, bits) = m.raw();
+            let (bw, bh) = (bw as usize, bh as usize);
+            let (gw, gh) = (bw.div_ceil(stride), bh.div_ceil(stride));
+            let inside = |gx: i64, gy: i64| {
+                gx >= 0 && gy >= 0 && (gx as usize) < gw && (gy as usize) < gh && {
+                    bits[gy as usize * stride * bw + gx as usize * stride] != 0
+                }
+            };
+            let (w, h) = (depth.width as i64, depth.height as i64);
+            let reach = (p.erode_px as usize + 3 + stride) as i64;
+            let (mut boundary, mut occluded) = (0usize, 0usize);
+            for gy in 0..gh as i64 {
+                for gx in 0..gw as i64 {
+                    if !inside(gx, gy) {
+                        continue;
+                    }
+                    let (u, v) = (i64::from(u0) + gx * stride as i64, i64::from(v0) + gy * stride as i64);
+                    let d = depth.data[(v * w + u) as usize];
+                    if d == 0 {
+                        continue;
+                    }
+                    let mut edge = false;
+                    let mut hidden = false;
+                    for (dx, dy) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+                        if inside(gx + dx, gy + dy) {
+                            continue;
+                        }
+                        edge = true;
+                        let (nu, nv) = (u + dx * reach, v + dy * reach);
+                        if nu < 0 || nv < 0 || nu >= w || nv >= h {
+                            continue;
+                        }
+                        let dn = depth.data[(nv * w + nu) as usize];
+                        if dn == 0 {
+                            continue;
+                        }
+                        let z = f64::from(d) * 0.001;
+                        let gap = p.occluder_gap_m.max(3.0 * p.depth_sigma(z, fx));
+                        if f64::from(dn) * 0.001 < z - gap {
+                            hidden = true;
+                        }
+                    }
+                    boundary += usize::from(edge);
+                    occluded += usize::from(edge && hidden);
+                }
+            }
+            if boundary == 0 { 0.0 } else { occluded as f64 / boundary as f64 }
+        }
+
+        /// Bounds `(lo, hi)` along the columns of `axes`, relative to `mean_w`.
+        #[allow(clippy::too_many_arguments)]
+        fn along(
+            b: &ExtentBounds,
+            axes: &Matrix3<f64>,
+            rm: &Matrix3<f64>,
+            t: &Vector3<f64>,
+            mean_w: &Vector3<f64>,
+            s: &mut LiftScratch,
+            thr: f32,
+            inliers: usize,
+        ) -> (Vector3<f64>, Vector3<f64>) {
+            // proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w): no per-point world transform
+            for (kax, proj) in s.proj.iter_mut().enumerate() {
+                let a = axes.column(kax).into_owned();
+                let b = rm.transpose() * a;
+                let c = a.dot(&(t - mean_w));
+                let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
+                proj.clear();
+                proj.extend(
+                    s.pts
+                        .iter()
+                        .zip(&s.md)
+                        .filter(|(_, m)| **m <= thr)
+                        .map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
+                );
+            }
+            let i_lo = (b.percentile * (inliers - 1) as f64).floor() as usize;
+            let i_hi = (((1.0 - b.percentile) * (inliers - 1) as f64).ceil() as usize).min(inliers - 1);
+            let grow = erosion_growth(axes, &(mean_w - t), b.erosion, b.gravity_aligned);
+            let (mut lo, mut hi) = (Vector3::zeros(), Vector3::zeros());
+            for kax in 0..3 {
+                let proj = &mut s.proj[kax];
+                let plo = select(proj, i_lo);
+                let phi = select(proj, i_hi);
+                let (mut elo, mut ehi) = (plo, phi);
+                for &x in proj.iter() {
+                    if x < elo && x >= plo - b.margin {
+                        elo = x;
+                    }
+                    if x > ehi && x <= phi + b.margin {
+                        ehi = x;
+                    }
+                }
+                lo[kax] = f64::from(elo) - grow[kax].0;
+                hi[kax] = f64::from(ehi) + grow[kax].1;
+            }
+            (lo, hi)
+        }
+    }
+
+    /// A random depth scene: a tilted background plane and nearer boxes
+    /// (noise, flying pixels, dropouts), the box masks (some occluded by
+    /// nearer ones, some cut by the border), and random masks.
+    fn random_case(rng: &mut ChaCha8Rng, w: u32, h: u32) -> (U16Image, Vec<Mask>) {
+        let (n, wu) = ((w * h) as usize, w as usize);
+        let z0 = rng.random_range(0.3..5.0f64);
+        let (gu, gv) = (rng.random_range(-0.01..0.01f64), rng.random_range(-0.01..0.01f64));
+        let mut z: Vec<f64> = (0..n).map(|i| z0 + gu * (i % wu) as f64 + gv * (i / wu) as f64).collect();
+        let mut ids = vec![0usize; n];
+        let boxes = rng.random_range(1..5usize);
+        for k in 1..=boxes {
+            let (u0, v0) = (rng.random_range(0..w), rng.random_range(0..h));
+            let (u1, v1) = (rng.random_range(u0..w + 10).min(w), rng.random_range(v0..h + 10).min(h));
+            let zb = rng.random_range(0.2..z0.max(0.3));
+            let tilt = rng.random_range(-0.02..0.02f64);
+            for v in v0..v1 {
+                for u in u0..u1 {
+                    let i = (v * w + u) as usize;
+                    z[i] = zb + tilt * f64::from(u - u0);
+                    ids[i] = k;
+                }
+            }
+        }
+        let (sigma, dropout, flying) =
+            (rng.random_range(0.0..0.01f64), rng.random_range(0.0..0.1f64), rng.random_range(0.0..0.5f64));
+        let depth: Vec<u16> = (0..n)
+            .map(|i| {
+                if rng.random_bool(dropout) {
+                    return 0;
+                }
+                let mut d = z[i] * (1.0 + sigma * rng.random_range(-1.0..1.0f64));
+                if i + 1 < n && ids[i + 1] != ids[i] && rng.random_bool(flying) {
+                    d = 0.5 * (d + z[i + 1]);
+                }
+                (d * 1000.0).round().clamp(0.0, 65535.0) as u16
+            })
+            .collect();
+        let mut masks: Vec<Mask> =
+            (1..=boxes).map(|k| Mask::from_fn(w, h, (0, 0, w, h), |u, v| ids[(v * w + u) as usize] == k)).collect();
+        masks.push(Mask::from_fn(w, h, (0, 0, w, h), |u, v| ids[(v * w + u) as usize] == 0));
+        masks.push(random_mask_of(rng, w, h));
+        (U16Image { width: w, height: h, data: depth }, masks)
+    }
+
+    fn random_params(rng: &mut ChaCha8Rng, case: usize) -> LiftParams {
+        let mut p = LiftParams::default();
+        match case % 5 {
+            0 => {}
+            1 => {
+                p.erode_px = rng.random_range(0..4);
+                p.max_points = rng.random_range(20..600);
+                p.min_points = rng.random_range(1..40);
+            }
+            2 => {
+                p.sor_k = rng.random_range(0..10);
+                p.gravity_aligned = false;
+                p.extent_percentile = rng.random_range(0.0..0.6);
+            }
+            3 => {
+                p.compensate_erosion = false;
+                p.border_px = rng.random_range(0..5);
+                p.occluder_gap_m = rng.random_range(0.0..0.1);
+                p.max_points = rng.random_range(100..2000);
+            }
+            _ => {
+                p.erode_px = 1;
+                p.max_depth_m = rng.random_range(0.5..6.0);
+                p.sor_std_ratio = rng.random_range(0.0..3.0);
+                p.sor_min_ratio = rng.random_range(0.0..3.0);
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn smallest_2_is_smallest_k() {
+        let mut rng = ChaCha8Rng::seed_from_u64(32);
+        let special = [f32::NAN, f32::INFINITY, -0.0, 0.0, 1.0, f32::MIN_POSITIVE];
+        for case in 0..20000 {
+            let n = rng.random_range(0..=8usize);
+            let d2s: Vec<f32> = (0..n)
+                .map(|_| match rng.random_range(0..4) {
+                    0 => special[rng.random_range(0..special.len())],
+                    1 => f32::from(rng.random_range(0..4u8)),
+                    _ => rng.random_range(0.0..1.0),
+                })
+                .collect();
+            let (a, b) = (smallest_2(&d2s), smallest_k(&d2s, 2));
+            assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "case {case}: {d2s:?}");
+        }
+    }
+
+    #[test]
+    fn lift_matches_the_reference_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let (mut s_new, mut s_old) = (LiftScratch::default(), LiftScratch::default());
+        let (mut lifted, mut truncated, mut strided) = (0usize, 0usize, 0usize);
+        for case in 0..600 {
+            let (w, h) =
+                if case % 100 == 0 { (640, 480) } else { (rng.random_range(8..160), rng.random_range(8..120)) };
+            let (depth, masks) = random_case(&mut rng, w, h);
+            let f = rng.random_range(0.5..1.5) * f64::from(w);
+            let k = Intrinsics {
+                width: w,
+                height: h,
+                fx: f,
+                fy: f * rng.random_range(0.98..1.02),
+                cx: f64::from(w) * rng.random_range(0.4..0.6),
+                cy: f64::from(h) * rng.random_range(0.4..0.6),
+            };
+            let rays = RayTable::new(&k);
+            let axis =
+                Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let pose = Isometry3::from_parts(
+                Translation3::new(rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(0.0..2.0)),
+                UnitQuaternion::from_scaled_axis(axis * rng.random_range(0.0..3.0)),
+            );
+            let p = random_params(&mut rng, case);
+            for mask in &masks {
+                let score = rng.random_range(0.0..1.0);
+                let new = lift(&depth, &rays, &pose, mask, score, &p, &mut s_new);
+                let old = old::lift(&depth, &rays, &pose, mask, score, &p, &mut s_old);
+                assert_eq!(format!("{new:?}"), format!("{old:?}"), "case {case}, params {p:?}");
+                assert_eq!(new, old, "case {case}");
+                if let Ok(l) = &new {
+                    lifted += 1;
+                    truncated += usize::from(l.occluded_fraction > 0.0);
+                    strided += usize::from(mask.area() > p.max_points);
+                }
+            }
+        }
+        assert!(
+            lifted > 500 && truncated > 100 && strided > 100,
+            "{lifted} lifted, {truncated} occluded, {strided} strided"
+        );
+    }
 }

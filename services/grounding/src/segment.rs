@@ -15,7 +15,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{FieldError, Label, U16Image};
-use crate::mask::Mask;
+use crate::mask::{Mask, first_nonzero};
 
 /// One candidate mask of a phrase.
 #[derive(Debug, Clone, PartialEq)]
@@ -262,7 +262,7 @@ pub fn match_level(phrase: &str, label: &Label, lookalikes: &BTreeMap<String, Ve
 }
 
 /// Per-instance statistics of an instance-id image.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 struct InstanceStat {
     area: usize,
     bbox: (u32, u32, u32, u32),
@@ -276,40 +276,109 @@ impl InstanceStat {
     }
 }
 
-fn instance_stats(ids: &U16Image, depth: Option<&U16Image>) -> BTreeMap<u16, InstanceStat> {
-    let (w, h) = (ids.width, ids.height);
-    let mut stats: BTreeMap<u16, InstanceStat> = BTreeMap::new();
-    for v in 0..h {
-        for u in 0..w {
-            let id = ids.get(u, v);
-            if id == 0 {
-                continue;
+/// The [`InstanceStat`] of every instance id of an image.
+#[derive(Debug, Clone)]
+struct InstanceStats {
+    /// Per id, 1 + its index in `stats` (0: no pixel has it).
+    slot: Vec<u16>,
+    stats: Vec<InstanceStat>,
+}
+
+impl InstanceStats {
+    fn get(&self, id: u16) -> Option<&InstanceStat> {
+        self.index(id).map(|i| &self.stats[i])
+    }
+
+    fn index(&self, id: u16) -> Option<usize> {
+        let slot = *self.slot.get(usize::from(id))?;
+        (slot > 0).then(|| usize::from(slot - 1))
+    }
+}
+
+/// Length of the run of `id` at the start of `row`.
+fn run_len(row: &[u16], id: u16) -> usize {
+    const CHUNK: usize = 16;
+    let mut n = 0;
+    for chunk in row.chunks(CHUNK) {
+        if chunk.iter().fold(0u16, |a, &x| a | (x ^ id)) != 0 {
+            return n + chunk.iter().position(|&x| x != id).unwrap_or(chunk.len());
+        }
+        n += chunk.len();
+    }
+    n
+}
+
+/// Area and bounding box (from the runs of each row), then boundary and
+/// occluded-boundary pixels: a pixel is on the boundary when one of its 4
+/// neighbours has another id or lies outside the image; that boundary is
+/// occluded when the image border truncates it, or the neighbour is another
+/// instance in front (nearer by more than 20 mm; without depth: an instance
+/// whose box does not contain this one's).
+fn instance_stats(ids: &U16Image, depth: Option<&U16Image>) -> InstanceStats {
+    let (w, h) = (ids.width as usize, ids.height as usize);
+    let data = &ids.data[..w * h];
+    let max_id = data.iter().copied().max().unwrap_or(0);
+    let mut out = InstanceStats { slot: vec![0u16; usize::from(max_id) + 1], stats: Vec::new() };
+    if w == 0 || h == 0 {
+        return out;
+    }
+    for (v, row) in data.chunks_exact(w).enumerate() {
+        let v = v as u32;
+        let mut u = 0;
+        while u < w {
+            let id = row[u];
+            let n = run_len(&row[u..], id);
+            if id != 0 {
+                let (s, e) = (u as u32, (u + n) as u32);
+                let slot = &mut out.slot[usize::from(id)];
+                if *slot == 0 {
+                    out.stats.push(InstanceStat { bbox: (s, v, e, v + 1), ..Default::default() });
+                    *slot = out.stats.len() as u16; // at most 65535 non-zero ids
+                }
+                let st = &mut out.stats[usize::from(*slot - 1)];
+                st.area += n;
+                st.bbox = (st.bbox.0.min(s), st.bbox.1.min(v), st.bbox.2.max(e), st.bbox.3.max(v + 1));
             }
-            let s = stats.entry(id).or_insert(InstanceStat { bbox: (u, v, u + 1, v + 1), ..Default::default() });
-            s.area += 1;
-            s.bbox = (s.bbox.0.min(u), s.bbox.1.min(v), s.bbox.2.max(u + 1), s.bbox.3.max(v + 1));
+            u += n;
         }
     }
     let contains = |outer: (u32, u32, u32, u32), inner: (u32, u32, u32, u32)| {
         outer.0 <= inner.0 && outer.1 <= inner.1 && outer.2 >= inner.2 && outer.3 >= inner.3
     };
-    let bboxes: BTreeMap<u16, (u32, u32, u32, u32)> = stats.iter().map(|(k, s)| (*k, s.bbox)).collect();
+    let mut edge = vec![0u8; w];
     for v in 0..h {
-        for u in 0..w {
-            let id = ids.get(u, v);
-            if id == 0 {
-                continue;
+        let row = &data[v * w..][..w];
+        // candidates: instance pixels whose neighbour differs, or on the image border
+        if v == 0 || v + 1 == h || w < 3 {
+            for (e, &c) in edge.iter_mut().zip(row) {
+                *e = u8::from(c != 0);
             }
+        } else {
+            let (up, down) = (&data[(v - 1) * w + 1..][..w - 2], &data[(v + 1) * w + 1..][..w - 2]);
+            edge[0] = u8::from(row[0] != 0);
+            edge[w - 1] = u8::from(row[w - 1] != 0);
+            let (left, mid, right) = (&row[..w - 2], &row[1..w - 1], &row[2..]);
+            let sides = left.iter().zip(right).zip(up.iter().zip(down));
+            for ((e, &c), ((&l, &r), (&a, &b))) in edge[1..w - 1].iter_mut().zip(mid).zip(sides) {
+                *e = u8::from(c != 0) & (u8::from(c != l) | u8::from(c != r) | u8::from(c != a) | u8::from(c != b));
+            }
+        }
+        let mut next = 0;
+        while let Some(i) = first_nonzero(&edge[next..]) {
+            let u = next + i;
+            next = u + 1;
+            let id = row[u];
+            let (u32u, v32) = (u as u32, v as u32);
             let mut boundary = false;
             let mut occluded = false;
             for (du, dv) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
-                let (nu, nv) = (i64::from(u) + du, i64::from(v) + dv);
-                if nu < 0 || nv < 0 || nu >= i64::from(w) || nv >= i64::from(h) {
+                let (nu, nv) = (u as i64 + du, v as i64 + dv);
+                if nu < 0 || nv < 0 || nu >= w as i64 || nv >= h as i64 {
                     boundary = true;
                     occluded = true; // truncated by the image border
                     continue;
                 }
-                let nid = ids.get(nu as u32, nv as u32);
+                let nid = data[nv as usize * w + nu as usize];
                 if nid == id {
                     continue;
                 }
@@ -319,23 +388,24 @@ fn instance_stats(ids: &U16Image, depth: Option<&U16Image>) -> BTreeMap<u16, Ins
                 }
                 let in_front = match depth {
                     Some(d) => {
-                        let (a, b) = (d.get(u, v), d.get(nu as u32, nv as u32));
+                        let (a, b) = (d.get(u32u, v32), d.get(nu as u32, nv as u32));
                         a != 0 && b != 0 && u32::from(b) + 20 < u32::from(a)
                     }
-                    None => match (bboxes.get(&nid), bboxes.get(&id)) {
-                        (Some(&nb), Some(&ib)) => !contains(nb, ib),
+                    None => match (out.get(nid), out.get(id)) {
+                        (Some(nb), Some(ib)) => !contains(nb.bbox, ib.bbox),
                         _ => false,
                     },
                 };
                 occluded |= in_front;
             }
-            if let Some(s) = stats.get_mut(&id) {
+            if let Some(i) = out.index(id) {
+                let s = &mut out.stats[i];
                 s.boundary += usize::from(boundary);
                 s.occluded += usize::from(occluded);
             }
         }
     }
-    stats
+    out
 }
 
 fn median_depth_of(ids: &U16Image, depth: &U16Image, id: u16, bbox: (u32, u32, u32, u32)) -> Option<f64> {
@@ -403,7 +473,7 @@ impl SimSegmenter {
             let mut cands: Vec<Candidate> = Vec::new();
             for label in input.labels {
                 let Some(level) = match_level(&norm, label, &n.lookalikes) else { continue };
-                let Some(stat) = stats.get(&label.id) else { continue };
+                let Some(stat) = stats.get(label.id) else { continue };
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(base, u64::from(label.id)));
                 let occ = stat.occlusion();
                 if !n.enabled && level == MatchLevel::Lookalike {
@@ -430,7 +500,13 @@ impl SimSegmenter {
                         continue;
                     }
                 }
-                let mut mask = Mask::from_fn(w, h, stat.bbox, |u, v| ids.get(u, v) == label.id);
+                let mut mask = Mask::from_rows(w, h, stat.bbox, |u0, v, row| {
+                    let at = (v as usize) * (w as usize) + u0 as usize;
+                    let src = &ids.data[at..][..row.len()];
+                    for (o, &id) in row.iter_mut().zip(src) {
+                        *o = u8::from(id == label.id);
+                    }
+                });
                 let base_score = match level {
                     MatchLevel::Exact => n.score_exact,
                     MatchLevel::Category => n.score_category,
@@ -613,8 +689,331 @@ pub fn to_response(results: Vec<PhraseCandidates>) -> pb::SegmentResponse {
 
 #[cfg(test)]
 mod tests {
+    use rand_chacha::ChaCha8Rng;
+
     use super::*;
 
+    /// The segmenter before the Vec-indexed statistics and the row-based
+    /// masks, kept to check that those give identical candidates.
+    mod old {
+        use std::collections::BTreeMap;
+
+        use rand::{Rng, SeedableRng};
+        use rand_chacha::ChaCha8Rng;
+        use rand_distr::{Distribution, Normal};
+
+        use super::super::*;
+        use crate::mask::tests::reference;
+
+        pub(super) fn instance_stats(ids: &U16Image, depth: Option<&U16Image>) -> BTreeMap<u16, InstanceStat> {
+            let (w, h) = (ids.width, ids.height);
+            let mut stats: BTreeMap<u16, InstanceStat> = BTreeMap::new();
+            for v in 0..h {
+                for u in 0..w {
+                    let id = ids.get(u, v);
+                    if id == 0 {
+                        continue;
+                    }
+                    let s =
+                        stats.entry(id).or_insert(InstanceStat { bbox: (u, v, u + 1, v + 1), ..Default::default() });
+                    s.area += 1;
+                    s.bbox = (s.bbox.0.min(u), s.bbox.1.min(v), s.bbox.2.max(u + 1), s.bbox.3.max(v + 1));
+                }
+            }
+            let contains = |outer: (u32, u32, u32, u32), inner: (u32, u32, u32, u32)| {
+                outer.0 <= inner.0 && outer.1 <= inner.1 && outer.2 >= inner.2 && outer.3 >= inner.3
+            };
+            let bboxes: BTreeMap<u16, (u32, u32, u32, u32)> = stats.iter().map(|(k, s)| (*k, s.bbox)).collect();
+            for v in 0..h {
+                for u in 0..w {
+                    let id = ids.get(u, v);
+                    if id == 0 {
+                        continue;
+                    }
+                    let mut boundary = false;
+                    let mut occluded = false;
+                    for (du, dv) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                        let (nu, nv) = (i64::from(u) + du, i64::from(v) + dv);
+                        if nu < 0 || nv < 0 || nu >= i64::from(w) || nv >= i64::from(h) {
+                            boundary = true;
+                            occluded = true; // truncated by the image border
+                            continue;
+                        }
+                        let nid = ids.get(nu as u32, nv as u32);
+                        if nid == id {
+                            continue;
+                        }
+                        boundary = true;
+                        if nid == 0 {
+                            continue;
+                        }
+                        let in_front = match depth {
+                            Some(d) => {
+                                let (a, b) = (d.get(u, v), d.get(nu as u32, nv as u32));
+                                a != 0 && b != 0 && u32::from(b) + 20 < u32::from(a)
+                            }
+                            None => match (bboxes.get(&nid), bboxes.get(&id)) {
+                                (Some(&nb), Some(&ib)) => !contains(nb, ib),
+                                _ => false,
+                            },
+                        };
+                        occluded |= in_front;
+                    }
+                    if let Some(s) = stats.get_mut(&id) {
+                        s.boundary += usize::from(boundary);
+                        s.occluded += usize::from(occluded);
+                    }
+                }
+            }
+            stats
+        }
+
+        pub(super) fn segment_sync(
+            seg: &SimSegmenter,
+            input: &SegmentInput<'_>,
+        ) -> Result<Vec<PhraseCandidates>, SegmentError> {
+            let ids = input.instance_ids.ok_or_else(|| {
+                FieldError::new("instance_ids", "the sim segmenter needs the simulator's instance-id image")
+            })?;
+            let n = &seg.noise;
+            let threshold = if input.score_threshold > 0.0 { input.score_threshold } else { seg.score_threshold };
+            let stats = instance_stats(ids, input.depth);
+            let (w, h) = (ids.width, ids.height);
+            let mut out = Vec::with_capacity(input.phrases.len());
+            for phrase in input.phrases {
+                let norm = normalise_phrase(phrase);
+                let ph = phrase_hash(&norm);
+                let base = mix(mix(n.seed, input.stamp_nanos as u64), ph);
+                let mut cands: Vec<Candidate> = Vec::new();
+                for label in input.labels {
+                    let Some(level) = match_level(&norm, label, &n.lookalikes) else { continue };
+                    let Some(stat) = stats.get(&label.id) else { continue };
+                    let mut rng = ChaCha8Rng::seed_from_u64(mix(base, u64::from(label.id)));
+                    let occ = stat.occlusion();
+                    if !n.enabled && level == MatchLevel::Lookalike {
+                        continue;
+                    }
+                    if n.enabled {
+                        if stat.area < n.min_area_px {
+                            tracing::trace!(phrase = %norm, id = label.id, area = stat.area, "too small");
+                            continue;
+                        }
+                        let z = match input.depth.and_then(|d| median_depth_of(ids, d, label.id, stat.bbox)) {
+                            Some(z) => z,
+                            None => n.miss_distance_ref_m * (n.reference_area_px / stat.area as f64).sqrt(),
+                        };
+                        let p_miss = (n.miss_base
+                            + n.miss_occlusion_gain * occ
+                            + n.miss_distance_gain_per_m * (z - n.miss_distance_ref_m).max(0.0))
+                        .clamp(0.0, 1.0);
+                        if rng.random::<f64>() < p_miss {
+                            tracing::trace!(phrase = %norm, id = label.id, area = stat.area, occ, z, p_miss, "missed");
+                            continue;
+                        }
+                        if level == MatchLevel::Lookalike && rng.random::<f64>() >= n.lookalike_rate {
+                            continue;
+                        }
+                    }
+                    let mut mask = reference::from_fn(w, h, stat.bbox, |u, v| ids.get(u, v) == label.id);
+                    let base_score = match level {
+                        MatchLevel::Exact => n.score_exact,
+                        MatchLevel::Category => n.score_category,
+                        MatchLevel::Lookalike => n.score_lookalike,
+                    };
+                    let mut score = base_score;
+                    if n.enabled {
+                        let j = i64::from(n.jitter_px);
+                        let r = if j > 0 { rng.random_range(-j..=j) } else { 0 };
+                        mask = match r {
+                            r if r > 0 => reference::dilated(&mask, r as u32),
+                            r if r < 0 => reference::eroded(&mask, (-r) as u32),
+                            _ => mask,
+                        };
+                        if n.boundary_flip > 0.0 {
+                            let p = n.boundary_flip;
+                            mask = reference::jittered_boundary(&mask, || rng.random::<f64>() < p);
+                        }
+                        let noise = Normal::new(0.0, n.score_sigma.max(0.0)).map_or(0.0, |d| d.sample(&mut rng));
+                        score = base_score - n.score_occlusion_penalty * occ + noise;
+                    }
+                    let score = score.clamp(0.0, 1.0);
+                    if mask.area() > 0 && score >= threshold {
+                        cands.push(Candidate { mask, score });
+                    }
+                }
+                if n.enabled && n.ghost_rate > 0.0 {
+                    let mut rng = ChaCha8Rng::seed_from_u64(mix(base, 0xD1B5_4A32_D192_ED03));
+                    if rng.random::<f64>() < n.ghost_rate {
+                        let (r0, r1) = (
+                            n.ghost_radius_px[0].min(n.ghost_radius_px[1]),
+                            n.ghost_radius_px[0].max(n.ghost_radius_px[1]),
+                        );
+                        let r = f64::from(rng.random_range(r0.max(1)..=r1.max(1)));
+                        let (cu, cv) = (rng.random_range(0.0..f64::from(w)), rng.random_range(0.0..f64::from(h)));
+                        let (g0, g1) = (n.ghost_score[0].min(n.ghost_score[1]), n.ghost_score[0].max(n.ghost_score[1]));
+                        let score = if g1 > g0 { rng.random_range(g0..g1) } else { g0 };
+                        let aspect = rng.random_range(0.5..1.5);
+                        let bbox = (
+                            (cu - r * 1.5).max(0.0) as u32,
+                            (cv - r * 1.5).max(0.0) as u32,
+                            (cu + r * 1.5 + 1.0) as u32,
+                            (cv + r * 1.5 + 1.0) as u32,
+                        );
+                        let mask = reference::from_fn(w, h, bbox, |u, v| {
+                            let (du, dv) = ((f64::from(u) - cu) / (r * aspect), (f64::from(v) - cv) / r);
+                            du * du + dv * dv <= 1.0
+                        });
+                        if mask.area() > 0 && score >= threshold {
+                            cands.push(Candidate { mask, score });
+                        }
+                    }
+                }
+                cands.sort_by(|a, b| b.score.total_cmp(&a.score));
+                out.push(PhraseCandidates { phrase: phrase.clone(), candidates: cands });
+            }
+            Ok(out)
+        }
+    }
+
+    /// A random instance-id image (rectangles and discs painted far to
+    /// near, some noise pixels, holes of id 0), its depth (with dropouts)
+    /// and labels (some of ids not in the image, some ids without labels).
+    fn random_scene(rng: &mut ChaCha8Rng, w: u32, h: u32) -> (U16Image, U16Image, Vec<Label>) {
+        const CATS: [&str; 10] = ["cup", "mug", "glass", "bottle", "can", "bowl", "tray", "basket", "box", "table"];
+        const COLOURS: [&str; 4] = ["red", "blue", "green", "big"];
+        let n = rng.random_range(1..12u16);
+        let big_ids = rng.random_bool(0.2);
+        let id_of = |k: u16| if big_ids { k * 4099 % 65535 + 1 } else { k };
+        let mut ids = vec![0u16; (w * h) as usize];
+        let mut depth = vec![0u16; (w * h) as usize];
+        // far to near: a later shape is nearer
+        let mut z = rng.random_range(2000..4000u16);
+        for k in 1..=n {
+            let id = id_of(k);
+            let (cu, cv) = (rng.random_range(-5.0..f64::from(w) + 5.0), rng.random_range(-5.0..f64::from(h) + 5.0));
+            let r = rng.random_range(0.5..f64::from(w.max(h)) * if k == 1 { 1.0 } else { 0.4 } + 1.0);
+            let disc = rng.random_bool(0.5);
+            for v in 0..h {
+                for u in 0..w {
+                    let (du, dv) = (f64::from(u) - cu, f64::from(v) - cv);
+                    let inside = if disc { du * du + dv * dv <= r * r } else { du.abs() <= r && dv.abs() <= 0.6 * r };
+                    if inside {
+                        let i = (v * w + u) as usize;
+                        ids[i] = id;
+                        depth[i] = z + rng.random_range(0..30);
+                    }
+                }
+            }
+            z = z.saturating_sub(rng.random_range(0..400));
+        }
+        for _ in 0..rng.random_range(0..(w * h / 20).max(1)) {
+            let i = rng.random_range(0..(w * h) as usize);
+            if rng.random_bool(0.5) {
+                ids[i] = if rng.random_bool(0.3) { 0 } else { id_of(rng.random_range(1..=n)) };
+            } else {
+                depth[i] = 0;
+            }
+        }
+        let keep: Vec<u16> = (1..=n + 2).filter(|_| rng.random_bool(0.9)).collect();
+        let labels = keep
+            .into_iter()
+            .map(|k| {
+                let cat = CATS[rng.random_range(0..CATS.len())];
+                let colour = COLOURS[rng.random_range(0..COLOURS.len())];
+                let phrases =
+                    if rng.random_bool(0.5) { vec![format!("{colour} {cat}"), cat.to_owned()] } else { vec![] };
+                Label { id: id_of(k), category: cat.to_owned(), phrases }
+            })
+            .collect();
+        (U16Image { width: w, height: h, data: ids }, U16Image { width: w, height: h, data: depth }, labels)
+    }
+
+    fn random_phrases(rng: &mut ChaCha8Rng) -> Vec<String> {
+        const WORDS: [&str; 12] =
+            ["cup", "mug", "glass", "bottle", "can", "bowl", "tray", "basket", "box", "table", "plate", "bin"];
+        (0..rng.random_range(1..11))
+            .map(|_| {
+                let noun = WORDS[rng.random_range(0..WORDS.len())];
+                match rng.random_range(0..3) {
+                    0 => noun.to_owned(),
+                    1 => format!("the red {noun}"),
+                    _ => format!("blue {noun}"),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn instance_stats_match_the_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        for case in 0..400 {
+            let (w, h) = if case % 50 == 0 { (640, 480) } else { (rng.random_range(1..70), rng.random_range(1..50)) };
+            let (ids, depth, _) = random_scene(&mut rng, w, h);
+            for d in [Some(&depth), None] {
+                let new = instance_stats(&ids, d);
+                let old = old::instance_stats(&ids, d);
+                assert_eq!(new.stats.len(), old.len(), "case {case}");
+                for (id, st) in &old {
+                    assert_eq!(new.get(*id), Some(st), "case {case} id {id} depth {}", d.is_some());
+                }
+                assert_eq!(new.get(0), None, "case {case}");
+            }
+        }
+    }
+
+    #[test]
+    fn segment_sync_matches_the_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        let mut candidates = 0usize;
+        for case in 0..300 {
+            let (w, h) = if case % 60 == 0 { (640, 480) } else { (rng.random_range(1..90), rng.random_range(1..70)) };
+            let (ids, depth, labels) = random_scene(&mut rng, w, h);
+            let phrases = random_phrases(&mut rng);
+            let mut noise = SimNoise { seed: rng.random(), ..SimNoise::default() };
+            match case % 6 {
+                0 => {}
+                1 => noise.jitter_px = 3,
+                2 => noise = SimNoise::off(),
+                3 => {
+                    noise.ghost_rate = 0.5;
+                    noise.boundary_flip = 0.5;
+                    noise.min_area_px = 5;
+                }
+                4 => {
+                    noise.jitter_px = 0;
+                    noise.boundary_flip = 0.0;
+                    noise.miss_base = 0.3;
+                }
+                _ => {
+                    noise.jitter_px = 2;
+                    noise.min_area_px = 0;
+                    noise.lookalike_rate = 1.0;
+                }
+            }
+            let seg = SimSegmenter::new(noise, 0.3);
+            let input = SegmentInput {
+                size: (w, h),
+                image: None,
+                phrases: &phrases,
+                score_threshold: [0.0, 0.1, 0.5][case % 3],
+                instance_ids: Some(&ids),
+                labels: &labels,
+                stamp_nanos: rng.random(),
+                depth: rng.random_bool(0.7).then_some(&depth),
+            };
+            let (new, old) = (seg.segment_sync(&input), old::segment_sync(&seg, &input));
+            let (Ok(new), Ok(old)) = (new, old) else { panic!("case {case}: an error") };
+            assert_eq!(new, old, "case {case}");
+            for (a, b) in new.iter().zip(&old) {
+                for (x, y) in a.candidates.iter().zip(&b.candidates) {
+                    assert_eq!(x.score.to_bits(), y.score.to_bits(), "case {case}");
+                    assert_eq!(x.mask.raw(), y.mask.raw(), "case {case}");
+                }
+                candidates += a.candidates.len();
+            }
+        }
+        assert!(candidates > 300, "only {candidates} candidates compared");
+    }
     fn label(id: u16, cat: &str, phrases: &[&str]) -> Label {
         Label { id, category: cat.to_owned(), phrases: phrases.iter().map(|s| (*s).to_owned()).collect() }
     }
