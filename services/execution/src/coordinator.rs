@@ -83,6 +83,12 @@ pub struct ExecutorConfig {
     pub lean_reach_fraction: f64,
     /// Speed of the lean, rad/s.
     pub lean_speed: f64,
+    /// Move an arm the primitive does not use (and that holds nothing) to
+    /// its stowed posture ([`ArmKinematics::stowed_posture`]) instead of
+    /// leaving it where it was: a G1 forearm held forward is at a desk's
+    /// height, over its edge when the body stands at it, and sweeps what
+    /// stands there when the body turns or leans.
+    pub stow_idle_arms: bool,
 }
 
 impl Default for ExecutorConfig {
@@ -107,6 +113,7 @@ impl Default for ExecutorConfig {
             max_lean: 0.5,
             lean_reach_fraction: 0.75,
             lean_speed: 0.8,
+            stow_idle_arms: true,
         }
     }
 }
@@ -545,9 +552,44 @@ impl Executor {
         if let Some(d) = input.destination {
             active.destination = Some(d.clone());
         }
-        let out = self.tick(&mut active, input);
+        let out = self.tick(&mut active, input).map(|mut out| {
+            self.stow_idle(&mut out, state);
+            out
+        });
         self.active = Some(active);
         out
+    }
+
+    /// Adds a command taking each arm that `out` leaves alone, and whose
+    /// hand holds nothing, towards its stowed posture (only the arm's own
+    /// joints: a chain that includes the waist shares it with the other).
+    /// Only while the subtask runs: a pause, a recovery or an end holds
+    /// every arm where it is.
+    fn stow_idle(&self, out: &mut TickOutput, state: &RobotState) {
+        if !self.cfg.stow_idle_arms || out.status != ExecStatus::Running {
+            return;
+        }
+        for side in [Side::Left, Side::Right] {
+            if out.arms.iter().any(|c| c.side == side) || state.hand(side).holding == Some(true) {
+                continue;
+            }
+            let arm = self.arms[side_index(side)].as_ref();
+            let Some(stow) = arm.stowed_posture() else { continue };
+            let other = self.arms[1 - side_index(side)].joint_indices();
+            let own: Vec<usize> = (0..arm.dof()).filter(|&c| !other.contains(&arm.joint_indices()[c])).collect();
+            let q: Vec<f64> = arm.joint_indices().iter().map(|&j| state.q[j]).collect();
+            let dt = self.cfg.mpc.dt;
+            let (positions, velocities) =
+                joint_ramp(&q, &stow, arm, self.cfg.mpc.max_joint_speed, dt, self.cfg.setpoints_ahead);
+            let pick = |v: &Vec<f64>| own.iter().map(|&c| v[c]).collect::<Vec<f64>>();
+            let positions: Vec<Vec<f64>> = positions.iter().map(pick).collect();
+            let velocities: Vec<Vec<f64>> = velocities.iter().map(pick).collect();
+            out.arms.push(ArmCommand {
+                side,
+                joint_indices: own.iter().map(|&c| arm.joint_indices()[c]).collect(),
+                points: setpoints(state.stamp, dt, self.cfg.setpoints_ahead, &positions, &velocities),
+            });
+        }
     }
 
     /// Brings the body to rest: zero base velocity, arms held at their
@@ -1470,6 +1512,10 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
 
 /// Margin (m) by which a carried object's bottom clears what it passes over.
 const CARRY_CLEARANCE_M: f64 = 0.04;
+/// Margin (m) beside a carried object's way within which what stands there
+/// counts as under it (perceived sides are a centimetre or two off, and the
+/// carried object sways).
+const CARRY_SIDE_CLEARANCE_M: f64 = 0.04;
 /// The highest a hand is sent to carry something over things, m (world z).
 const CARRY_MAX_HAND_Z: f64 = 1.25;
 
@@ -1487,7 +1533,9 @@ fn clear_the_way(stages: &mut [Stage], at: usize, carried: &TargetHandle, world:
         return;
     }
     let from = [carried.centroid[0], carried.centroid[1]];
-    let half = 0.5 * carried.extent[0].max(carried.extent[1]);
+    // beside the way counts too: a can carried 1.3 cm past a bottle's
+    // perceived side caught its top and tipped it out of the tray
+    let half = 0.5 * carried.extent[0].max(carried.extent[1]) + CARRY_SIDE_CLEARANCE_M;
     let skip = [carried.ref_id.as_str()];
     let Some(top) = world.tallest_under(from, [over.x, over.y], half, &skip) else { return };
     let above_bottom = carried.center().z - carried.bottom();
@@ -1521,13 +1569,21 @@ fn lift_over_neighbours(stages: &mut [Stage], at: usize, lifted: &TargetHandle, 
         .obstacles
         .iter()
         .filter(|o| o.id != lifted.ref_id)
-        .filter(|o| o.bottom() >= support - 0.03 && o.bottom() <= support + 0.12 && o.top() > support)
+        // (a grounded desk's top is a few centimetres off: 4 cm high once,
+        // which left a bottle standing on it out)
+        .filter(|o| {
+            o.bottom() >= support - crate::types::RESTS_ON_TOLERANCE
+                && o.bottom() <= support + 0.12
+                && o.top() > support
+        })
         .filter(|o| (o.center[0] - c[0]).hypot(o.center[1] - c[1]) <= LIFT_CLEAR_RADIUS_M)
         .map(Obstacle::top)
         .reduce(f64::max);
     let Some(top) = top else { return };
-    // the lift ends within its tolerance of the goal: below it, at worst
-    let need = top + CARRY_CLEARANCE_M + *tolerance - lifted.bottom();
+    // the lift ends within its tolerance of the goal: below it, at worst;
+    // and the object stands on its support: a perceived bottom above the
+    // support's top is the box of a partly hidden can (7 cm too high once)
+    let need = top + CARRY_CLEARANCE_M + *tolerance - lifted.bottom().min(support);
     let room = CARRY_MAX_HAND_Z - lifted.center().z;
     *dz = dz.max(need.min(room));
 }
@@ -1658,6 +1714,30 @@ mod tests {
     }
 
     #[test]
+    fn a_carried_cup_clears_the_top_of_a_bottle_just_beside_its_way() {
+        let desk = obstacle("desk_1", [0.5, 0.0, 0.375], [0.3, 0.7, 0.375]);
+        let tray = obstacle("tray_1", [0.32, -0.36, 0.78], [0.18, 0.13, 0.03]);
+        // the way: from the cup (0.36, -0.10) to the point over the tray
+        let cup = handle("cup_1", [0.36, -0.10, 0.96], [0.08, 0.08, 0.10]);
+        let tray_h = handle("tray_1", [0.32, -0.36, 0.78], [0.36, 0.26, 0.06]);
+        let over = carried_place(&cup, &tray_h)
+            .iter()
+            .find_map(|s| match s.goal {
+                Goal::HandTo { position, .. } if s.phase == Phase::OverDestination => Some(position),
+                _ => None,
+            })
+            .unwrap_or_default();
+        let (a, b) = (Vector3::new(0.36, -0.10, 0.0), Vector3::new(over.x, over.y, 0.0));
+        let side = Vector3::z().cross(&(b - a)).normalize();
+        // a bottle whose side is 2 cm beyond the cup's, beside the way's middle
+        let at = (a + b) * 0.5 + side * (0.04 + 0.02 + 0.033);
+        let bottle = obstacle("bottle_1", [at.x, at.y, 0.86], [0.033, 0.033, 0.11]);
+        let (clear, over_z) = carry_heights(&Workspace { obstacles: vec![desk, tray, bottle] });
+        assert!((clear - (0.97 + CARRY_CLEARANCE_M + 0.05)).abs() < 1e-9, "{clear}");
+        assert!((over_z - clear).abs() < 1e-9, "{over_z}");
+    }
+
+    #[test]
     fn a_bottle_goes_into_the_tray_beside_the_cup_already_in_it() {
         let bottle = handle("bottle_1", [0.36, 0.1, 1.0], [0.065, 0.065, 0.22]);
         let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
@@ -1747,6 +1827,20 @@ mod tests {
         let mut st = lift();
         lift_over_neighbours(&mut st, 0, &can, &Workspace { obstacles: vec![table, tray, far] });
         assert!((dz(&st) - 0.18).abs() < 1e-12, "{}", dz(&st));
+    }
+
+    #[test]
+    fn a_lift_clears_a_bottle_on_a_desk_grounded_4_cm_too_high() {
+        // tidy-desk seed 3: the desk's box topped at 0.79 (truly 0.75), the
+        // cup's and the bottle's bottoms at 0.75; the cup went up 18 cm and
+        // knocked the 22 cm bottle beside it off the desk
+        let cup = handle("cup_1", [0.29, 0.07, 0.80], [0.08, 0.08, 0.1]);
+        let desk = obstacle("desk_1", [0.5, 0.0, 0.395], [0.3, 0.7, 0.395]);
+        let bottle = obstacle("bottle_1", [0.29, -0.17, 0.86], [0.033, 0.033, 0.11]);
+        let mut st = vec![Stage { phase: Phase::Lift, goal: Goal::Raise { dz: 0.18, tolerance: 0.025 }, closure: 1.0 }];
+        lift_over_neighbours(&mut st, 0, &cup, &Workspace { obstacles: vec![desk, bottle] });
+        let Goal::Raise { dz, .. } = st[0].goal else { panic!("not a raise: {:?}", st[0].goal) };
+        assert!((dz - (0.97 + CARRY_CLEARANCE_M + 0.025 - 0.75)).abs() < 1e-9, "{dz}");
     }
 
     #[test]

@@ -112,6 +112,16 @@ impl ArmKinematics for G1Arm {
     fn rest_posture(&self) -> Vec<f64> {
         self.rest.clone()
     }
+    /// Upper arm down and a little back, forearm hanging: the hand about
+    /// 0.2 m from the pelvis axis beside the hip (inside the base's 0.22 m
+    /// disc, so never over furniture the base keeps clear of) and 0.16 m
+    /// below the chain's base; a forward lean of the torso moves it back.
+    fn stowed_posture(&self) -> Option<Vec<f64>> {
+        let w = self.dof() - 7;
+        let mut q = vec![0.0; w];
+        q.extend_from_slice(&[0.2, 0.1 * self.side.sign(), 0.0, 1.2, 0.0, 0.0, 0.0]);
+        Some(q)
+    }
     fn shoulder(&self) -> Vector3<f64> {
         self.chain.joint_frames(&self.rest)[self.shoulder_joint].translation.vector
     }

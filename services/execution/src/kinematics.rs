@@ -79,6 +79,12 @@ pub trait ArmKinematics: std::fmt::Debug + Send + Sync {
     }
     /// A comfortable posture the null-space cost pulls towards.
     fn rest_posture(&self) -> Vec<f64>;
+    /// Where the arm waits while the other one works or the body walks:
+    /// hanging at the body's side, the hand within the base's footprint
+    /// (`None`: the model has no such posture and an idle arm stays put).
+    fn stowed_posture(&self) -> Option<Vec<f64>> {
+        None
+    }
     /// The centre of the reachable workspace (the shoulder), pelvis frame.
     fn shoulder(&self) -> Vector3<f64>;
     /// Radius of the reachable sphere around [`ArmKinematics::shoulder`], m.

@@ -65,6 +65,60 @@ fn a_walk_blocked_just_short_of_its_stance_has_arrived() {
     panic!("never arrived: {:?}", sim.state.pose2());
 }
 
+#[test]
+fn idle_arms_hang_at_the_side_inside_the_base_footprint() {
+    // tidy-desk seed 2: the unused left forearm, held forward at the desk's
+    // height, swept a bottle off the desk as the body turned at its edge
+    let mut sim = KinSim::new(standing(0.0, 0.0, 0.0), vec![table()], vec![cup(1.25, 0.0)]);
+    let mut ex = Executor::new(cfg()).unwrap();
+    let t = sim.object("obj_1").clone();
+    let reach = |hand: nalgebra::Vector3<f64>, sim: &KinSim| {
+        let p = sim.state.pose2();
+        (hand.x - p.x).hypot(hand.y - p.y)
+    };
+    // arms at zero: both hands 0.3 m in front of the pelvis
+    assert!(reach(sim.hand_world(Side::Left), &sim) > 0.25);
+    ex.begin(&walk_to_target(), Some(&t), None, &sim.world(), &sim.state).unwrap();
+    for _ in 0..40 {
+        walk_tick(&mut ex, &mut sim, Some(&t));
+    }
+    for side in [Side::Left, Side::Right] {
+        let arm = ex.arm(side);
+        let stow = arm.stowed_posture().expect("the G1 arm has a stowed posture");
+        for (j, want) in arm.joint_indices().iter().zip(&stow) {
+            assert!((sim.state.q[*j] - want).abs() < 1e-6, "{side:?} joint {j}: {} vs {want}", sim.state.q[*j]);
+        }
+        let r = reach(sim.hand_world(side), &sim);
+        assert!(r < 0.22, "{side:?} hand {r:.3} m from the base axis");
+        assert!(sim.hand_world(side).z < 0.7, "{side:?} hand below a desk's top");
+    }
+    // a right-arm reach moves the right arm; the left stays stowed
+    let sim2 = KinSim::new(standing(0.95, 0.15, 0.0), vec![table()], vec![cup(1.24, -0.15)]);
+    let t = sim2.object("obj_1").clone();
+    ex.begin(&manip(2, Action::Reach, ArmRequest::Right, true), Some(&t), None, &sim2.world(), &sim2.state).unwrap();
+    let world = sim2.world();
+    let out = ex
+        .step(StepInput {
+            state: &sim2.state,
+            world: &world,
+            target: None,
+            destination: None,
+            feedback: Feedback::nominal(),
+        })
+        .unwrap();
+    let sides: Vec<Side> = out.arms.iter().map(|a| a.side).collect();
+    assert_eq!(sides, vec![Side::Right, Side::Left], "the reach's arm, then the stowing one");
+    // its setpoints go from the measured posture towards the stowed one
+    let left = ex.arm(Side::Left);
+    let stow = left.stowed_posture().unwrap();
+    let last = out.arms[1].points.last().unwrap();
+    assert_eq!(out.arms[1].joint_indices, left.joint_indices());
+    for ((next, want), j) in last.q.iter().zip(&stow).zip(left.joint_indices()) {
+        let now = sim2.state.q[*j];
+        assert!((next - want).abs() <= (now - want).abs(), "joint {j}: {now} -> {next}, stowed {want}");
+    }
+}
+
 /// One nominal tick of a walk, applied to the body.
 fn walk_tick(ex: &mut Executor, sim: &mut KinSim, target: Option<&TargetHandle>) -> TickOutput {
     let world = sim.world();
