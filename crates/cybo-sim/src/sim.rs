@@ -812,14 +812,27 @@ impl Sim {
         let rot: Matrix3<f64> = *pose.rotation.to_rotation_matrix().matrix();
         let key = self.layout.seed ^ self.frame_index.wrapping_mul(0xA24B_AED4_963E_E407);
         self.renderer.render(&rot, &pose.translation.vector, &self.prims, &self.noise, key, &mut self.frame);
-        self.pixel_counts.iter_mut().for_each(|c| *c = 0);
-        let counts = &mut self.pixel_counts;
-        let n = counts.len();
-        for &id in &self.frame.ids {
-            let i = id as usize;
-            if i < n {
-                counts[i] += 1;
+        self.pixel_counts.fill(0);
+        // Count runs of equal ids (rows are long runs of one id): one counter
+        // update per run instead of a read-modify-write per pixel, and runs
+        // are measured 16 ids at a time (a compare that vectorises).
+        let ids = &self.frame.ids;
+        let mut i = 0;
+        while let Some(&cur) = ids.get(i) {
+            let mut j = i + 1;
+            while let Some(block) = ids.get(j..j + 16) {
+                if block.iter().fold(0, |acc, &x| acc | (x ^ cur)) != 0 {
+                    break;
+                }
+                j += 16;
             }
+            while ids.get(j) == Some(&cur) {
+                j += 1;
+            }
+            if let Some(c) = self.pixel_counts.get_mut(cur as usize) {
+                *c += (j - i) as u32;
+            }
+            i = j;
         }
         &self.frame
     }

@@ -318,10 +318,12 @@ fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
     format!("{}({})", c.key, args.join(", "))
 }
 
+/// Little-endian bytes of a u16 image (one pass of fixed-size copies, which
+/// the compiler turns into a bulk copy on little-endian targets).
 fn u16_bytes(v: &[u16]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(v.len() * 2);
-    for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
+    let mut out = vec![0u8; v.len() * 2];
+    for (o, x) in out.chunks_exact_mut(2).zip(v) {
+        o.copy_from_slice(&x.to_le_bytes());
     }
     out
 }
