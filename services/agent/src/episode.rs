@@ -10,7 +10,9 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use cybo_model::{Plan, RecoveryAction, Subtask, SubtaskType, Trigger};
+use cybo_model::{
+    Plan, Predicate, PredicateKey, PredicateValue, RecoveryAction, Subtask, SubtaskType, Target, Trigger,
+};
 use cybo_proto::v1 as pb;
 use cybo_runtime::TracedChannel;
 use pb::bridge_service_client::BridgeServiceClient;
@@ -178,6 +180,14 @@ pub struct EpisodeOptions {
     /// many ticks (a pick is done at 5 cm; its lift goes on to carrying
     /// height, which clears what stands beside it).
     pub settle_ticks: u32,
+    /// Before declaring the task done, re-check the lasting success
+    /// conditions of its MANIPULATION subtasks (INSIDE, SUPPORTED_BY,
+    /// UPRIGHT, CLEARED) in one PERCEPTION subtask: a later put-down can
+    /// tip out what an earlier one placed. Not with `no_supervisor`.
+    pub goal_recheck: bool,
+    /// Times the goal re-check may re-open the subtasks of a condition
+    /// found broken; past that, a broken condition ends the task failed.
+    pub max_reopens: u32,
     /// Continue an interrupted task instead of planning afresh.
     pub resume: Option<Resume>,
 }
@@ -211,6 +221,8 @@ impl Default for EpisodeOptions {
             survey_yaws: vec![0.6, -0.6],
             acquire_ticks: 20,
             settle_ticks: 20,
+            goal_recheck: true,
+            max_reopens: 2,
             resume: None,
         }
     }
@@ -969,6 +981,9 @@ impl Episode<'_> {
     }
 
     async fn execute(&mut self, plan: &mut Plan) -> Result<(), EpisodeError> {
+        // the goal re-checks, once appended: their ids and each condition's source
+        let mut rechecks: Option<BTreeMap<u32, Vec<u32>>> = None;
+        let mut reopens = 0u32;
         'plan: loop {
             let pending: Vec<Subtask> =
                 plan.subtasks.iter().filter(|s| !self.completed.contains(&s.subtask_id)).cloned().collect();
@@ -992,6 +1007,56 @@ impl Episode<'_> {
                             self.report.outcome =
                                 format!("out of time after {:.1} s of observation time", self.elapsed());
                             return Ok(());
+                        }
+                        SubtaskEnd::Failed(_) if rechecks.as_ref().is_some_and(|r| r.contains_key(&st.subtask_id)) => {
+                            let sources =
+                                rechecks.as_ref().and_then(|r| r.get(&st.subtask_id)).cloned().unwrap_or_default();
+                            let skip: Vec<u32> =
+                                rechecks.as_ref().map(|r| r.keys().copied().collect()).unwrap_or_default();
+                            let broken = self
+                                .report
+                                .last_verdict
+                                .as_ref()
+                                .map(|v| broken_sources(v, &sources))
+                                .unwrap_or_default();
+                            if broken.is_empty() {
+                                // not seen well enough to say: the subtasks'
+                                // own verdicts stand
+                                self.emit(
+                                    pb::TaskEventKind::Log,
+                                    "goal re-check uncertain: keeping the subtasks' verdicts",
+                                    |_| {},
+                                );
+                                self.completed.insert(st.subtask_id);
+                                self.set_status(&st, pb::SubtaskStatus::Done);
+                                break;
+                            }
+                            self.set_status(&st, pb::SubtaskStatus::Failed);
+                            let lines: Vec<&str> = broken.iter().map(|(_, l)| l.as_str()).collect();
+                            if reopens >= self.opts.max_reopens {
+                                self.report.outcome = format!("goal re-check: {} no longer holds", lines.join(", "));
+                                return Ok(());
+                            }
+                            reopens += 1;
+                            self.report.recoveries += 1;
+                            let mut again: Vec<u32> =
+                                broken.iter().flat_map(|(src, _)| reopen_set(plan, *src, &skip)).collect();
+                            again.sort_unstable();
+                            again.dedup();
+                            for id in &again {
+                                self.completed.remove(id);
+                            }
+                            let ids: Vec<String> = again.iter().map(u32::to_string).collect();
+                            self.emit(
+                                pb::TaskEventKind::Recovery,
+                                format!(
+                                    "goal re-check: {} no longer holds: re-open subtasks {}",
+                                    lines.join(", "),
+                                    ids.join(", ")
+                                ),
+                                |_| {},
+                            );
+                            continue 'plan;
                         }
                         SubtaskEnd::Failed(mut fb) => {
                             // F_t carries the retries this subtask has used so far
@@ -1038,12 +1103,161 @@ impl Episode<'_> {
                     }
                 }
             }
+            if rechecks.is_none() && self.opts.goal_recheck && !self.opts.no_supervisor {
+                let first = plan.subtasks.iter().map(|s| s.subtask_id).max().unwrap_or(0) + 1;
+                let checks = goal_checks(plan, first);
+                if !checks.is_empty() {
+                    let mut ids = BTreeMap::new();
+                    for (mut check, sources) in checks {
+                        if let Some(n) = self.opts.stable_frames {
+                            for p in check.preconditions.iter_mut().chain(check.success_conditions.iter_mut()) {
+                                p.stable_frames = n;
+                            }
+                        }
+                        ids.insert(check.subtask_id, sources);
+                        plan.subtasks.push(check);
+                    }
+                    rechecks = Some(ids);
+                    let p = plan.clone();
+                    self.add_revision(&p, "re-check the placed objects before done".to_owned());
+                    continue 'plan;
+                }
+            }
             break;
         }
         self.report.agent_success = true;
         self.report.outcome = "every subtask done".to_owned();
         Ok(())
     }
+}
+
+/// Observation-time budget of the goal re-check, seconds (its longest
+/// stable-frame run is 10 ticks, 1 s: a re-check found uncertain
+/// — the contents of a tray hide it — keeps the subtasks' verdicts).
+const GOAL_CHECK_TIMEOUT_SEC: f64 = 3.0;
+
+/// A predicate describing what a completed subtask left in the world (what
+/// is where), as opposed to the body's state while it worked (HOLDING,
+/// REACHABLE, HEIGHT_ABOVE, ...), which later subtasks change on purpose.
+fn lasting(key: PredicateKey) -> bool {
+    matches!(key, PredicateKey::Inside | PredicateKey::SupportedBy | PredicateKey::Upright | PredicateKey::Cleared)
+}
+
+/// The goal re-checks for `plan`, once every subtask is done: one
+/// PERCEPTION subtask per place the MANIPULATION subtasks left something
+/// (their destination, else their target), in plan order, with ids from
+/// `first_id` on; its success conditions are the lasting success
+/// conditions about that place, each with the id of the subtask it came
+/// from. Empty when no subtask has such a condition.
+pub fn goal_checks(plan: &Plan, first_id: u32) -> Vec<(Subtask, Vec<u32>)> {
+    let mut groups: Vec<(Target, Vec<Predicate>, Vec<u32>)> = Vec::new();
+    for st in plan.subtasks.iter().filter(|s| s.kind == SubtaskType::Manipulation) {
+        let look = match &st.destination {
+            Some(d) => Target {
+                r#ref: d.r#ref.clone(),
+                category: d.category.clone(),
+                attributes: Vec::new(),
+                relations: Vec::new(),
+                phrase: d.phrase.clone(),
+            },
+            None => st.target.clone(),
+        };
+        for p in st.success_conditions.iter().filter(|p| lasting(p.key)) {
+            if groups.iter().any(|(_, ps, _)| ps.contains(p)) {
+                continue;
+            }
+            let at = match groups.iter().position(|(t, _, _)| t.r#ref == look.r#ref && t.phrase == look.phrase) {
+                Some(i) => i,
+                None => {
+                    groups.push((look.clone(), Vec::new(), Vec::new()));
+                    groups.len() - 1
+                }
+            };
+            groups[at].1.push(p.clone());
+            groups[at].2.push(st.subtask_id);
+        }
+    }
+    let balanced = Predicate {
+        key: PredicateKey::Balanced,
+        args: Default::default(),
+        op: cybo_model::Op::Eq,
+        value: PredicateValue::Bool(true),
+        stable_frames: 1,
+        categories: Vec::new(),
+    };
+    groups
+        .into_iter()
+        .enumerate()
+        .map(|(i, (target, conditions, sources))| {
+            let name = format!("recheck_{}", target.r#ref.as_deref().unwrap_or(&target.phrase));
+            let check = Subtask {
+                subtask_id: first_id + i as u32,
+                kind: SubtaskType::Perception,
+                name,
+                target,
+                destination: None,
+                manipulation: Default::default(),
+                locomotion: Default::default(),
+                preconditions: vec![balanced.clone()],
+                success_conditions: conditions,
+                failure_handlers: Vec::new(),
+                timeout_sec: GOAL_CHECK_TIMEOUT_SEC,
+                max_retry: 0,
+            };
+            (check, sources)
+        })
+        .collect()
+}
+
+/// The subtasks to run again when a lasting condition of subtask `source`
+/// no longer holds: it, the run of subtasks just before it about the same
+/// target (the approach and the pick of the object it placed, and any
+/// re-grounding or repositioning inserted among them), and the PERCEPTION
+/// checks after it except those in `skip` (the re-checks). Sorted.
+pub fn reopen_set(plan: &Plan, source: u32, skip: &[u32]) -> Vec<u32> {
+    let Some(i) = plan.subtasks.iter().position(|s| s.subtask_id == source) else { return Vec::new() };
+    let target = plan.subtasks[i].target.r#ref.as_deref();
+    let mut out = vec![source];
+    if target.is_some() {
+        for st in plan.subtasks[..i].iter().rev() {
+            if st.target.r#ref.as_deref() != target {
+                break;
+            }
+            out.push(st.subtask_id);
+        }
+    }
+    out.extend(
+        plan.subtasks[i + 1..]
+            .iter()
+            .filter(|s| s.kind == SubtaskType::Perception && !skip.contains(&s.subtask_id))
+            .map(|s| s.subtask_id),
+    );
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// The subtasks whose lasting conditions the re-check `v` found broken for
+/// certain (evaluated false and not uncertain: not merely not yet stable,
+/// nor out of view), with those conditions' lines.
+fn broken_sources(v: &pb::Verdict, sources: &[u32]) -> Vec<(u32, String)> {
+    let mut out: Vec<(u32, String)> = Vec::new();
+    for p in &v.predicates {
+        if p.holds || p.uncertain || p.kind != pb::ConditionKind::Success as i32 {
+            continue;
+        }
+        let index = p
+            .path
+            .strip_prefix("success_conditions[")
+            .and_then(|r| r.strip_suffix(']'))
+            .and_then(|n| n.parse::<usize>().ok());
+        let Some(&src) = index.and_then(|i| sources.get(i)) else { continue };
+        let line = p.predicate.as_ref().map(predicate_line).unwrap_or_else(|| p.path.clone());
+        if !out.iter().any(|(s, l)| *s == src && *l == line) {
+            out.push((src, line));
+        }
+    }
+    out
 }
 
 /// Runs one task to its outcome. `task_id` also names the sessions the
@@ -1307,6 +1521,12 @@ fn feedback_from(st: &pb::Subtask, v: &pb::Verdict) -> pb::Feedback {
     }
 }
 
+/// `KEY(role=ref, ...)` of a predicate.
+fn predicate_line(p: &pb::Predicate) -> String {
+    let args: Vec<String> = p.args.iter().map(|a| format!("{}={}", a.role, a.r#ref)).collect();
+    format!("{}({})", p.key, args.join(", "))
+}
+
 fn failing_summary(fb: &pb::Feedback) -> String {
     let names: Vec<String> = fb
         .failing
@@ -1493,6 +1713,140 @@ mod tests {
         // a walk to the tray begins without it
         place.kind = SubtaskType::Locomotion;
         assert_eq!(ungrounded(&place, &grounded(vec![object("cup_1")], true)), None);
+    }
+
+    fn pred(key: PredicateKey, args: &[(&str, &str)]) -> Predicate {
+        Predicate {
+            key,
+            args: args.iter().map(|(r, v)| ((*r).to_owned(), (*v).to_owned())).collect(),
+            op: cybo_model::Op::Eq,
+            value: PredicateValue::Bool(true),
+            stable_frames: 10,
+            categories: vec![],
+        }
+    }
+
+    fn step(id: u32, kind: SubtaskType, target: &str, dest: Option<&str>, success: Vec<Predicate>) -> Subtask {
+        Subtask {
+            subtask_id: id,
+            kind,
+            name: format!("step_{id}"),
+            target: Target {
+                r#ref: Some(target.to_owned()),
+                category: None,
+                attributes: vec![],
+                relations: vec![],
+                phrase: target.to_owned(),
+            },
+            destination: dest.map(|d| cybo_model::Destination {
+                phrase: d.to_owned(),
+                r#ref: Some(d.to_owned()),
+                category: None,
+            }),
+            manipulation: Default::default(),
+            locomotion: Default::default(),
+            preconditions: vec![],
+            success_conditions: success,
+            failure_handlers: vec![],
+            timeout_sec: 30.0,
+            max_retry: 1,
+        }
+    }
+
+    /// Tidy-desk's shape: approach, pick, place per object, then a check.
+    fn tidy_plan() -> Plan {
+        use PredicateKey::*;
+        use SubtaskType::*;
+        let mut subtasks = Vec::new();
+        for (i, obj) in ["cup_1", "bottle_1"].into_iter().enumerate() {
+            let base = 1 + 3 * i as u32;
+            subtasks.push(step(base, Locomotion, obj, None, vec![pred(Reachable, &[("object", obj)])]));
+            let held = vec![pred(Holding, &[("object", obj)]), pred(HeightAbove, &[("object", obj)])];
+            subtasks.push(step(base + 1, Manipulation, obj, None, held));
+            let placed = vec![pred(Inside, &[("object", obj), ("container", "tray_1")]), pred(GripperOpen, &[])];
+            subtasks.push(step(base + 2, Manipulation, obj, Some("tray_1"), placed));
+        }
+        subtasks.push(step(7, Perception, "desk_1", None, vec![pred(Cleared, &[("support", "desk_1")])]));
+        Plan { task_id: "t".into(), command: "tidy".into(), subtasks }
+    }
+
+    #[test]
+    fn the_goal_rechecks_hold_what_the_placements_left_one_per_container() {
+        let mut plan = tidy_plan();
+        let checks = goal_checks(&plan, 8);
+        assert_eq!(checks.len(), 1, "both go into the tray");
+        let (check, sources) = &checks[0];
+        assert_eq!(check.subtask_id, 8);
+        assert_eq!(check.kind, SubtaskType::Perception);
+        assert_eq!(check.target.r#ref.as_deref(), Some("tray_1"));
+        // the two INSIDEs, not the HOLDING, HEIGHT_ABOVE or GRIPPER_OPEN of
+        // the picks and places, nor the check's own CLEARED
+        let keys: Vec<(PredicateKey, Option<&str>)> =
+            check.success_conditions.iter().map(|p| (p.key, p.arg("object"))).collect();
+        assert_eq!(keys, vec![(PredicateKey::Inside, Some("cup_1")), (PredicateKey::Inside, Some("bottle_1"))]);
+        assert_eq!(sources, &vec![3, 6]);
+        assert!(check.success_conditions.iter().all(|p| p.stable_frames == 10));
+        // the bottle into a basket instead: a second check, looking there
+        let six = plan.subtasks.iter_mut().find(|s| s.subtask_id == 6).expect("subtask 6");
+        six.destination =
+            Some(cybo_model::Destination { phrase: "basket".into(), r#ref: Some("basket_1".into()), category: None });
+        six.success_conditions[0] = pred(PredicateKey::Inside, &[("object", "bottle_1"), ("container", "basket_1")]);
+        let checks = goal_checks(&plan, 8);
+        let looks: Vec<(u32, Option<&str>, &Vec<u32>)> =
+            checks.iter().map(|(c, s)| (c.subtask_id, c.target.r#ref.as_deref(), s)).collect();
+        assert_eq!(looks, vec![(8, Some("tray_1"), &vec![3]), (9, Some("basket_1"), &vec![6])]);
+        // nothing placed: nothing to re-check
+        let walk = Plan { subtasks: plan.subtasks[..1].to_vec(), ..plan.clone() };
+        assert!(goal_checks(&walk, 2).is_empty());
+    }
+
+    #[test]
+    fn a_broken_placement_reopens_its_approach_pick_and_place_and_the_checks_after_it() {
+        let mut plan = tidy_plan();
+        // the bottle's place (6) re-opens 4, 5, 6 and the desk check (7)
+        assert_eq!(reopen_set(&plan, 6, &[8]), vec![4, 5, 6, 7]);
+        // the cup's (3) stops at the previous object's subtasks
+        assert_eq!(reopen_set(&plan, 3, &[8]), vec![1, 2, 3, 7]);
+        // a re-ground of the bottle inserted before its pick is run again too
+        let mut reground = step(9, SubtaskType::Perception, "bottle_1", None, vec![]);
+        reground.name = "reground_bottle".into();
+        plan.subtasks.insert(4, reground);
+        assert_eq!(reopen_set(&plan, 6, &[8]), vec![4, 5, 6, 7, 9]);
+        // the re-checks themselves are not re-opened, nor an unknown id anything
+        for (check, _) in goal_checks(&plan, 10) {
+            plan.subtasks.push(check);
+        }
+        assert_eq!(reopen_set(&plan, 6, &[10]), vec![4, 5, 6, 7, 9]);
+        assert!(reopen_set(&plan, 42, &[10]).is_empty());
+    }
+
+    #[test]
+    fn only_conditions_seen_false_for_certain_count_as_broken() {
+        let result = |i: usize, holds: bool, uncertain: bool| pb::PredicateResult {
+            path: format!("success_conditions[{i}]"),
+            kind: pb::ConditionKind::Success as i32,
+            predicate: Some(pb::Predicate {
+                key: "INSIDE".into(),
+                args: vec![pb::PredicateArg { role: "object".into(), r#ref: format!("obj_{i}") }],
+                ..Default::default()
+            }),
+            holds,
+            uncertain,
+            ..Default::default()
+        };
+        let pre = pb::PredicateResult {
+            path: "preconditions[0]".into(),
+            kind: pb::ConditionKind::Precondition as i32,
+            ..Default::default()
+        };
+        let v = pb::Verdict {
+            predicates: vec![pre, result(0, true, false), result(1, false, true), result(2, false, false)],
+            ..Default::default()
+        };
+        // 0 holds (maybe not yet stable), 1 is out of view: only 2 is broken
+        assert_eq!(broken_sources(&v, &[3, 6, 9]), vec![(9, "INSIDE(object=obj_2)".to_owned())]);
+        // a path beyond the sources is ignored
+        assert!(broken_sources(&v, &[3, 6]).is_empty());
     }
 
     #[test]
