@@ -1131,10 +1131,12 @@ impl Episode<'_> {
     }
 }
 
-/// Observation-time budget of the goal re-check, seconds (its longest
-/// stable-frame run is 10 ticks, 1 s: a re-check found uncertain
-/// — the contents of a tray hide it — keeps the subtasks' verdicts).
-const GOAL_CHECK_TIMEOUT_SEC: f64 = 3.0;
+/// Observation-time budget of a goal re-check, seconds: time for the
+/// PERCEPTION search to turn to the container and for its longest
+/// stable-frame run (10 ticks, 1 s). One found uncertain — the contents of a
+/// tray hide it, or what should be in it is out of view — keeps the
+/// subtasks' verdicts.
+const GOAL_CHECK_TIMEOUT_SEC: f64 = 8.0;
 
 /// A predicate describing what a completed subtask left in the world (what
 /// is where), as opposed to the body's state while it worked (HOLDING,
