@@ -182,8 +182,9 @@ pub struct EpisodeOptions {
     pub settle_ticks: u32,
     /// Before declaring the task done, re-check the lasting success
     /// conditions of its MANIPULATION subtasks (INSIDE, SUPPORTED_BY,
-    /// UPRIGHT, CLEARED) in one PERCEPTION subtask: a later put-down can
-    /// tip out what an earlier one placed. Not with `no_supervisor`.
+    /// UPRIGHT, CLEARED) in one PERCEPTION subtask per container or support
+    /// ([`goal_checks`]): a later put-down can tip out what an earlier one
+    /// placed. Not with `no_supervisor`.
     pub goal_recheck: bool,
     /// Times the goal re-check may re-open the subtasks of a condition
     /// found broken; past that, a broken condition ends the task failed.
@@ -982,7 +983,7 @@ impl Episode<'_> {
 
     async fn execute(&mut self, plan: &mut Plan) -> Result<(), EpisodeError> {
         // the goal re-checks, once appended: their ids and each condition's source
-        let mut rechecks: Option<BTreeMap<u32, Vec<u32>>> = None;
+        let mut rechecks: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
         let mut reopens = 0u32;
         'plan: loop {
             let pending: Vec<Subtask> =
@@ -1008,16 +1009,14 @@ impl Episode<'_> {
                                 format!("out of time after {:.1} s of observation time", self.elapsed());
                             return Ok(());
                         }
-                        SubtaskEnd::Failed(_) if rechecks.as_ref().is_some_and(|r| r.contains_key(&st.subtask_id)) => {
-                            let sources =
-                                rechecks.as_ref().and_then(|r| r.get(&st.subtask_id)).cloned().unwrap_or_default();
-                            let skip: Vec<u32> =
-                                rechecks.as_ref().map(|r| r.keys().copied().collect()).unwrap_or_default();
+                        SubtaskEnd::Failed(_) if rechecks.contains_key(&st.subtask_id) => {
+                            let sources = rechecks.get(&st.subtask_id).map(Vec::as_slice).unwrap_or_default();
+                            let skip: Vec<u32> = rechecks.keys().copied().collect();
                             let broken = self
                                 .report
                                 .last_verdict
                                 .as_ref()
-                                .map(|v| broken_sources(v, &sources))
+                                .map(|v| broken_sources(v, sources))
                                 .unwrap_or_default();
                             if broken.is_empty() {
                                 // not seen well enough to say: the subtasks'
@@ -1103,21 +1102,15 @@ impl Episode<'_> {
                     }
                 }
             }
-            if rechecks.is_none() && self.opts.goal_recheck && !self.opts.no_supervisor {
+            if rechecks.is_empty() && self.opts.goal_recheck && !self.opts.no_supervisor {
                 let first = plan.subtasks.iter().map(|s| s.subtask_id).max().unwrap_or(0) + 1;
                 let checks = goal_checks(plan, first);
                 if !checks.is_empty() {
-                    let mut ids = BTreeMap::new();
-                    for (mut check, sources) in checks {
-                        if let Some(n) = self.opts.stable_frames {
-                            for p in check.preconditions.iter_mut().chain(check.success_conditions.iter_mut()) {
-                                p.stable_frames = n;
-                            }
-                        }
-                        ids.insert(check.subtask_id, sources);
+                    for (check, sources) in checks {
+                        rechecks.insert(check.subtask_id, sources);
                         plan.subtasks.push(check);
                     }
-                    rechecks = Some(ids);
+                    self.apply_overrides(plan);
                     let p = plan.clone();
                     self.add_revision(&p, "re-check the placed objects before done".to_owned());
                     continue 'plan;
