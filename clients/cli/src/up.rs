@@ -4,7 +4,9 @@
 //! [`start`] binds every listener first (so a busy port fails before anything
 //! runs, and clients may connect as soon as it returns), points the agent at
 //! the five other services' *bound* addresses (listen addresses may be port
-//! 0), then spawns the servers. [`Up::shutdown`] fires one shutdown for all
+//! 0), then spawns the servers and waits until each has registered for
+//! in-process callers (`cybo_runtime::inproc`; unless `server.in_process` is
+//! off). [`Up::shutdown`] fires one shutdown for all
 //! of them; each drains within `server.drain_timeout_ms`, so the whole stop
 //! is bounded by it.
 
@@ -15,6 +17,10 @@ use std::fmt::Write as _;
 use std::net::SocketAddr;
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
+
+/// How long [`start`] waits for a spawned server to register for in-process
+/// callers.
+const REGISTER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Why the services could not start or did not stop cleanly.
 #[derive(Debug, thiserror::Error)]
@@ -127,7 +133,29 @@ pub async fn start(config: &Config) -> Result<Up, UpError> {
             };
             RunningServer { service, addr, task }
         })
-        .collect();
+        .collect::<Vec<_>>();
+    // In-process callers (the agent's loop, `cybo run`, `cybo bench`) find a
+    // server once its serve future has registered it: wait for that, so they
+    // never fall back to TCP for a server that is merely not polled yet. A
+    // server that ended (failed to start) is not waited for.
+    if config.server.in_process {
+        for s in &servers {
+            let ended = async {
+                while !s.task.is_finished() {
+                    tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+                }
+            };
+            let gave_up = async {
+                tokio::select! {
+                    () = ended => {}
+                    () = tokio::time::sleep(REGISTER_TIMEOUT) => {}
+                }
+            };
+            if !cybo_runtime::inproc::registered(s.addr, gave_up).await {
+                tracing::warn!(service = s.service.name(), addr = %s.addr, "not registered in process; callers use TCP");
+            }
+        }
+    }
     Ok(Up { servers, http_addr, trigger })
 }
 

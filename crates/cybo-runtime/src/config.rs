@@ -8,6 +8,7 @@
 //! drain_timeout_ms = 5000        # SIGTERM/SIGINT -> NOT_SERVING -> drain at most this long
 //! request_timeout_ms = 30000     # per request, until the response headers
 //! concurrency_limit = 64         # in-flight requests per server; more wait
+//! in_process = true              # callers in the same process skip the sockets
 //!
 //! [log]
 //! filter = "info"                # tracing-subscriber EnvFilter syntax
@@ -97,11 +98,15 @@ pub struct ServerConfig {
     pub request_timeout_ms: u64,
     /// In-flight requests per server; further requests wait (and may time out).
     pub concurrency_limit: usize,
+    /// Answer callers in the same process (the services of `cybo up`, `cybo
+    /// run`, `cybo bench`) without sockets; see `cybo_runtime::inproc`.
+    /// False: every call goes over TCP.
+    pub in_process: bool,
 }
 
 impl Default for ServerConfig {
     fn default() -> Self {
-        Self { drain_timeout_ms: 5_000, request_timeout_ms: 30_000, concurrency_limit: 64 }
+        Self { drain_timeout_ms: 5_000, request_timeout_ms: 30_000, concurrency_limit: 64, in_process: true }
     }
 }
 

@@ -8,12 +8,14 @@
 //! - [`shutdown`]: SIGTERM/SIGINT and an in-process trigger;
 //! - [`serve`]: the gRPC serve helper (health, reflection, the tower stack,
 //!   bounded drain);
+//! - [`inproc`]: the in-process transport between services of one process;
 //! - [`args`]: the tiny command line of single-service binaries;
 //! - [`error`]: each service's error enum mapped to a gRPC code and an HTTP status.
 
 pub mod args;
 pub mod config;
 pub mod error;
+pub mod inproc;
 pub mod metrics;
 pub mod serve;
 pub mod shutdown;

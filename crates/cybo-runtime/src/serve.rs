@@ -67,6 +67,8 @@ pub struct ServeOptions {
     pub request_timeout: Duration,
     /// In-flight requests per server.
     pub concurrency_limit: usize,
+    /// Register the server for in-process callers ([`crate::inproc`]).
+    pub in_process: bool,
 }
 
 impl Default for ServeOptions {
@@ -81,6 +83,7 @@ impl From<&ServerConfig> for ServeOptions {
             drain_timeout: c.drain_timeout(),
             request_timeout: c.request_timeout(),
             concurrency_limit: c.concurrency_limit.max(1),
+            in_process: c.in_process,
         }
     }
 }
@@ -250,10 +253,25 @@ fn reflection_builder(service_names: &[&str]) -> tonic_reflection::server::Build
     builder
 }
 
+/// `routes` behind the stack of [`layer`], as the in-process transport calls
+/// them (a failure of the stack — the timeout's `DEADLINE_EXCEEDED`, say —
+/// is turned into a status response by the channel, as the tonic server
+/// does).
+pub fn in_process_service(routes: Routes, options: &ServeOptions) -> crate::inproc::InProcService {
+    use tower::ServiceExt as _;
+    let stack = layer(options)
+        .service(routes.prepare())
+        .map_request(|r: Request<tonic::body::Body>| r)
+        .map_response(|r| r.map(tonic::body::Body::new));
+    crate::inproc::InProcService::new(stack)
+}
+
 /// Serves `routes` on `listener` until `shutdown` resolves, then drains.
 ///
 /// `service_names` are the fully qualified gRPC service names in `routes`
 /// (e.g. [`cybo_proto::names::PLANNER`]); health and reflection report them.
+/// With [`ServeOptions::in_process`], the server also answers in-process
+/// callers at its bound address until shutdown begins ([`crate::inproc`]).
 pub async fn serve<F>(
     listener: TcpListener,
     routes: Routes,
@@ -276,10 +294,17 @@ where
         .add_service(reflection_builder(service_names).build_v1()?)
         .add_service(reflection_builder(service_names).build_v1alpha()?);
 
+    let registration =
+        options.in_process.then(|| crate::inproc::register(addr, in_process_service(routes.clone(), options)));
+    let closer = registration.as_ref().map(crate::inproc::Registration::closer);
+
     let drain_timeout = options.drain_timeout;
     let (draining_tx, draining_rx) = tokio::sync::oneshot::channel::<()>();
     let signal = async move {
         shutdown.await;
+        if let Some(closer) = &closer {
+            closer.close();
+        }
         for name in &statuses {
             health.set_service_status(name, ServingStatus::NotServing).await;
         }
@@ -307,6 +332,7 @@ where
             tracing::warn!(%addr, "drain timeout elapsed, abandoning open connections");
         }
     }
+    drop(registration);
     Ok(())
 }
 

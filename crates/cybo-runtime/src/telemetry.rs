@@ -306,23 +306,44 @@ pub fn adopt_remote_parent(span: &Span, headers: &http::HeaderMap) {
     }
 }
 
-/// A tonic [`Channel`](tonic::transport::Channel) whose requests carry the
-/// current trace: while exporting, each RPC gets a `grpc.client` span (a
-/// child of the current span) whose context goes out as `traceparent`.
-/// Otherwise it is the bare channel.
+/// A gRPC channel whose requests carry the current trace: while exporting,
+/// each RPC gets a `grpc.client` span (a child of the current span) whose
+/// context goes out as `traceparent`. Otherwise it is the bare channel.
+///
+/// It is either a tonic [`Channel`](tonic::transport::Channel) (HTTP/2 over
+/// TCP) or, for a server running in this process, the in-process transport
+/// ([`crate::inproc`]).
 ///
 /// ```ignore
 /// let client = PlannerServiceClient::new(TracedChannel::new(channel));
 /// ```
 #[derive(Debug, Clone)]
 pub struct TracedChannel {
-    inner: tonic::transport::Channel,
+    inner: Transport,
+}
+
+#[derive(Debug, Clone)]
+enum Transport {
+    Tcp(tonic::transport::Channel),
+    InProcess(crate::inproc::InProcChannel),
 }
 
 impl TracedChannel {
     /// Wraps `channel`.
     pub fn new(channel: tonic::transport::Channel) -> Self {
-        Self { inner: channel }
+        Self { inner: Transport::Tcp(channel) }
+    }
+
+    /// A channel to the server at `endpoint` (`host:port` or `http://…`)
+    /// through the in-process transport, if that server runs in this
+    /// process and is registered ([`crate::inproc`]).
+    pub fn in_process(endpoint: &str) -> Option<Self> {
+        crate::inproc::connect(endpoint).map(|c| Self { inner: Transport::InProcess(c) })
+    }
+
+    /// Whether calls go through the in-process transport.
+    pub fn is_in_process(&self) -> bool {
+        matches!(self.inner, Transport::InProcess(_))
     }
 }
 
@@ -332,13 +353,19 @@ impl From<tonic::transport::Channel> for TracedChannel {
     }
 }
 
+/// The future of one call through a [`TracedChannel`].
+pub type TracedFuture = Instrumented<crate::inproc::InProcFuture>;
+
 impl tower::Service<http::Request<tonic::body::Body>> for TracedChannel {
     type Response = http::Response<tonic::body::Body>;
-    type Error = tonic::transport::Error;
-    type Future = Instrumented<tonic::transport::channel::ResponseFuture>;
+    type Error = crate::serve::BoxError;
+    type Future = TracedFuture;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        tower::Service::poll_ready(&mut self.inner, cx)
+        match &mut self.inner {
+            Transport::Tcp(c) => tower::Service::poll_ready(c, cx).map_err(Into::into),
+            Transport::InProcess(c) => tower::Service::poll_ready(c, cx),
+        }
     }
 
     fn call(&mut self, mut request: http::Request<tonic::body::Body>) -> Self::Future {
@@ -357,7 +384,14 @@ impl tower::Service<http::Request<tonic::body::Body>> for TracedChannel {
         } else {
             Span::none()
         };
-        tower::Service::call(&mut self.inner, request).instrument(span)
+        let call: crate::inproc::InProcFuture = match &mut self.inner {
+            Transport::Tcp(c) => {
+                let call = tower::Service::call(c, request);
+                Box::pin(async move { call.await.map_err(Into::into) })
+            }
+            Transport::InProcess(c) => tower::Service::call(c, request),
+        };
+        call.instrument(span)
     }
 }
 

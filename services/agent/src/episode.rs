@@ -66,7 +66,14 @@ pub struct Clients {
     pub bridge: BridgeServiceClient<TracedChannel>,
 }
 
+/// A channel to `service` at `endpoint`: through the in-process transport
+/// when that server runs in this process (`cybo up`, `cybo run`, `cybo
+/// bench`), else HTTP/2 over TCP.
 async fn channel(service: &'static str, endpoint: &str) -> Result<TracedChannel, EpisodeError> {
+    if let Some(channel) = TracedChannel::in_process(endpoint) {
+        tracing::debug!(service, endpoint, "in-process transport");
+        return Ok(channel);
+    }
     let uri = if endpoint.contains("://") { endpoint.to_owned() } else { format!("http://{endpoint}") };
     let connect_err = |source| EpisodeError::Connect { service, endpoint: endpoint.to_owned(), source };
     Channel::from_shared(uri)

@@ -58,3 +58,62 @@ async fn an_idle_server_stops_at_once() -> anyhow::Result<()> {
     assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
     Ok(())
 }
+
+/// Waits (bounded) until the server at `addr` has registered for in-process
+/// callers, or, with `want` false, until it no longer is.
+async fn until_registered(addr: std::net::SocketAddr, want: bool) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while cybo_runtime::inproc::is_registered(addr) != want {
+        anyhow::ensure!(Instant::now() < deadline, "registered at {addr} never became {want}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    Ok(())
+}
+
+/// The in-process transport (`cybo_runtime::inproc`): a server of this
+/// process answers a channel made for its bound address through the same
+/// tower stack a TCP client meets (same status, request ids, health), and
+/// refuses new in-process calls once its shutdown begins.
+#[tokio::test]
+async fn an_in_process_channel_meets_the_same_stack_and_is_refused_after_shutdown() -> anyhow::Result<()> {
+    let mut config = test_config();
+    config.server.drain_timeout_ms = 300;
+    let server = start_with(ServiceKind::Planner, config).await?;
+    until_registered(server.addr, true).await?;
+    let channel = cybo_runtime::TracedChannel::in_process(&format!("http://{}", server.addr))
+        .ok_or_else(|| anyhow::anyhow!("an in-process channel to a registered server"))?;
+    assert!(channel.is_in_process());
+
+    let mut tcp = PlannerServiceClient::new(server.channel.clone());
+    let mut local = PlannerServiceClient::new(channel.clone());
+    let over_tcp = tcp.plan(PlanRequest::default()).await.expect_err("an empty instruction is refused");
+    let mut request = tonic::Request::new(PlanRequest::default());
+    request.metadata_mut().insert("x-request-id", "caller-7".parse()?);
+    let in_process = local.plan(request).await.expect_err("an empty instruction is refused");
+    assert_eq!(in_process.code(), over_tcp.code());
+    assert_eq!(in_process.message(), over_tcp.message());
+    assert_eq!(in_process.metadata().get("x-request-id").map(|v| v.to_str().ok()), Some(Some("caller-7")));
+    let health = HealthClient::new(channel.clone())
+        .check(HealthCheckRequest { service: PLANNER.to_owned() })
+        .await?
+        .into_inner();
+    assert_eq!(health.status(), ServingStatus::Serving);
+
+    server.trigger();
+    until_registered(server.addr, false).await?;
+    let refused = local.plan(PlanRequest::default()).await.expect_err("a stopping server takes no new calls");
+    assert_eq!(refused.code(), tonic::Code::Unavailable, "{refused:?}");
+    assert!(cybo_runtime::TracedChannel::in_process(&server.addr.to_string()).is_none());
+    server.join().await
+}
+
+#[tokio::test]
+async fn with_in_process_off_a_server_is_reached_over_tcp_only() -> anyhow::Result<()> {
+    let mut config = test_config();
+    config.server.in_process = false;
+    let server = start_with(ServiceKind::Supervisor, config).await?;
+    assert_serving(&server.channel, &[cybo_proto::names::SUPERVISOR]).await?;
+    assert!(!cybo_runtime::inproc::is_registered(server.addr));
+    assert!(cybo_runtime::TracedChannel::in_process(&server.addr.to_string()).is_none());
+    server.stop().await
+}
