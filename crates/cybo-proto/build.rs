@@ -27,6 +27,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_server(true)
         .file_descriptor_set_path(&descriptor_path)
         .skip_protoc_run()
+        // image payloads decode as slices of the receive buffer, not copies
+        .bytes(".cybo.v1.Image")
+        // tonic-prost's codec, encoding into a buffer reserved to the message's length
+        .codec_path("crate::codec::Codec")
         .compile_fds(fds)?;
     Ok(())
 }

@@ -6,6 +6,8 @@
 #![allow(missing_docs, unreachable_pub, missing_debug_implementations)]
 #![allow(clippy::all, clippy::pedantic, clippy::unwrap_used)]
 
+pub mod codec;
+
 /// Package `cybo.v1`.
 pub mod v1 {
     tonic::include_proto!("cybo.v1");

@@ -370,7 +370,7 @@ pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
         width: f.width,
         height: f.height,
         encoding: encoding as i32,
-        data,
+        data: data.into(),
     };
     let frame = pb::RgbdFrame {
         stamp: Some(stamp(obs.stamp)),

@@ -142,7 +142,7 @@ impl U16Image {
         for v in &self.data {
             data.extend_from_slice(&v.to_le_bytes());
         }
-        pb::Image { width: self.width, height: self.height, encoding: encoding as i32, data }
+        pb::Image { width: self.width, height: self.height, encoding: encoding as i32, data: data.into() }
     }
 }
 
@@ -308,7 +308,7 @@ impl Frame {
                             format!("{} bytes, expected {n} for {}x{} RGB8", img.data.len(), img.width, img.height),
                         ));
                     }
-                    Colour::Rgb8(RgbImage { width: img.width, height: img.height, data: img.data.clone() })
+                    Colour::Rgb8(RgbImage { width: img.width, height: img.height, data: img.data.to_vec() })
                 } else {
                     if img.data.is_empty() {
                         return Err(FieldError::new(format!("{p}.data"), "is empty"));
@@ -335,7 +335,7 @@ impl Frame {
                 width: img.width,
                 height: img.height,
                 encoding: pb::ImageEncoding::Rgb8 as i32,
-                data: img.data.clone(),
+                data: img.data.clone().into(),
             }),
             Colour::Encoded(img) => Some(img.clone()),
             Colour::None => None,

@@ -29,7 +29,7 @@ pub fn to_jpeg(image: &pb::Image, quality: u8, field: &str) -> Result<Vec<u8>, I
             if image.data.len() < 4 || image.data[..2] != [0xFF, 0xD8] {
                 return Err(bad(&data_path, "is not a JPEG file (no SOI marker)"));
             }
-            Ok(image.data.clone())
+            Ok(image.data.to_vec())
         }
         pb::ImageEncoding::Rgb8 => {
             let (w, h) = dims(image, field)?;
@@ -105,7 +105,8 @@ mod tests {
 
     #[test]
     fn rgb8_becomes_a_jpeg_data_url() -> Result<(), ImageError> {
-        let img = pb::Image { width: 4, height: 2, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![200; 24] };
+        let img =
+            pb::Image { width: 4, height: 2, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![200; 24].into() };
         let jpeg = to_jpeg(&img, 85, "image")?;
         assert_eq!(&jpeg[..2], &[0xFF, 0xD8]);
         assert!(data_url(&jpeg).starts_with("data:image/jpeg;base64,/9j/"));
@@ -114,11 +115,14 @@ mod tests {
 
     #[test]
     fn bad_frames_name_the_field() {
-        let short = pb::Image { width: 4, height: 2, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![0; 5] };
+        let short =
+            pb::Image { width: 4, height: 2, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![0; 5].into() };
         assert_eq!(to_jpeg(&short, 85, "image").err().map(|e| e.path), Some("image.data".to_owned()));
-        let depth = pb::Image { width: 1, height: 1, encoding: pb::ImageEncoding::DepthU16Mm as i32, data: vec![0; 2] };
+        let depth =
+            pb::Image { width: 1, height: 1, encoding: pb::ImageEncoding::DepthU16Mm as i32, data: vec![0; 2].into() };
         assert_eq!(to_jpeg(&depth, 85, "image").err().map(|e| e.path), Some("image.encoding".to_owned()));
-        let fake = pb::Image { width: 1, height: 1, encoding: pb::ImageEncoding::Jpeg as i32, data: vec![1, 2, 3, 4] };
+        let fake =
+            pb::Image { width: 1, height: 1, encoding: pb::ImageEncoding::Jpeg as i32, data: vec![1, 2, 3, 4].into() };
         assert!(to_jpeg(&fake, 85, "image").is_err());
     }
 }

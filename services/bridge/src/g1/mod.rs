@@ -552,7 +552,7 @@ impl G1Backend {
             width: k.width,
             height: k.height,
             encoding: encoding as i32,
-            data,
+            data: data.into(),
         };
         let depth: Vec<u8> = f.depth.iter().flat_map(|d| d.to_le_bytes()).collect();
         let frame = pb::RgbdFrame {

@@ -22,7 +22,12 @@ fn frame() -> pb::RgbdFrame {
             ids.extend_from_slice(&(u16::from(cup)).to_le_bytes());
         }
     }
-    let img = |enc: pb::ImageEncoding, data: Vec<u8>| pb::Image { width: w, height: h, encoding: enc as i32, data };
+    let img = |enc: pb::ImageEncoding, data: Vec<u8>| pb::Image {
+        width: w,
+        height: h,
+        encoding: enc as i32,
+        data: data.into(),
+    };
     pb::RgbdFrame {
         stamp: Some(pb::Stamp { nanos: 1 }),
         intrinsics: Some(pb::CameraIntrinsics { width: w, height: h, fx: 600.0, fy: 600.0, cx: 32.0, cy: 24.0 }),
@@ -83,7 +88,7 @@ async fn ground_segment_reset_and_invalid_arguments_over_grpc() -> Result<(), Bo
         (Box::new(|r| frame_of(r).intrinsics.as_mut().map_or((), |k| k.fy = 0.0)), "observation.frame.intrinsics.fy"),
         (Box::new(|r| frame_of(r).depth.as_mut().map_or((), |d| d.width = 32)), "observation.frame.depth.width"),
         (
-            Box::new(|r| frame_of(r).depth.as_mut().map_or((), |d| d.data.pop().map_or((), |_| ()))),
+            Box::new(|r| frame_of(r).depth.as_mut().map_or((), |d| d.data.truncate(d.data.len().saturating_sub(1)))),
             "observation.frame.depth.data",
         ),
         (Box::new(|r| frame_of(r).depth.as_mut().map_or((), |d| d.encoding = 42)), "observation.frame.depth.encoding"),

@@ -259,7 +259,12 @@ fn u16_bytes(v: &[u16]) -> Vec<u8> {
 
 /// The wire frame of a render.
 pub fn frame(objects: &[Object], pose: &Isometry3<f64>, r: &Render, stamp_nanos: i64) -> pb::RgbdFrame {
-    let img = |enc: pb::ImageEncoding, data: Vec<u8>| pb::Image { width: W, height: H, encoding: enc as i32, data };
+    let img = |enc: pb::ImageEncoding, data: Vec<u8>| pb::Image {
+        width: W,
+        height: H,
+        encoding: enc as i32,
+        data: data.into(),
+    };
     pb::RgbdFrame {
         stamp: Some(pb::Stamp { nanos: stamp_nanos }),
         intrinsics: Some(intrinsics()),

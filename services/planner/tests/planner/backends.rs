@@ -144,7 +144,7 @@ fn env() -> BTreeMap<String, String> {
 }
 
 fn frame() -> pb::Image {
-    pb::Image { width: 8, height: 8, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![128; 8 * 8 * 3] }
+    pb::Image { width: 8, height: 8, encoding: pb::ImageEncoding::Rgb8 as i32, data: vec![128; 8 * 8 * 3].into() }
 }
 
 async fn plan_with(
