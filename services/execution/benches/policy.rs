@@ -4,14 +4,25 @@
 //! `target/cybo-bench/policy.json` for `tests/peers/policy_onnxruntime.py`.
 //! For instruction-count profiling, `CYBO_POLICY_STEPS=<n>` shortens the
 //! timed run and `CYBO_BENCH_STATS_ONLY=1` skips the criterion part.
+//!
+//! Every step is timed on its own with `Instant`, native and tract-onnx
+//! alternating, so the p99 includes whatever the machine does meanwhile
+//! (preemption, a busy neighbour). Before the timed run both paths take
+//! [`WARMUP_STEPS`] untimed steps on the same observations (first-touch page
+//! faults, tract's lazily allocated scratch space, the allocator reaching its
+//! steady state), then go back to their initial recurrent state, so the timed
+//! steps see exactly the inputs and states they saw without the warm-up.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use cybo_execution::onnx::TractPolicy;
-use cybo_execution::policy::{NativePolicy, OBS_DIM};
+use cybo_execution::policy::{LstmState, NativePolicy, OBS_DIM};
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::Instant;
+
+/// Untimed steps per path before the timed run (see the module docs).
+const WARMUP_STEPS: usize = 1000;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -39,6 +50,13 @@ fn bench(c: &mut Criterion) {
     let mut native = NativePolicy::from_torchscript_zip(&pt).unwrap();
     let mut tract = TractPolicy::from_onnx_bytes(&onnx).unwrap();
     let n = std::env::var("CYBO_POLICY_STEPS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(20_000);
+    for k in 0..WARMUP_STEPS {
+        let o = obs(k);
+        black_box(native.forward(black_box(&o)));
+        black_box(tract.forward(black_box(&o), None).unwrap());
+    }
+    native.reset_to_initial();
+    tract.set_state(LstmState::zeros());
     let mut tn = Vec::with_capacity(n);
     let mut tt = Vec::with_capacity(n);
     for k in 0..n {

@@ -26,6 +26,7 @@ use crate::policy::{
 use prost::Message;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::infer::Factoid;
 
 /// Name of the optional gait input a gait-conditioned policy declares
 /// (a `[1, 1]` float holding the gait id).
@@ -145,22 +146,39 @@ fn onnx_err(e: impl std::fmt::Display) -> ExecError {
 /// An ONNX leg policy with the I/O contract above, run with tract-onnx.
 ///
 /// The model must take `obs` `[1,47]`, `h_in` `[1,64]`, `c_in` `[1,64]` (and, for
-/// a gait-conditioned policy, `gait_id` `[1,1]`) and return `action` `[1,12]`,
-/// `h_out`, `c_out`, in that order.
+/// a gait-conditioned policy, `gait_id` `[1,1]`) and no other input, and return
+/// `action` (12 values), `h_out` `[1,64]`, `c_out` `[1,64]`, in that order. The
+/// input shapes are pinned to these at load (a model declaring a symbolic batch
+/// gets batch 1; one that cannot take them is refused there, not at its first
+/// step).
+///
+/// The model is typed and then optimised with tract's codegen pass only
+/// (`TypedModel::optimize`, which applies the op-local declutter rules itself),
+/// not `into_optimized`: the latter's graph-wide declutter passes push the gate
+/// Split up through the gate Gemm and the Concat down into it, fanning one
+/// 256-row matrix–vector product out into eight 64-row ones plus their adds.
+/// tract spends a few thousand instructions of bookkeeping and allocation per
+/// node and run, more than a 64-row product costs, so the export runs as 3
+/// matrix products instead of 10 (about a fifth fewer instructions per step).
+/// The ops and values are the same; each gate sum is accumulated in one pass
+/// over `[obs, h]` instead of two passes added afterwards, so results differ
+/// from the fanned-out plan in the last bits (the agreement tests hold both
+/// paths to the reference within 1e-5).
 ///
 /// A step allocates no input tensors: the observation (and gait) tensors are
 /// kept and overwritten in place once tract has dropped its references, and
 /// the `h_out`, `c_out` tensors of one step are fed back as the next step's
 /// `h_in`, `c_in` as they are (copied into [`TractPolicy::state`] only for
-/// reading).
+/// reading). The step writes the inputs straight into the plan's source slots
+/// and runs it (`set_value` + `exec`): their shapes were checked against the
+/// pinned input facts once at load, so tract's per-step input checks and
+/// output vector are skipped.
 pub struct TractPolicy {
-    plan: Arc<TypedSimplePlan>,
     state: TypedSimpleState,
     rec: LstmState,
-    // position of each named input in the model's input list
-    order: [usize; 3],
-    gait_slot: Option<usize>,
-    n_inputs: usize,
+    // source node of `obs`, `h_in`, `c_in` in the plan
+    src: [usize; 3],
+    gait_src: Option<usize>,
     obs_t: Arc<Tensor>,
     gait_t: Arc<Tensor>,
     // the recurrent state as tensors: last step's outputs, or `rec` made into tensors
@@ -171,16 +189,21 @@ pub struct TractPolicy {
 impl std::fmt::Debug for TractPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("TractPolicy")
-            .field("inputs", &self.plan.model().inputs.len())
-            .field("gait_input", &self.gait_slot.is_some())
+            .field("inputs", &self.state.model().inputs.len())
+            .field("gait_input", &self.gait_src.is_some())
             .finish()
     }
+}
+
+/// Whether `fact` is a concrete f32 tensor of shape `dims`.
+fn is_f32_of_shape(fact: &TypedFact, dims: &[usize]) -> bool {
+    fact.datum_type == f32::datum_type() && fact.shape.as_concrete() == Some(dims)
 }
 
 impl TractPolicy {
     /// Loads and optimises an ONNX model from its bytes.
     pub fn from_onnx_bytes(bytes: &[u8]) -> Result<Self> {
-        let model = tract_onnx::onnx().model_for_read(&mut std::io::Cursor::new(bytes)).map_err(onnx_err)?;
+        let mut model = tract_onnx::onnx().model_for_read(&mut std::io::Cursor::new(bytes)).map_err(onnx_err)?;
         let names: Vec<String> =
             model.input_outlets().map_err(onnx_err)?.iter().map(|o| model.node(o.node).name.clone()).collect();
         let find = |n: &str| names.iter().position(|x| x == n);
@@ -188,19 +211,51 @@ impl TractPolicy {
             |n: &str| find(n).ok_or_else(|| ExecError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")));
         let order = [slot("obs")?, slot("h_in")?, slot("c_in")?];
         let gait_slot = find(GAIT_INPUT);
-        let n_inputs = names.len();
-        let typed = model.into_optimized().map_err(onnx_err)?;
+        if let Some(extra) = (0..names.len()).find(|i| !order.contains(i) && gait_slot != Some(*i)) {
+            return Err(ExecError::Onnx(format!("model input `{}` is not part of the policy contract", names[extra])));
+        }
+        let mut shapes = vec![(order[0], [1, OBS_DIM]), (order[1], [1, HIDDEN]), (order[2], [1, HIDDEN])];
+        shapes.extend(gait_slot.map(|g| (g, [1, 1])));
+        for &(ix, dims) in &shapes {
+            let declared = model.input_fact(ix).map_err(onnx_err)?;
+            let contract = Tensor::zero::<f32>(&dims).map_err(onnx_err)?;
+            let dt_ok = declared.datum_type.concretize().is_none_or(|dt| dt == f32::datum_type());
+            if !dt_ok || !declared.shape.matches(&contract, None).map_err(onnx_err)? {
+                return Err(ExecError::Onnx(format!(
+                    "model input `{}` is declared {}, the policy contract has {dims:?} f32",
+                    names[ix],
+                    declared.format_dt_shape()
+                )));
+            }
+            model.set_input_fact(ix, InferenceFact::dt_shape(f32::datum_type(), dims)).map_err(onnx_err)?;
+        }
+        let mut typed = model.into_typed().map_err(onnx_err)?;
+        typed.optimize().map_err(onnx_err)?;
+        if typed.outputs.len() < 3 {
+            return Err(ExecError::Onnx(format!("expected 3 outputs, got {}", typed.outputs.len())));
+        }
+        for (ix, name) in [(1, "h_out"), (2, "c_out")] {
+            let fact = typed.output_fact(ix).map_err(onnx_err)?;
+            if !is_f32_of_shape(fact, &[1, HIDDEN]) {
+                return Err(ExecError::Onnx(format!("output {ix} (`{name}`) is {fact:?}, expected 1,{HIDDEN},F32")));
+            }
+        }
         let plan = TypedSimplePlan::new(typed).map_err(onnx_err)?;
-        let state = TypedSimpleState::new(&plan).map_err(onnx_err)?;
+        let sources: Vec<usize> = plan.model().input_outlets().map_err(onnx_err)?.iter().map(|o| o.node).collect();
+        let mut state = TypedSimpleState::new(&plan).map_err(onnx_err)?;
+        // Check the contract's tensors against the pinned input facts once (this
+        // also sizes the state's value table, which `set_value` writes into).
+        for &(ix, dims) in &shapes {
+            state.set_input(ix, Tensor::zero::<f32>(&dims).map_err(onnx_err)?.into_tvalue()).map_err(onnx_err)?;
+        }
+        state.reset_turn().map_err(onnx_err)?;
         let obs_t = Arc::new(Tensor::zero::<f32>(&[1, OBS_DIM]).map_err(onnx_err)?);
         let gait_t = Arc::new(Tensor::zero::<f32>(&[1, 1]).map_err(onnx_err)?);
         Ok(Self {
-            plan,
             state,
             rec: LstmState::zeros(),
-            order,
-            gait_slot,
-            n_inputs,
+            src: order.map(|ix| sources[ix]),
+            gait_src: gait_slot.map(|ix| sources[ix]),
             obs_t,
             gait_t,
             h_t: None,
@@ -241,35 +296,33 @@ impl TractPolicy {
 
     /// One step of the model.
     pub fn forward(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
+        let step = self.run_plan(obs, gait);
+        // drop tract's references to this step's values whatever happened, so
+        // the input tensors are ours alone again for the next step
+        let reset = self.state.reset_turn().map_err(onnx_err);
+        let action = step?;
+        reset?;
+        Ok(action)
+    }
+
+    fn run_plan(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
+        if self.state.turn_state.values.len() != self.state.model().nodes.len() {
+            return Err(ExecError::Onnx("tract state has no value table".into()));
+        }
         let obs_v = Self::fill(&mut self.obs_t, obs)?;
+        self.state.set_value(self.src[0], obs_v).map_err(onnx_err)?;
         let h_v = Self::state_tensor(&mut self.h_t, &self.rec.h)?;
+        self.state.set_value(self.src[1], h_v).map_err(onnx_err)?;
         let c_v = Self::state_tensor(&mut self.c_t, &self.rec.c)?;
-        let gait_v = match self.gait_slot {
-            Some(_) => Some(Self::fill(&mut self.gait_t, &[gait.map(|g| f32::from(g.get())).unwrap_or(0.0)])?),
-            None => None,
-        };
-        // every input is one of the four above (the constructor checked the names)
-        let mut inputs: TVec<TValue> = TVec::with_capacity(self.n_inputs);
-        for i in 0..self.n_inputs {
-            let v = if i == self.order[0] {
-                obs_v.clone()
-            } else if i == self.order[1] {
-                h_v.clone()
-            } else if i == self.order[2] {
-                c_v.clone()
-            } else {
-                gait_v.clone().ok_or_else(|| ExecError::Onnx(format!("unknown model input {i}")))?
-            };
-            inputs.push(v);
+        self.state.set_value(self.src[2], c_v).map_err(onnx_err)?;
+        if let Some(node) = self.gait_src {
+            let g = Self::fill(&mut self.gait_t, &[gait.map(|g| f32::from(g.get())).unwrap_or(0.0)])?;
+            self.state.set_value(node, g).map_err(onnx_err)?;
         }
-        drop((obs_v, h_v, c_v, gait_v));
-        let out = self.state.run(inputs).map_err(onnx_err)?;
-        if out.len() < 3 {
-            return Err(ExecError::Onnx(format!("expected 3 outputs, got {}", out.len())));
-        }
+        self.state.exec().map_err(onnx_err)?;
         let read = |t: &TValue, dst: &mut [f32]| -> Result<()> {
-            let v = t.to_plain_array_view::<f32>().map_err(onnx_err)?;
-            let s = v.as_slice().ok_or_else(|| ExecError::Onnx("non-contiguous output".into()))?;
+            let view = t.try_as_plain_ram().map_err(onnx_err)?;
+            let s = view.as_slice::<f32>().map_err(onnx_err)?;
             if s.len() != dst.len() {
                 return Err(ExecError::Onnx(format!("output of {} values, expected {}", s.len(), dst.len())));
             }
@@ -277,19 +330,20 @@ impl TractPolicy {
             Ok(())
         };
         let mut action = [0.0f32; ACTIONS];
-        read(&out[0], &mut action)?;
-        read(&out[1], &mut self.rec.h)?;
-        read(&out[2], &mut self.rec.c)?;
-        let mut out = out.into_iter().skip(1);
-        self.h_t = out.next();
-        self.c_t = out.next();
+        read(self.state.output(0).map_err(onnx_err)?, &mut action)?;
+        let h = self.state.output(1).map_err(onnx_err)?;
+        read(h, &mut self.rec.h)?;
+        self.h_t = Some(h.clone());
+        let c = self.state.output(2).map_err(onnx_err)?;
+        read(c, &mut self.rec.c)?;
+        self.c_t = Some(c.clone());
         Ok(action)
     }
 }
 
 impl LegPolicy for TractPolicy {
     fn conditioning(&self) -> Conditioning {
-        if self.gait_slot.is_some() { Conditioning::GaitInput } else { Conditioning::CommandProfile }
+        if self.gait_src.is_some() { Conditioning::GaitInput } else { Conditioning::CommandProfile }
     }
     fn step(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
         self.forward(obs, gait)
@@ -346,6 +400,52 @@ mod tests {
         for j in 0..ACTIONS {
             assert!((shifted[j] - base[j] - 0.004).abs() < 1e-5, "{j}: {} vs {}", shifted[j], base[j]);
         }
+    }
+
+    /// The gate Gemm stays one matrix product (see [`TractPolicy`]): 3 in all.
+    #[test]
+    fn the_gate_gemm_is_not_fanned_out() {
+        let p = TractPolicy::from_onnx_bytes(&export_policy_onnx(&weights())).unwrap();
+        let model = p.state.model();
+        let products = model.nodes().iter().filter(|n| n.op.name() == "OptMatMul").count();
+        assert_eq!(products, 3, "{model}");
+    }
+
+    /// A model declaring a symbolic batch runs with batch 1, as the export does.
+    #[test]
+    fn a_symbolic_batch_is_pinned_to_one() {
+        use pb::tensor_shape_proto::dimension::Value;
+        let plain = export_policy_onnx(&weights());
+        let mut m = pb::ModelProto::decode(plain.as_slice()).unwrap();
+        if let Some(g) = m.graph.as_mut() {
+            for v in g.input.iter_mut().chain(g.output.iter_mut()) {
+                if let Some(pb::type_proto::Value::TensorType(t)) = v.r#type.as_mut().and_then(|t| t.value.as_mut()) {
+                    t.shape.as_mut().unwrap().dim[0].value = Some(Value::DimParam("N".into()));
+                }
+            }
+        }
+        let mut a = TractPolicy::from_onnx_bytes(&plain).unwrap();
+        let mut b = TractPolicy::from_onnx_bytes(&m.encode_to_vec()).unwrap();
+        for k in 0..5 {
+            let obs = [0.05 * k as f32; OBS_DIM];
+            assert_eq!(a.forward(&obs, None).unwrap(), b.forward(&obs, None).unwrap());
+        }
+    }
+
+    #[test]
+    fn a_model_declaring_other_input_shapes_is_refused() {
+        let mut m = pb::ModelProto::decode(export_policy_onnx(&weights()).as_slice()).unwrap();
+        m.graph.as_mut().unwrap().input[0] = value_info("obs", &[1, OBS_DIM as i64 + 1]);
+        let err = TractPolicy::from_onnx_bytes(&m.encode_to_vec()).unwrap_err();
+        assert!(err.to_string().contains("model input `obs` is declared 1,48,F32"), "{err}");
+    }
+
+    #[test]
+    fn a_model_with_an_input_outside_the_contract_is_refused() {
+        let mut m = pb::ModelProto::decode(export_policy_onnx(&weights()).as_slice()).unwrap();
+        m.graph.as_mut().unwrap().input.push(value_info("bias_in", &[1, 1]));
+        let err = TractPolicy::from_onnx_bytes(&m.encode_to_vec()).unwrap_err();
+        assert!(err.to_string().contains("`bias_in` is not part of the policy contract"), "{err}");
     }
 
     #[test]

@@ -182,21 +182,47 @@ pub trait LegPolicy: std::fmt::Debug + Send {
     fn reset(&mut self);
 }
 
-/// Dot product with sixteen independent accumulators, so the compiler can
-/// vectorise it even on the baseline x86-64 target (SSE2).
+/// `acc + x·y` lane by lane, four lanes: the shape LLVM turns into one SSE
+/// multiply and one add (`x`, `y` hold at least four values).
+#[inline(always)]
+fn madd4(acc: [f32; 4], x: &[f32], y: &[f32]) -> [f32; 4] {
+    [acc[0] + x[0] * y[0], acc[1] + x[1] * y[1], acc[2] + x[2] * y[2], acc[3] + x[3] * y[3]]
+}
+
+/// The sixteen accumulators of [`dot`] over whole 16-value chunks, as four
+/// 4-lane groups (accumulator `k` sums the products at the indices
+/// `≡ k (mod 16)`), folded into `acc[k] + acc[k + 8]` for `k = 0..8`.
+///
+/// Kept out of line on purpose: inlined next to `dot`'s in-order scalar sum,
+/// LLVM vectorised the loop only two lanes wide (as it did the plain
+/// `[f32; 16]` form); on its own it is four lanes wide, half the instructions.
+#[inline(never)]
+fn dot_lanes(a: &[f32], b: &[f32]) -> [[f32; 4]; 2] {
+    let mut acc = [[0.0f32; 4]; 4];
+    for (x, y) in a.chunks_exact(16).zip(b.chunks_exact(16)) {
+        acc[0] = madd4(acc[0], &x[0..4], &y[0..4]);
+        acc[1] = madd4(acc[1], &x[4..8], &y[4..8]);
+        acc[2] = madd4(acc[2], &x[8..12], &y[8..12]);
+        acc[3] = madd4(acc[3], &x[12..16], &y[12..16]);
+    }
+    // acc[k] + acc[k + 8]: k = 0..4 from groups 0 and 2, k = 4..8 from 1 and 3
+    [std::array::from_fn(|l| acc[0][l] + acc[2][l]), std::array::from_fn(|l| acc[1][l] + acc[3][l])]
+}
+
+/// Dot product with sixteen independent accumulators, so it vectorises even on
+/// the baseline x86-64 target (SSE2): the per-lane sums of [`dot_lanes`],
+/// `acc[k] + acc[k + 8]` added up for `k = 0..8` in order, then the tail.
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 16];
     let (ac, ar) = a.split_at(a.len() - a.len() % 16);
     let (bc, br) = b.split_at(ac.len());
-    for (x, y) in ac.chunks_exact(16).zip(bc.chunks_exact(16)) {
-        for k in 0..16 {
-            acc[k] += x[k] * y[k];
-        }
-    }
+    let [lo, hi] = dot_lanes(ac, bc);
     let mut s = 0.0;
-    for k in 0..8 {
-        s += acc[k] + acc[k + 8];
+    for v in lo {
+        s += v;
+    }
+    for v in hi {
+        s += v;
     }
     for (x, y) in ar.iter().zip(br) {
         s += x * y;
@@ -208,6 +234,13 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// `x = k·ln 2 + r` with `|r| ≤ ln 2 / 2`, `e^r` by its Taylor series to
 /// `r⁶/6!` (relative error below 1.3e-7), `2^k` put into the exponent bits.
 /// Valid for `x ∈ [−87, 88]` (callers clamp).
+///
+/// `k` reaches the exponent as integer arithmetic on the bits of `t`: `t` lies
+/// in `[2²³, 2²⁴)`, where the ulp is 1, so its bits are `ROUND`'s plus `k`.
+/// That gives the same bits as `(k as i32 + 127) << 23` for every float of the
+/// valid range (checked exhaustively once; the unit test samples them), but
+/// vectorises, where the saturating float-to-int cast made LLVM convert lane
+/// by lane.
 #[inline]
 fn exp_f32(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer
@@ -216,7 +249,7 @@ fn exp_f32(x: f32) -> f32 {
     let r = x - k * std::f32::consts::LN_2;
     let p =
         1.0 + r * (1.0 + r * (1.0 / 2.0 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
     p * scale
 }
 
@@ -309,7 +342,10 @@ impl NativePolicy {
         // activations in place, one branch-free loop per gate so each vectorises
         let (ifg, o) = self.gates.split_at_mut(3 * HIDDEN);
         let (if_, g) = ifg.split_at_mut(2 * HIDDEN);
-        for v in if_.iter_mut().chain(o.iter_mut()) {
+        for v in if_.iter_mut() {
+            *v = sigmoid(*v);
+        }
+        for v in o.iter_mut() {
             *v = sigmoid(*v);
         }
         for v in g.iter_mut() {
@@ -521,6 +557,68 @@ mod tests {
         bad.q[3] = f64::NAN;
         let err = build_observation(&bad, cmd, &last, 0.0).unwrap_err();
         assert_eq!(err.field(), Some("proprio.q[3]"));
+    }
+
+    /// The exponent trick of `exp_f32` gives the bits the saturating cast gave.
+    #[test]
+    fn exp_f32_exponent_from_bits_equals_the_cast() {
+        fn with_cast(x: f32) -> f32 {
+            const ROUND: f32 = 12_582_912.0;
+            let t = x * std::f32::consts::LOG2_E + ROUND;
+            let k = t - ROUND;
+            let r = x - k * std::f32::consts::LN_2;
+            let p = 1.0
+                + r * (1.0
+                    + r * (1.0 / 2.0 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+            p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+        }
+        // every 4099th float of [-87, 88], both ends included
+        let mut checked = 0;
+        for bits in (0..=88.0f32.to_bits()).step_by(4099).chain([88.0f32.to_bits()]) {
+            for x in [f32::from_bits(bits), -f32::from_bits(bits).min(87.0)] {
+                assert_eq!(exp_f32(x).to_bits(), with_cast(x).to_bits(), "{x}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 500_000);
+    }
+
+    /// `dot` adds the same products in the same order as sixteen accumulators
+    /// in one array (what it was before its lanes were grouped by four).
+    #[test]
+    fn dot_matches_the_sixteen_accumulator_order() {
+        fn plain(a: &[f32], b: &[f32]) -> f32 {
+            let mut acc = [0.0f32; 16];
+            let (ac, ar) = a.split_at(a.len() - a.len() % 16);
+            let (bc, br) = b.split_at(ac.len());
+            for (x, y) in ac.chunks_exact(16).zip(bc.chunks_exact(16)) {
+                for k in 0..16 {
+                    acc[k] += x[k] * y[k];
+                }
+            }
+            let mut s = 0.0;
+            for k in 0..8 {
+                s += acc[k] + acc[k + 8];
+            }
+            for (x, y) in ar.iter().zip(br) {
+                s += x * y;
+            }
+            s
+        }
+        let mut seed = 0x9e37_79b9u32;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            (seed as f32 / u32::MAX as f32 - 0.5) * 4.0
+        };
+        for n in [0, 5, 16, 32, 47, 64, 111, 112] {
+            for _ in 0..50 {
+                let a: Vec<f32> = (0..n).map(|_| next()).collect();
+                let b: Vec<f32> = (0..n).map(|_| next()).collect();
+                assert_eq!(dot(&a, &b).to_bits(), plain(&a, &b).to_bits(), "n = {n}");
+            }
+        }
     }
 
     #[test]
