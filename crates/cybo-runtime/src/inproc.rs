@@ -25,7 +25,9 @@
 //! streams are refused after GOAWAY), calls in flight finish. Each call's
 //! handler runs as its own task, as the tonic server runs each request; one
 //! difference: a caller that gives up on a call (drops its future) does not
-//! cut the handler short, which runs to its end.
+//! cut the handler short, which runs to its end. Another: a `grpc-timeout`
+//! header the caller sends is not enforced in process (the server's own
+//! request timeout is; the agent's channels send none).
 
 use crate::serve::BoxError;
 use std::collections::HashMap;
