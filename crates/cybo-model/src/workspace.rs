@@ -229,6 +229,9 @@ pub struct WorkspaceState {
     pub effectors: Vec<EffectorState>,
     /// The robot's base (pelvis) pose, when the grounding knows it.
     pub base_pose: Option<Pose>,
+    /// Refs of entities gone from where they were last seen (looked for
+    /// there in clear view and not found); never also in `objects`.
+    pub absent: Vec<String>,
 }
 
 impl WorkspaceState {
@@ -512,7 +515,18 @@ impl TryFrom<pb::WorkspaceState> for WorkspaceState {
             }
         }
         let base_pose = w.base_pose.map(|p| c.pose(p, "base_pose"));
-        c.done(WorkspaceState { stamp, objects, relations, effectors, base_pose })
+        for (i, r) in w.absent.iter().enumerate() {
+            let path = format!("absent[{i}]");
+            if r.is_empty() {
+                c.push(path, "must be a ref, got an empty string");
+            } else if let Some(j) = objects.iter().position(|o| &o.r#ref == r) {
+                c.push(path, format!("`{r}` is also objects[{j}]"));
+            } else if w.absent[..i].contains(r) {
+                c.push(path, format!("duplicate ref `{r}`"));
+            }
+        }
+        let absent = w.absent;
+        c.done(WorkspaceState { stamp, objects, relations, effectors, base_pose, absent })
     }
 }
 
@@ -632,6 +646,7 @@ impl From<&WorkspaceState> for pb::WorkspaceState {
             relations: w.relations.iter().map(Into::into).collect(),
             effectors: w.effectors.iter().map(Into::into).collect(),
             base_pose: w.base_pose.map(Into::into),
+            absent: w.absent.clone(),
         }
     }
 }
@@ -640,6 +655,22 @@ impl From<&WorkspaceState> for pb::WorkspaceState {
 pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn an_absent_ref_is_checked_against_the_objects_and_itself() {
+        let base = good();
+        let ok = WorkspaceState::try_from(pb::WorkspaceState { absent: vec!["bottle_1".into()], ..base.clone() });
+        assert_eq!(ok.map(|w| w.absent), Ok(vec!["bottle_1".to_owned()]));
+        for (absent, field, says) in [
+            (vec!["".to_owned()], "absent[0]", "empty"),
+            (vec!["table_1".to_owned()], "absent[0]", "also objects[1]"),
+            (vec!["a_1".to_owned(), "a_1".to_owned()], "absent[1]", "duplicate"),
+        ] {
+            let err = WorkspaceState::try_from(pb::WorkspaceState { absent, ..base.clone() }).expect_err("refused");
+            let text = err.to_string();
+            assert!(text.contains(field) && text.contains(says), "{text}");
+        }
+    }
 
     #[test]
     fn phrases_match_up_to_case_and_spacing_only() {
@@ -741,7 +772,9 @@ pub(crate) mod tests {
                     .zip([HandSide::Left, HandSide::Right])
                     .map(|((pose, closure, has_object), side)| EffectorState { side, pose, closure, has_object })
                     .collect();
-                WorkspaceState { stamp: Stamp::from_nanos(nanos), objects, relations, effectors, base_pose }
+                // refs no object has (objects are `obj_<i>`)
+                let absent = (0..(nanos % 3) as usize).map(|k| format!("gone_{k}")).collect();
+                WorkspaceState { stamp: Stamp::from_nanos(nanos), objects, relations, effectors, base_pose, absent }
             })
     }
 

@@ -39,6 +39,13 @@ pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
 pub const SEARCH_YAW_RATE: f64 = 0.5;
 /// The turn-left gait clip used to search.
 pub const SEARCH_GAIT: u32 = 10;
+/// The turn-right gait clip (a search toward something on the right).
+pub const SEARCH_GAIT_RIGHT: u32 = 11;
+/// A search toward where its target was last seen turns at this gain
+/// (rad/s per rad of heading error, capped at [`SEARCH_YAW_RATE`]) …
+pub const SEARCH_TURN_GAIN: f64 = 1.5;
+/// … and stops turning within this heading error, rad.
+pub const SEARCH_FACING_RAD: f64 = 0.1;
 /// Head pitch while searching, rad (down): with the G1 head camera at
 /// ≈ 1.2 m and ±21° of vertical view, tabletops from ≈ 0.8 m to beyond 3 m
 /// and the floor from ≈ 1.5 m are in view.
@@ -207,14 +214,21 @@ impl Execution {
                 let done_by_supervisor =
                     req.verdict.as_ref().is_some_and(|v| v.status == pb::SubtaskStatus::Done as i32);
                 let complete = found || done_by_supervisor;
-                let wz = if complete { 0.0 } else { SEARCH_YAW_RATE };
+                // where it was last seen, if it was (a stale estimate is kept)
+                let last_seen = ws
+                    .objects
+                    .iter()
+                    .filter(|o| (!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase)
+                    .find_map(|o| vec3("workspace.objects.centroid", o.centroid.as_ref()).ok())
+                    .map(nalgebra::Vector3::from);
+                let look = search_step(&state, last_seen.as_ref(), complete);
                 let command = pb::BodyCommand {
                     stamp: robot.stamp,
                     base: Some(pb::BaseCommand {
-                        velocity: Some(pb::Twist2 { vx: 0.0, vy: 0.0, wz }),
-                        gait_id: if complete { 0 } else { SEARCH_GAIT },
+                        velocity: Some(pb::Twist2 { vx: 0.0, vy: 0.0, wz: look.wz }),
+                        gait_id: look.gait_id,
                     }),
-                    head_pitch: Some(SEARCH_HEAD_PITCH),
+                    head_pitch: Some(look.head_pitch),
                     ..Default::default()
                 };
                 Ok(pb::StepExecutionResponse {
@@ -496,6 +510,41 @@ fn subtask_to_core(st: &cybo_model::Subtask) -> Res<Subtask> {
 /// Head pitch range the gaze uses, rad (positive looks down).
 pub const GAZE_PITCH_RANGE: (f64, f64) = (-0.3, 1.3);
 
+/// One tick of a PERCEPTION subtask's search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchStep {
+    /// Base turn rate, rad/s (positive: left).
+    pub wz: f64,
+    /// Gait clip (0: stand).
+    pub gait_id: u32,
+    /// Head pitch, rad (down).
+    pub head_pitch: f64,
+}
+
+/// The search's command: once its target is found, stand; toward where it
+/// was last seen when that is known, turning the shorter way and looking
+/// at it (a goal re-check that spun left at the basket took 8 s to come
+/// round to the tray beside it, and ended without a look); else turn left
+/// at [`SEARCH_YAW_RATE`] with the head at [`SEARCH_HEAD_PITCH`].
+pub fn search_step(state: &RobotState, last_seen: Option<&nalgebra::Vector3<f64>>, found: bool) -> SearchStep {
+    let stand = |head_pitch| SearchStep { wz: 0.0, gait_id: 0, head_pitch };
+    match (found, last_seen) {
+        (true, Some(p)) => stand(gaze_pitch(state, p).unwrap_or(SEARCH_HEAD_PITCH)),
+        (true, None) => stand(SEARCH_HEAD_PITCH),
+        (false, Some(p)) => {
+            let here = state.pose2();
+            let error = crate::types::wrap_angle((p.y - here.y).atan2(p.x - here.x) - here.yaw);
+            let head_pitch = gaze_pitch(state, p).unwrap_or(SEARCH_HEAD_PITCH);
+            if error.abs() <= SEARCH_FACING_RAD {
+                return stand(head_pitch);
+            }
+            let wz = (SEARCH_TURN_GAIN * error).clamp(-SEARCH_YAW_RATE, SEARCH_YAW_RATE);
+            SearchStep { wz, gait_id: if wz > 0.0 { SEARCH_GAIT } else { SEARCH_GAIT_RIGHT }, head_pitch }
+        }
+        (false, None) => SearchStep { wz: SEARCH_YAW_RATE, gait_id: SEARCH_GAIT, head_pitch: SEARCH_HEAD_PITCH },
+    }
+}
+
 /// The head pitch (depression of the optical axis, rad) that looks at
 /// `point` from the current camera position; `None` when the camera pose is
 /// unknown.
@@ -631,6 +680,43 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Standing at the origin facing +x (yaw 0), arms and legs at zero.
+    fn standing() -> RobotState {
+        RobotState {
+            stamp: 0.0,
+            base_position: [0.0, 0.0, 0.79],
+            base_orientation: [1.0, 0.0, 0.0, 0.0],
+            gyro: [0.0; 3],
+            q: vec![0.0; crate::types::G1_JOINTS],
+            dq: vec![0.0; crate::types::G1_JOINTS],
+            left_hand: HandState { closure: 0.0, holding: Some(false) },
+            right_hand: HandState { closure: 0.0, holding: Some(false) },
+        }
+    }
+
+    #[test]
+    fn a_search_turns_the_shorter_way_toward_where_its_target_was_last_seen_and_looks_at_it() {
+        let state = standing();
+        // a tray on a desk behind-right: turn right, capped
+        let right = search_step(&state, Some(&nalgebra::Vector3::new(-0.5, -1.0, 0.78)), false);
+        assert_eq!((right.wz, right.gait_id), (-SEARCH_YAW_RATE, SEARCH_GAIT_RIGHT), "{right:?}");
+        // slightly left: a proportional turn left
+        let left = search_step(&state, Some(&nalgebra::Vector3::new(1.0, 0.2, 0.78)), false);
+        assert!(left.wz > 0.0 && left.wz < SEARCH_YAW_RATE && left.gait_id == SEARCH_GAIT, "{left:?}");
+        // ahead, below the camera: stand and look down at it
+        let ahead = search_step(&state, Some(&nalgebra::Vector3::new(0.8, 0.02, 0.78)), false);
+        assert_eq!((ahead.wz, ahead.gait_id), (0.0, 0));
+        let gaze = gaze_pitch(&state, &nalgebra::Vector3::new(0.8, 0.02, 0.78));
+        assert_eq!(Some(ahead.head_pitch), gaze);
+        assert!(ahead.head_pitch > 0.0, "looks down: {ahead:?}");
+        // never seen: the blind turn left
+        let blind = search_step(&state, None, false);
+        assert_eq!(blind, SearchStep { wz: SEARCH_YAW_RATE, gait_id: SEARCH_GAIT, head_pitch: SEARCH_HEAD_PITCH });
+        // found: stand
+        let found = search_step(&state, Some(&nalgebra::Vector3::new(-0.5, -1.0, 0.78)), true);
+        assert_eq!((found.wz, found.gait_id), (0.0, 0));
+    }
 
     fn v(x: f64, y: f64, z: f64) -> pb::Vec3 {
         pb::Vec3 { x, y, z }

@@ -211,6 +211,10 @@ struct Session {
     survey_counts: BTreeMap<String, u32>,
     /// Other phrases each named object answered to.
     aliases: BTreeMap<String, Vec<String>>,
+    /// Entities whose track was retired after their place was in clear
+    /// view, undetected, for a run of frames: gone from there. Reported in
+    /// `WorkspaceState.absent` while queried, until detected again.
+    absent: std::collections::BTreeSet<String>,
 }
 
 impl Session {
@@ -296,6 +300,7 @@ impl Grounder {
                 }
                 s.tracks.remove(r);
                 s.graveyard.retain(|g| &g.key != r);
+                s.absent.remove(r);
             }
         }
     }
@@ -440,9 +445,28 @@ impl Grounder {
             } else {
                 Vec::new()
             };
+            // the boxes of the other tracked objects (not furniture)
+            let others: Vec<Aabb> = session
+                .tracks
+                .iter()
+                .filter(|(k, t)| **k != keys[i].0 && !t.fixed)
+                .map(|(_, t)| t.world_box())
+                .collect();
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in cands.iter().enumerate() {
                 if spec.only.is_some_and(|only| only != k) {
+                    continue;
+                }
+                // a weak detection where another tracked object stands is
+                // that object answering a lookalike phrase, not this entity
+                // (a can put where a knocked-over bottle had stood answered
+                // "bottle" at 0.44 and kept the bottle's track there alive)
+                // (the same box, not merely inside one: a tray's box holds
+                // the bottle standing in it)
+                if c.lifted.score < WEAK_DETECTION_SCORE
+                    && others.iter().any(|b| aabb_iou(b, &c.lifted.aabb) >= SURVEY_SAME_BOX_IOU)
+                {
+                    tracing::trace!(phrase = %spec.phrase, k, "weak detection of another tracked object");
                     continue;
                 }
                 let sem = c.lifted.score * attrs[k];
@@ -524,7 +548,10 @@ impl Grounder {
             match session.tracks.get_mut(key) {
                 Some(t) => {
                     let outcome = t.step(m, stamp, trk);
-                    if outcome != UpdateOutcome::Accepted && in_view(frame, &t.x, self.settings.lift.max_depth_m) {
+                    // missed where it would be seen: in view, and nothing
+                    // nearer stands before its place (an apple behind a
+                    // basket's wall is hidden, not missed)
+                    if outcome != UpdateOutcome::Accepted && in_clear_view(frame, t, self.settings.lift.max_depth_m) {
                         t.missed_in_view = t.missed_in_view.saturating_add(1);
                     }
                     if outcome != UpdateOutcome::Accepted {
@@ -548,6 +575,8 @@ impl Grounder {
                             colour: t.last.colour,
                         };
                         session.tracks.remove(key);
+                        session.absent.insert(key.clone());
+                        tracing::debug!(entity = %key, "gone from where it was last seen");
                         session.graveyard.push_back(retired);
                         while session.graveyard.len() > trk.graveyard_size {
                             session.graveyard.pop_front();
@@ -567,6 +596,7 @@ impl Grounder {
                         track.fixed =
                             is_furniture_phrase(&spec.phrase) || is_furniture_phrase(&spec.category_or_noun());
                         session.tracks.insert(key.clone(), track);
+                        session.absent.remove(key);
                     }
                 }
             }
@@ -628,6 +658,13 @@ impl Grounder {
                 });
             }
         }
+        // queried, untracked, and gone from where they were last seen
+        let mut absent: Vec<String> = Vec::new();
+        for (key, _) in &keys {
+            if !session.tracks.contains_key(key) && session.absent.contains(key) && !absent.contains(key) {
+                absent.push(key.clone());
+            }
+        }
         let mut relations = Vec::new();
         for (a, ab, ac, aax) in &boxes {
             for (b, bb, bc, bax) in &boxes {
@@ -682,6 +719,7 @@ impl Grounder {
                 relations,
                 effectors,
                 base_pose: robot.base.as_ref().map(pose_to_proto),
+                absent,
             }),
             target,
         }
@@ -902,16 +940,61 @@ fn add_alias(aliases: &mut BTreeMap<String, Vec<String>>, name: &str, phrase: &s
     }
 }
 
-/// Whether the camera of `frame` looks at `p` (world): in front of it within
-/// `max_depth` m, projecting inside the image.
-fn in_view(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> bool {
+/// Where `p` (world) projects in `frame`, with its depth along the optical
+/// axis (m), when the camera looks at it: in front within `max_depth` m,
+/// inside the image.
+fn project(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> Option<(u32, u32, f64)> {
     let c = frame.camera_pose.inverse_transform_point(&(*p).into());
     let k = &frame.intrinsics;
     if !(c.z > 0.1 && c.z < max_depth) {
-        return false;
+        return None;
     }
     let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
-    (0.0..f64::from(k.width)).contains(&u) && (0.0..f64::from(k.height)).contains(&v)
+    ((0.0..f64::from(k.width)).contains(&u) && (0.0..f64::from(k.height)).contains(&v))
+        .then_some((u as u32, v as u32, c.z))
+}
+
+/// Whether the camera of `frame` looks at `p` (world): in front of it within
+/// `max_depth` m, projecting inside the image.
+#[cfg(test)]
+fn in_view(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> bool {
+    project(frame, p, max_depth).is_some()
+}
+
+/// Half-width of the depth window sampled around a track's projection, px.
+const CLEAR_VIEW_WINDOW_PX: u32 = 2;
+/// Fewest valid depth readings in that window to tell anything.
+const CLEAR_VIEW_MIN_READINGS: usize = 5;
+/// How much nearer than the track's near side (m) the median depth may be
+/// and the place still count as in clear view (depth noise, a centroid a
+/// centimetre or two off).
+const CLEAR_VIEW_SLACK_M: f64 = 0.03;
+
+/// Whether `t`'s place is in clear view in `frame`: its centroid is in view
+/// and the median depth around its projection is not nearer than its near
+/// side (its smaller horizontal half extent before its centroid, less
+/// [`CLEAR_VIEW_SLACK_M`]). Something nearer there hides it; no depth there
+/// tells nothing (both: not in clear view). Had it been there, the depth
+/// would read its near side; reading what lies behind it, it is gone.
+fn in_clear_view(frame: &Frame, t: &Track, max_depth: f64) -> bool {
+    let Some((u, v, z)) = project(frame, &t.x, max_depth) else { return false };
+    let r = CLEAR_VIEW_WINDOW_PX;
+    let mut readings: Vec<u16> = Vec::with_capacity(((2 * r + 1) * (2 * r + 1)) as usize);
+    for y in v.saturating_sub(r)..=(v + r).min(frame.depth.height.saturating_sub(1)) {
+        for x in u.saturating_sub(r)..=(u + r).min(frame.depth.width.saturating_sub(1)) {
+            let d = frame.depth.get(x, y);
+            if d > 0 {
+                readings.push(d);
+            }
+        }
+    }
+    if readings.len() < CLEAR_VIEW_MIN_READINGS {
+        return false;
+    }
+    let mid = readings.len() / 2;
+    let (_, median, _) = readings.select_nth_unstable(mid);
+    let near_side = z - t.half_extents.x.min(t.half_extents.y);
+    f64::from(*median) * 1e-3 >= near_side - CLEAR_VIEW_SLACK_M
 }
 
 fn track_estimate(t: &Track) -> Lifted {
@@ -1162,6 +1245,21 @@ mod tests {
         assert!(!in_view(&frame, &Vector3::new(-1.0, 0.0, 1.0), 6.0), "behind");
         assert!(!in_view(&frame, &Vector3::new(1.0, 2.0, 1.0), 6.0), "far to the left, outside ±28°");
         assert!(!in_view(&frame, &Vector3::new(7.0, 0.0, 1.0), 6.0), "beyond the depth range");
+
+        // a bottle's track 1 m ahead (optical z 1.0), 3.3 cm in radius
+        let m = crate::track::tests::measurement([1.0, 0.0, 1.0], [0.033, 0.033, 0.11], false);
+        let track = Track::new(1, m, 0);
+        let with_depth = |mm: u16| {
+            let mut f = frame.clone();
+            f.depth.data.iter_mut().for_each(|d| *d = mm);
+            f
+        };
+        assert!(!in_clear_view(&frame, &track, 6.0), "no depth: cannot tell");
+        assert!(in_clear_view(&with_depth(967), &track, 6.0), "its own near side");
+        assert!(in_clear_view(&with_depth(1400), &track, 6.0), "what lies behind it: it is gone");
+        assert!(!in_clear_view(&with_depth(700), &track, 6.0), "something nearer hides it");
+        let behind = Track::new(2, crate::track::tests::measurement([-1.0, 0.0, 1.0], [0.03; 3], false), 0);
+        assert!(!in_clear_view(&with_depth(1400), &behind, 6.0), "out of view");
     }
 
     #[test]

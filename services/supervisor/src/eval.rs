@@ -221,6 +221,26 @@ struct ArgInfo<'a> {
     jumped: bool,
 }
 
+/// The first entity argument of `p` in `absent` when `p` asserts that
+/// entity's presence somewhere (INSIDE, SUPPORTED_BY, UPRIGHT or VISIBLE
+/// expected true); `None` otherwise (a negated or a numeric condition stays
+/// unevaluable: absence tells where the entity is not, not where it is).
+fn absent_argument<'a>(p: &'a Predicate, absent: &[String]) -> Option<&'a str> {
+    let presence = matches!(
+        p.key,
+        PredicateKey::Inside | PredicateKey::SupportedBy | PredicateKey::Upright | PredicateKey::Visible
+    );
+    if !presence || p.op != Op::Eq || p.value != PredicateValue::Bool(true) || absent.is_empty() {
+        return None;
+    }
+    let roles = p.key.spec().roles;
+    p.args
+        .iter()
+        .filter(|(role, _)| roles.iter().any(|s| s.name == *role && s.kind == RoleKind::Entity))
+        .map(|(_, r)| r.as_str())
+        .find(|r| absent.iter().any(|a| a == r))
+}
+
 fn kind_of(p: &Predicate, pre: bool) -> ConditionKind {
     if p.key.spec().invariant {
         ConditionKind::Invariant
@@ -423,6 +443,15 @@ impl Evaluator {
                     detail.push_str("; ");
                 }
                 detail.push_str(why);
+            }
+            // An entity the grounding looked for where it was last seen, in
+            // clear view, and did not find is not there: a condition that
+            // it be somewhere (or be seen) fails for certain, not for want
+            // of a measurement (a bottle knocked out of a tray is missing,
+            // not hidden, and its INSIDE must reopen the placement).
+            if let Some(gone) = absent_argument(p, &workspace.absent) {
+                uncertain = false;
+                detail = format!("`{gone}` is gone from where it was last seen (its place was in clear view)");
             }
             let evaluated = m.phi.and_then(|phi| compare(p, phi, sigma).map(|c| (phi, c)));
             let (holds, margin, threshold) = match evaluated {

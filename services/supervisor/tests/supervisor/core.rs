@@ -278,3 +278,26 @@ fn a_changed_predicate_list_restarts_the_history() {
     assert_eq!(v.elapsed_sec, 0.0);
     assert_eq!(h.frames(), 1);
 }
+
+#[test]
+fn an_entity_gone_from_where_it_was_seen_fails_its_placement_for_certain() {
+    let inside = [("object", "obj_1"), ("container", "table_1")];
+    let st = subtask(vec![], vec![is(K::Inside, &inside, 3), is(K::SupportedBy, &ON, 3)], 30.0);
+    // not in the workspace: unevaluable, uncertain
+    let v = evaluate(&mut History::new(), &st, &ws(0.0, vec![table()]), None).expect("evaluates");
+    assert!(v.predicates.iter().all(|p| !p.holds && p.uncertain), "{:?}", v.predicates);
+    // looked for where it was and gone: false for certain, and said so
+    let mut gone = ws(0.0, vec![table()]);
+    gone.absent = vec!["obj_1".to_owned()];
+    let v = evaluate(&mut History::new(), &st, &gone, None).expect("evaluates");
+    for p in &v.predicates {
+        assert!(!p.holds && !p.uncertain, "{p:?}");
+        assert!(p.detail.contains("`obj_1` is gone from where it was last seen"), "{}", p.detail);
+    }
+    assert!(!v.uncertain, "{v:?}");
+    // a negated condition is not decided by absence
+    let not_inside = pred(K::Inside, &inside, cybo_model::Op::Eq, cybo_model::PredicateValue::Bool(false), 1);
+    let st = subtask(vec![], vec![not_inside], 30.0);
+    let v = evaluate(&mut History::new(), &st, &gone, None).expect("evaluates");
+    assert!(v.predicates[0].uncertain, "{:?}", v.predicates[0]);
+}
