@@ -551,11 +551,21 @@ impl Grounder {
                     // missed where it would be seen: in view, and nothing
                     // nearer stands before its place (an apple behind a
                     // basket's wall is hidden, not missed)
-                    if outcome != UpdateOutcome::Accepted && in_clear_view(frame, t, self.settings.lift.max_depth_m) {
+                    let clear =
+                        outcome != UpdateOutcome::Accepted && in_clear_view(frame, t, self.settings.lift.max_depth_m);
+                    if clear {
                         t.missed_in_view = t.missed_in_view.saturating_add(1);
                     }
                     if outcome != UpdateOutcome::Accepted {
-                        tracing::debug!(entity = %key, outcome = ?outcome, stale_for = t.stale_for, "track not updated");
+                        tracing::debug!(
+                            entity = %key,
+                            outcome = ?outcome,
+                            stale_for = t.stale_for,
+                            in_clear_view = clear,
+                            missed_in_view = t.missed_in_view,
+                            at = ?t.x.as_slice(),
+                            "track not updated"
+                        );
                     }
                     tracing::trace!(
                         entity = %key,
