@@ -221,6 +221,40 @@ struct ArgInfo<'a> {
     jumped: bool,
 }
 
+/// How many of its position σ a faded object must lie beyond its place …
+const FAR_SIGMAS: f64 = 3.0;
+/// … plus this margin (m), for a placement about it to fail for certain.
+const FAR_MARGIN_M: f64 = 0.1;
+
+/// Why INSIDE or SUPPORTED_BY (expected true) fails for certain although
+/// its object is stale or weakly seen (`faded`): the object's box was last
+/// seen farther from the place's box than [`FAR_SIGMAS`] of its position σ
+/// (which grows while it is stale) plus [`FAR_MARGIN_M`] — no plausible
+/// move since puts it there. The place itself must not be faded. `None`
+/// otherwise. (A bottle knocked out of a tray was seen on the floor 3.5 m
+/// away, then went stale while the robot looked at the tray: its INSIDE was
+/// left uncertain and the task declared done.)
+fn far_from_its_place(p: &Predicate, scene: &Scene<'_>, faded: &[&str]) -> Option<String> {
+    let role = match p.key {
+        PredicateKey::Inside => "container",
+        PredicateKey::SupportedBy => "support",
+        _ => return None,
+    };
+    if p.op != Op::Eq || p.value != PredicateValue::Bool(true) {
+        return None;
+    }
+    let (object, place) = (p.arg("object")?, p.arg(role)?);
+    if faded.contains(&place) {
+        return None;
+    }
+    let (o, c) = (scene.object(object)?, scene.object(place)?);
+    let gap = cybo_geom::gap_distance(&crate::measure::gbox(&o.aabb), &crate::measure::gbox(&c.aabb));
+    let reach = FAR_SIGMAS * o.position_sigma + FAR_MARGIN_M;
+    (gap > reach).then(|| {
+        format!("`{object}` was last seen {gap:.2} m from `{place}`, beyond {reach:.2} m ({FAR_SIGMAS}σ + {FAR_MARGIN_M} m): not there however stale")
+    })
+}
+
 /// The first entity argument of `p` in `absent` when `p` asserts that
 /// entity's presence somewhere (INSIDE, SUPPORTED_BY, UPRIGHT or VISIBLE
 /// expected true); `None` otherwise (a negated or a numeric condition stays
@@ -404,6 +438,10 @@ impl Evaluator {
             let mut uncertain = false;
             let mut detail = String::new();
             let mut sig2 = 0.0;
+            // arguments uncertain only for being stale or weakly seen, and
+            // whether any is inconsistent or jumped
+            let mut faded: Vec<&str> = Vec::new();
+            let mut doubtful = false;
             for (role, r) in &p.args {
                 if !spec.roles.iter().any(|s| s.name == role && s.kind == RoleKind::Entity) {
                     continue;
@@ -421,17 +459,24 @@ impl Evaluator {
                 };
                 // VISIBLE measures confidence and staleness itself.
                 if p.key != PredicateKey::Visible {
-                    if o.confidence < cfg.min_confidence {
+                    let weak = o.confidence < cfg.min_confidence;
+                    if weak {
                         note(format!("`{r}` confidence {:.2} < {:.2}", o.confidence, cfg.min_confidence));
                     }
-                    if o.stale_for > cfg.max_stale_frames {
+                    let stale = o.stale_for > cfg.max_stale_frames;
+                    if stale {
                         note(format!("`{r}` stale for {} frames", o.stale_for));
+                    }
+                    if weak || stale {
+                        faded.push(r);
                     }
                 }
                 if o.inconsistent {
                     note(format!("`{r}` estimate marked inconsistent"));
+                    doubtful = true;
                 } else if info.jumped {
                     note(format!("`{r}` centroid jumped implausibly since the last frame"));
+                    doubtful = true;
                 }
             }
             let sigma = sig2.sqrt();
@@ -452,6 +497,13 @@ impl Evaluator {
             if let Some(gone) = absent_argument(p, &workspace.absent) {
                 uncertain = false;
                 detail = format!("`{gone}` is gone from where it was last seen (its place was in clear view)");
+            } else if uncertain
+                && !doubtful
+                && m.missing.is_none()
+                && let Some(why) = far_from_its_place(p, &scene, &faded)
+            {
+                uncertain = false;
+                detail = why;
             }
             let evaluated = m.phi.and_then(|phi| compare(p, phi, sigma).map(|c| (phi, c)));
             let (holds, margin, threshold) = match evaluated {

@@ -301,3 +301,33 @@ fn an_entity_gone_from_where_it_was_seen_fails_its_placement_for_certain() {
     let v = evaluate(&mut History::new(), &st, &gone, None).expect("evaluates");
     assert!(v.predicates[0].uncertain, "{:?}", v.predicates[0]);
 }
+
+#[test]
+fn a_stale_object_last_seen_far_from_its_container_is_not_in_it_for_certain() {
+    let inside = [("object", "bottle_1"), ("container", "tray_1")];
+    let st = subtask(vec![], vec![is(K::Inside, &inside, 3)], 30.0);
+    let tray = object("tray_1", [0.3, -0.6, 0.75], [0.6, -0.4, 0.8]);
+    let bottle = |x: f64, sigma: f64| {
+        let mut b = object("bottle_1", [x - 0.03, -0.53, 0.0], [x + 0.03, -0.47, 0.22]);
+        b.stale_for = 60;
+        b.confidence = 0.0;
+        b.visible = false;
+        b.position_sigma = sigma;
+        b
+    };
+    // on the floor 3.3 m from the tray, σ 0.6 m: 3σ + 0.1 = 1.9 m < 3.3 m
+    let v =
+        evaluate(&mut History::new(), &st, &ws(0.0, vec![tray.clone(), bottle(3.9, 0.6)]), None).expect("evaluates");
+    let p = &v.predicates[0];
+    assert!(!p.holds && !p.uncertain, "{p:?}");
+    assert!(p.detail.contains("`bottle_1` was last seen") && p.detail.contains("from `tray_1`"), "{}", p.detail);
+    // the same σ and 1 m off: a stale estimate could be that wrong
+    let v =
+        evaluate(&mut History::new(), &st, &ws(0.0, vec![tray.clone(), bottle(1.6, 0.6)]), None).expect("evaluates");
+    assert!(v.predicates[0].uncertain, "{:?}", v.predicates[0]);
+    // a faded container decides nothing
+    let mut faded_tray = tray;
+    faded_tray.stale_for = 60;
+    let v = evaluate(&mut History::new(), &st, &ws(0.0, vec![faded_tray, bottle(3.9, 0.6)]), None).expect("evaluates");
+    assert!(v.predicates[0].uncertain, "{:?}", v.predicates[0]);
+}
