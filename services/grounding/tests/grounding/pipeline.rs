@@ -284,3 +284,35 @@ async fn effector_relations_and_reset() -> Result<(), Box<dyn std::error::Error>
     let _ = id;
     Ok(())
 }
+
+/// A bottle's track after frames 5.. of 45, with `after` (what stands
+/// there from frame 5 on) instead of the first frames' scene.
+async fn bottle_after(after: Vec<Object>) -> Result<pb::GroundResponse, Box<dyn std::error::Error>> {
+    let g = grounder(SimNoise::off());
+    let q = || vec![query("bottle_1", "bottle", pb::EntityRole::Target, vec![])];
+    let mut last = None;
+    for f in 0..45i64 {
+        let scene = if f < 5 { scene_with_two_cups() } else { after.clone() };
+        last = Some(g.ground(&request(&scene, (f + 1) * TICK, q(), Noise::NONE)).await?);
+    }
+    Ok(last.ok_or("no frames")?)
+}
+
+#[tokio::test]
+async fn a_bottle_gone_from_its_place_is_absent_and_a_hidden_one_is_not() -> Result<(), Box<dyn std::error::Error>> {
+    // gone: the table behind where it stood is in clear view
+    let gone: Vec<Object> = scene_with_two_cups().into_iter().filter(|o| o.category != "bottle").collect();
+    let resp = bottle_after(gone).await?;
+    let ws = resp.workspace.ok_or("no workspace")?;
+    assert_eq!(ws.absent, vec!["bottle_1".to_owned()], "{:?}", ws.objects);
+    assert!(ws.objects.iter().all(|o| o.r#ref != "bottle_1"), "not also an object");
+    // hidden: a box stands between the camera and the bottle
+    let mut hidden = scene_with_two_cups();
+    hidden.push(Object::boxed(9, "box", &["box"], [90, 60, 30], [0.8, -0.04, 0.9], [0.02, 0.12, 0.2]));
+    let resp = bottle_after(hidden).await?;
+    let ws = resp.workspace.as_ref().ok_or("no workspace")?;
+    assert!(ws.absent.is_empty(), "{:?}", ws.absent);
+    let o = object(&resp, "bottle_1");
+    assert!(!o.visible && o.stale_for >= 40, "{o:?}");
+    Ok(())
+}
