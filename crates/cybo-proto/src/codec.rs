@@ -11,7 +11,7 @@
 use prost::Message;
 use std::marker::PhantomData;
 use tonic::Status;
-use tonic::codec::{BufferSettings, Codec as TonicCodec, EncodeBuf};
+use tonic::codec::{Codec as TonicCodec, EncodeBuf};
 
 /// The codec the generated code uses (`codec_path` in `build.rs`).
 #[derive(Debug, Clone, Copy)]
@@ -57,9 +57,5 @@ impl<T: Message> tonic::codec::Encoder for Encoder<T> {
     fn encode(&mut self, item: T, buf: &mut EncodeBuf<'_>) -> Result<(), Status> {
         buf.reserve(item.encoded_len());
         item.encode(buf).map_err(|e| Status::internal(format!("cannot encode the message: {e}")))
-    }
-
-    fn buffer_settings(&self) -> BufferSettings {
-        BufferSettings::default()
     }
 }

@@ -208,9 +208,8 @@ impl Execution {
             session.subtask.clone().ok_or_else(|| ExecutionServiceError::NoSession(req.session_id.clone()))?;
         match &session.job {
             Some(Job::Search { r#ref, phrase }) => {
-                let found = ws.objects.iter().any(|o| {
-                    o.visible && o.confidence > 0.5 && ((!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase)
-                });
+                let sought = |o: &pb::ObjectState| (!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase;
+                let found = ws.objects.iter().any(|o| o.visible && o.confidence > 0.5 && sought(o));
                 let done_by_supervisor =
                     req.verdict.as_ref().is_some_and(|v| v.status == pb::SubtaskStatus::Done as i32);
                 let complete = found || done_by_supervisor;
@@ -218,8 +217,10 @@ impl Execution {
                 let last_seen = ws
                     .objects
                     .iter()
-                    .filter(|o| (!r#ref.is_empty() && &o.r#ref == r#ref) || &o.phrase == phrase)
-                    .find_map(|o| vec3("workspace.objects.centroid", o.centroid.as_ref()).ok())
+                    .enumerate()
+                    .find(|(_, o)| o.centroid.is_some() && sought(o))
+                    .map(|(i, o)| vec3(&format!("workspace.objects[{i}].centroid"), o.centroid.as_ref()))
+                    .transpose()?
                     .map(nalgebra::Vector3::from);
                 let look = search_step(&state, last_seen.as_ref(), complete);
                 let command = pb::BodyCommand {

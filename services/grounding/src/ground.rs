@@ -445,13 +445,19 @@ impl Grounder {
             } else {
                 Vec::new()
             };
-            // the boxes of the other tracked objects (not furniture)
-            let others: Vec<Aabb> = session
-                .tracks
-                .iter()
-                .filter(|(k, t)| **k != keys[i].0 && !t.fixed)
-                .map(|(_, t)| t.world_box())
-                .collect();
+            // the boxes of the other tracked objects that do not answer this
+            // phrase (not furniture; not this object under its survey name),
+            // for the weak detections below
+            let others: Vec<Aabb> = if cands.iter().any(|c| c.lifted.score < WEAK_DETECTION_SCORE) {
+                session
+                    .tracks
+                    .iter()
+                    .filter(|(k, t)| **k != keys[i].0 && !t.fixed && !answers_phrase(session, k, &spec.phrase))
+                    .map(|(_, t)| t.world_box())
+                    .collect()
+            } else {
+                Vec::new()
+            };
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in cands.iter().enumerate() {
                 if spec.only.is_some_and(|only| only != k) {
@@ -964,13 +970,6 @@ fn project(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> Option<(u32, u32,
         .then_some((u as u32, v as u32, c.z))
 }
 
-/// Whether the camera of `frame` looks at `p` (world): in front of it within
-/// `max_depth` m, projecting inside the image.
-#[cfg(test)]
-fn in_view(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> bool {
-    project(frame, p, max_depth).is_some()
-}
-
 /// Half-width of the depth window sampled around a track's projection, px.
 const CLEAR_VIEW_WINDOW_PX: u32 = 2;
 /// Fewest valid depth readings in that window to tell anything.
@@ -989,20 +988,22 @@ const CLEAR_VIEW_SLACK_M: f64 = 0.03;
 fn in_clear_view(frame: &Frame, t: &Track, max_depth: f64) -> bool {
     let Some((u, v, z)) = project(frame, &t.x, max_depth) else { return false };
     let r = CLEAR_VIEW_WINDOW_PX;
-    let mut readings: Vec<u16> = Vec::with_capacity(((2 * r + 1) * (2 * r + 1)) as usize);
+    const N: usize = ((2 * CLEAR_VIEW_WINDOW_PX + 1) * (2 * CLEAR_VIEW_WINDOW_PX + 1)) as usize;
+    let (mut window, mut n) = ([0u16; N], 0usize);
     for y in v.saturating_sub(r)..=(v + r).min(frame.depth.height.saturating_sub(1)) {
         for x in u.saturating_sub(r)..=(u + r).min(frame.depth.width.saturating_sub(1)) {
             let d = frame.depth.get(x, y);
             if d > 0 {
-                readings.push(d);
+                window[n] = d;
+                n += 1;
             }
         }
     }
-    if readings.len() < CLEAR_VIEW_MIN_READINGS {
+    if n < CLEAR_VIEW_MIN_READINGS {
         return false;
     }
-    let mid = readings.len() / 2;
-    let (_, median, _) = readings.select_nth_unstable(mid);
+    let readings = &mut window[..n];
+    let (_, median, _) = readings.select_nth_unstable(n / 2);
     let near_side = z - t.half_extents.x.min(t.half_extents.y);
     f64::from(*median) * 1e-3 >= near_side - CLEAR_VIEW_SLACK_M
 }
@@ -1251,10 +1252,10 @@ mod tests {
             instance_ids: None,
             labels: vec![],
         };
-        assert!(in_view(&frame, &Vector3::new(1.0, 0.0, 1.0), 6.0), "ahead");
-        assert!(!in_view(&frame, &Vector3::new(-1.0, 0.0, 1.0), 6.0), "behind");
-        assert!(!in_view(&frame, &Vector3::new(1.0, 2.0, 1.0), 6.0), "far to the left, outside ±28°");
-        assert!(!in_view(&frame, &Vector3::new(7.0, 0.0, 1.0), 6.0), "beyond the depth range");
+        assert!(project(&frame, &Vector3::new(1.0, 0.0, 1.0), 6.0).is_some(), "ahead");
+        assert!(project(&frame, &Vector3::new(-1.0, 0.0, 1.0), 6.0).is_none(), "behind");
+        assert!(project(&frame, &Vector3::new(1.0, 2.0, 1.0), 6.0).is_none(), "far to the left, outside ±28°");
+        assert!(project(&frame, &Vector3::new(7.0, 0.0, 1.0), 6.0).is_none(), "beyond the depth range");
 
         // a bottle's track 1 m ahead (optical z 1.0), 3.3 cm in radius
         let m = crate::track::tests::measurement([1.0, 0.0, 1.0], [0.033, 0.033, 0.11], false);
