@@ -12,7 +12,9 @@ CycloneDDS config; it refuses any other interface) and:
 - publishes `rt/dex3/{left,right}/state` (`HandState_`) at 50 Hz;
 - subscribes `rt/lowcmd` and `rt/arm_sdk` (hg `LowCmd_`) and checks the crc
   of every command with the SDK's `CRC` (failures are counted), and records
-  each command (arrival time, mode_machine, per-joint mode/q/dq/tau/kp/kd);
+  each command (arrival time `t`, the writer's DDS source timestamp `sent`,
+  mode_machine, per-joint mode/q/dq/tau/kp/kd), all checked after the run
+  so the listener keeps up with 500 Hz;
 - subscribes `rt/dex3/{left,right}/cmd` (`HandCmd_`);
 - serves `sport` (the G1 walking client's service) and `motion_switcher`
   with the SDK's own RPC server and records every request.
@@ -22,8 +24,8 @@ exist; then runs until a line `stop` arrives on stdin, stdin closes, or
 `--max-seconds` pass; then prints one JSON line with the report and exits 0.
 A line `lowstate-off` on stdin stops publishing `rt/lowstate` (the time is
 reported as `lowstate_off_at`), to test the bridge's lost-state behaviour.
-`--light` records only each command's arrival time and crc verdict (for
-the jitter benchmark). Times are wall-clock seconds (`time.time()`), so a
+`--light` records only each command's times and crc verdict (for the
+jitter benchmark). Times are wall-clock seconds (`time.time()`), so a
 process on the same machine can compare them with its own clock.
 
 Usage: python3 tests/peers/fake_g1.py --domain 37 [--mode-machine 5]
@@ -91,38 +93,53 @@ def main() -> int:
     }
     lowstate_off = threading.Event()
 
-    def record_lowcmd(section: str, msg) -> None:
+    # The listener runs on CycloneDDS's receive thread: while it works, the
+    # next samples wait in the socket buffer. Checking the crc and copying
+    # 35 motors in Python for each of 500 samples a second, next to the 500
+    # Hz state publisher, took more than the 2 ms between samples on a busy
+    # 2-core machine, and arrivals lagged the bridge by 300 ms and more.
+    # So the listener only keeps the sample with its two times (arrival, and
+    # the writer's DDS source timestamp: when the bridge wrote it), and all
+    # checks run in `summarize` after the run.
+    pending = {"lowcmd": [], "arm_sdk": []}
+
+    def keep_lowcmd(section: str, msg) -> None:
         now = time.time()
-        ok = crc.Crc(msg) == msg.crc
-        m = msg.motor_cmd
-        if args.light:
-            rec = {"t": now, "crc_ok": ok}
-        else:
-            rec = {
-            "t": now,
-                "mode_machine": msg.mode_machine,
-                "mode_pr": msg.mode_pr,
-                "mode": [m[i].mode for i in range(35)],
-                "q": [round(m[i].q, 6) for i in range(35)],
-                "dq": [round(m[i].dq, 6) for i in range(NUM_JOINTS)],
-                "tau": [round(m[i].tau, 6) for i in range(NUM_JOINTS)],
-                "kp": [round(m[i].kp, 6) for i in range(NUM_JOINTS)],
-                "kd": [round(m[i].kd, 6) for i in range(NUM_JOINTS)],
-                "crc_ok": ok,
-            }
+        info = getattr(msg, "sample_info", None)
+        src_ns = getattr(info, "source_timestamp", 0) if info is not None else 0
+        sent = src_ns / 1e9 if src_ns and src_ns > 0 else None
         with lock:
-            s = report[section]
+            pending[section].append((now, sent, msg))
+
+    def summarize(section: str) -> None:
+        s = report[section]
+        for now, sent, msg in pending[section]:
+            ok = crc.Crc(msg) == msg.crc
+            m = msg.motor_cmd
+            rec = {"t": now, "sent": sent, "crc_ok": ok}
+            if not args.light:
+                rec.update({
+                    "mode_machine": msg.mode_machine,
+                    "mode_pr": msg.mode_pr,
+                    "mode": [m[i].mode for i in range(35)],
+                    "q": [round(m[i].q, 6) for i in range(35)],
+                    "dq": [round(m[i].dq, 6) for i in range(NUM_JOINTS)],
+                    "tau": [round(m[i].tau, 6) for i in range(NUM_JOINTS)],
+                    "kp": [round(m[i].kp, 6) for i in range(NUM_JOINTS)],
+                    "kd": [round(m[i].kd, 6) for i in range(NUM_JOINTS)],
+                })
             s["received"] += 1
             if not ok:
                 s["crc_failures"] += 1
             if section == "lowcmd" and msg.mode_machine != args.mode_machine:
                 s["mode_machine_mismatches"] += 1
             s["records"].append(rec)
+        pending[section].clear()
 
     lowcmd_sub = ChannelSubscriber("rt/lowcmd", LowCmd_)
-    lowcmd_sub.Init(lambda msg: record_lowcmd("lowcmd", msg), 0)
+    lowcmd_sub.Init(lambda msg: keep_lowcmd("lowcmd", msg), 0)
     arm_sub = ChannelSubscriber("rt/arm_sdk", LowCmd_)
-    arm_sub.Init(lambda msg: record_lowcmd("arm_sdk", msg), 0)
+    arm_sub.Init(lambda msg: keep_lowcmd("arm_sdk", msg), 0)
 
     def hand_handler(side):
         def handle(msg):
@@ -268,6 +285,8 @@ def main() -> int:
     for t in threads:
         t.join(timeout=1.0)
     with lock:
+        summarize("lowcmd")
+        summarize("arm_sdk")
         out = json.dumps(report)
     sys.stdout.write(out + "\n")
     sys.stdout.flush()

@@ -15,7 +15,8 @@ use rustdds::no_key::{DataReader, DataWriter};
 use rustdds::policy::{History, Reliability};
 use rustdds::serialization::{CDRDeserializerAdapter, CDRSerializerAdapter};
 use rustdds::{
-    DomainParticipant, DomainParticipantBuilder, Publisher, QosPolicies, QosPolicyBuilder, Subscriber, TopicKind,
+    DomainParticipant, DomainParticipantBuilder, Publisher, QosPolicies, QosPolicyBuilder, Subscriber, Timestamp,
+    TopicKind,
 };
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -224,9 +225,14 @@ impl BodyLink {
     }
 }
 
-/// Writes `sample` on `writer`, naming `topic` in the error.
+/// Writes `sample` on `writer`, naming `topic` in the error. The sample
+/// carries its DDS source timestamp (INFO_TS, wall clock), as CycloneDDS
+/// writers on the robot's side stamp theirs; without it the reader sees 0
+/// and cannot tell when a command was written from when it arrived.
 pub fn write<D: Serialize>(writer: &Writer<D>, topic: &str, sample: D) -> Result<(), DdsError> {
-    writer.write(sample, None).map_err(|e| DdsError::Write { topic: topic.to_owned(), message: e.to_string() })
+    writer
+        .write(sample, Some(Timestamp::now()))
+        .map_err(|e| DdsError::Write { topic: topic.to_owned(), message: e.to_string() })
 }
 
 static NEXT_ID: AtomicI64 = AtomicI64::new(1);

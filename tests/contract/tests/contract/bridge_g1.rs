@@ -232,8 +232,19 @@ fn slack_ms() -> f64 {
     1000.0
 }
 
-fn records(report: &Value, section: &str) -> Vec<Value> {
-    report[section]["records"].as_array().cloned().unwrap_or_default()
+/// A section's command records, each with the time the bridge wrote it
+/// (`sent`); prints how far the fake's arrivals lagged behind.
+fn records(report: &Value, section: &str) -> anyhow::Result<Vec<Value>> {
+    let recs = report[section]["records"].as_array().cloned().unwrap_or_default();
+    if let Some(i) = recs.iter().position(|r| !sent(r).is_finite()) {
+        bail!("{section} record {i} has no DDS source timestamp: {}", recs[i]);
+    }
+    let mut lag: Vec<f64> = recs.iter().map(|r| (f(&r["t"]) - sent(r)) * 1000.0).collect();
+    lag.sort_by(f64::total_cmp);
+    if let (Some(mid), Some(max)) = (lag.get(lag.len() / 2), lag.last()) {
+        eprintln!("{section}: {} records, arrival after the write: median {mid:.2} ms, max {max:.2} ms", lag.len());
+    }
+    Ok(recs)
 }
 
 fn f(v: &Value) -> f64 {
@@ -250,9 +261,16 @@ fn tracking(r: &Value) -> bool {
     r["kp"].as_array().is_some_and(|kp| kp.iter().any(|k| f(k) > 0.0))
 }
 
-/// The first record at or after `t` that damps, and its delay after `t`, ms.
+/// When the bridge wrote a command: the DDS source timestamp the fake
+/// recorded (`sent`). The arrival time `t` would time the fake's listener
+/// too, which lagged by more than 300 ms on a busy 2-core machine.
+fn sent(r: &Value) -> f64 {
+    f(&r["sent"])
+}
+
+/// The first record written at or after `t` that damps, and its delay after `t`, ms.
 fn first_damping_after(recs: &[Value], t: f64) -> Option<f64> {
-    recs.iter().filter(|r| f(&r["t"]) >= t).find(|r| damping(r)).map(|r| (f(&r["t"]) - t) * 1000.0)
+    recs.iter().filter(|r| sent(r) >= t).find(|r| damping(r)).map(|r| (sent(r) - t) * 1000.0)
 }
 
 #[tokio::test]
@@ -356,12 +374,12 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     assert!(received > 500, "rt/lowcmd arrived: {received}");
     assert_eq!(low["crc_failures"].as_u64(), Some(0), "every crc valid");
     assert_eq!(low["mode_machine_mismatches"].as_u64(), Some(0), "mode_machine echoed");
-    let recs = records(&report, "lowcmd");
+    let recs = records(&report, "lowcmd")?;
 
     // motion_switcher released the built-in controller before any rt/lowcmd.
     let rpc = report["rpc"].as_array().cloned().unwrap_or_default();
     let release = rpc.iter().find(|r| r["service"] == "motion_switcher" && r["api_id"] == 1003);
-    let first_cmd = recs.first().map(|r| f(&r["t"])).unwrap_or(f64::NAN);
+    let first_cmd = recs.first().map(sent).unwrap_or(f64::NAN);
     let release_t = release.map(|r| f(&r["t"])).context("no ReleaseMode call")?;
     assert!(release_t < first_cmd, "ReleaseMode ({release_t}) before the first rt/lowcmd ({first_cmd})");
     assert!(rpc.iter().any(|r| r["service"] == "motion_switcher" && r["api_id"] == 1001), "CheckMode called");
@@ -371,7 +389,7 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     // Unitree's gains in the protocol order (knees kp 100).
     let late = recs
         .iter()
-        .rfind(|r| f(&r["t"]) > t_tracking && f(&r["t"]) < last_send && tracking(r))
+        .rfind(|r| sent(r) > t_tracking && sent(r) < last_send && tracking(r))
         .context("no tracking command")?;
     for i in 0..29 {
         let q = f(&late["q"][i]);
@@ -401,13 +419,13 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     eprintln!("e-stop: damping {es_answer:.1} ms after EStop answered ({es:.1} ms after it was sent)");
     assert!(es_answer <= slack_ms(), "e-stop damped {es_answer:.1} ms after it answered");
     let during: Vec<&Value> =
-        recs.iter().filter(|r| f(&r["t"]) > t_estop + es / 1000.0 + 0.005 && f(&r["t"]) < t_estop_end).collect();
+        recs.iter().filter(|r| sent(r) > t_estop + es / 1000.0 + 0.005 && sent(r) < t_estop_end).collect();
     assert!(!during.is_empty() && during.iter().all(|r| damping(r)), "damping while e-stopped");
 
     // Lost state: no command more than 100 ms (+ slack) after the peer stopped rt/lowstate.
     let off = f(&report["lowstate_off_at"]);
     let cutoff = off + (100.0 + slack_ms()) / 1000.0;
-    let after_off: Vec<f64> = recs.iter().map(|r| f(&r["t"])).filter(|t| *t > cutoff).collect();
+    let after_off: Vec<f64> = recs.iter().map(sent).filter(|t| *t > cutoff).collect();
     assert!(after_off.is_empty(), "{} commands after rt/lowstate stopped", after_off.len());
 
     // Hands: the left hand got commands at 50 Hz.
@@ -474,8 +492,8 @@ async fn g1_loco_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     let arm = &report["arm_sdk"];
     assert!(arm["received"].as_u64().unwrap_or(0) > 200, "{}", arm["received"]);
     assert_eq!(arm["crc_failures"].as_u64(), Some(0));
-    let recs = records(&report, "arm_sdk");
-    let late = recs.iter().rfind(|r| f(&r["t"]) > t0 + 0.8 && f(&r["t"]) < t_estop).context("no arm_sdk")?;
+    let recs = records(&report, "arm_sdk")?;
+    let late = recs.iter().rfind(|r| sent(r) > t0 + 0.8 && sent(r) < t_estop).context("no arm_sdk")?;
     assert!((0..12).all(|i| late["mode"][i].as_u64() == Some(0)), "legs left to Unitree's walking");
     assert!((f(&late["q"][18]) - 0.3).abs() < 2e-3, "left elbow target: {}", late["q"][18]);
     assert!(f(&late["q"][29]) > 0.5, "blend weight rising: {}", late["q"][29]);
