@@ -165,6 +165,7 @@ struct Flat {
     id: u16,
 }
 
+#[inline(always)]
 fn splitmix(mut x: u64) -> u64 {
     x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -317,7 +318,53 @@ impl Renderer {
     }
 
     /// Render into `out` (resized as needed). `frame_key` seeds this frame's noise.
+    /// Renders one frame into `out`. On x86-64 CPUs with AVX2 the passes
+    /// run in a copy compiled for AVX2 (their loops vectorise 8 lanes
+    /// wide instead of SSE2's 4); the results are the same bits, since
+    /// the code is the same and no floating-point operation is fused or
+    /// reordered (`frames_match_reference_renderer` checks it on the CPU it runs on).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn render(
+        &mut self,
+        cam_rot: &Matrix3<f64>,
+        cam_pos: &Vector3<f64>,
+        world: &[WorldPrim],
+        noise: &NoiseParams,
+        frame_key: u64,
+        out: &mut Frame,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: `render_avx2` only needs AVX2, which the CPU was
+            // just found to have.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.render_avx2(cam_rot, cam_pos, world, noise, frame_key, out)
+            };
+            return;
+        }
+        self.render_passes(cam_rot, cam_pos, world, noise, frame_key, out);
+    }
+
+    /// [`Self::render_passes`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn render_avx2(
+        &mut self,
+        cam_rot: &Matrix3<f64>,
+        cam_pos: &Vector3<f64>,
+        world: &[WorldPrim],
+        noise: &NoiseParams,
+        frame_key: u64,
+        out: &mut Frame,
+    ) {
+        self.render_passes(cam_rot, cam_pos, world, noise, frame_key, out);
+    }
+
+    /// The passes, inlined (with everything they call in their loops) into
+    /// each copy of [`Self::render`].
+    #[inline(always)]
+    fn render_passes(
         &mut self,
         cam_rot: &Matrix3<f64>,
         cam_pos: &Vector3<f64>,
@@ -339,6 +386,7 @@ impl Renderer {
     }
 
     /// The nearest primitive per pixel: `zbuf` and `tag`.
+    #[inline(always)]
     fn zbuffer_pass(&mut self) {
         let (w, h) = (self.intr.width as usize, self.intr.height as usize);
         // A first primitive over the whole screen (the room) writes the
@@ -359,6 +407,7 @@ impl Renderer {
 
     /// One monomorphic, branch-free loop per shape; the per-primitive
     /// constants of the hit tests are computed here, once.
+    #[inline(always)]
     fn raster_prim<const FIRST: bool>(&mut self, pi: usize) {
         let p = self.prims[pi];
         let o = p.o;
@@ -435,6 +484,7 @@ impl Renderer {
 
     /// Colour and id per pixel from the winners: flat faces from the table,
     /// curved surfaces shaded per pixel.
+    #[inline(always)]
     fn shading_pass(&self, out: &mut Frame) {
         let w = self.intr.width as usize;
         if w == 0 {
@@ -473,6 +523,7 @@ impl Renderer {
     /// (24..48, where it lands: 48..64) and the Gaussian sample (12..24).
     /// Per row the draws are made first (eight at a time, which vectorises),
     /// then a branch-free float loop (which vectorises too) applies them.
+    #[inline(always)]
     fn depth_pass(&mut self, noise: &NoiseParams, frame_key: u64, out: &mut Frame) {
         let (w, h) = (self.intr.width as usize, self.intr.height as usize);
         if w == 0 {
@@ -1293,7 +1344,8 @@ mod tests {
                 let base_noise = sim.noise();
                 let mut new = Renderer::new(intr, seed ^ 0x005E_ED0F_D0E5, 2);
                 let mut old = RefRenderer::new(intr, seed ^ 0x005E_ED0F_D0E5, 2);
-                let (mut fa, mut fb) = (Frame::default(), Frame::default());
+                let mut portable = Renderer::new(intr, seed ^ 0x005E_ED0F_D0E5, 2);
+                let (mut fa, mut fb, mut fc) = (Frame::default(), Frame::default(), Frame::default());
                 let scene = scene_prims(&sim);
                 let [rx, ry] = sim.layout().spec.room.size;
                 let rh = sim.layout().spec.room.height;
@@ -1363,6 +1415,10 @@ mod tests {
                     new.render(&rot, &pos, &world, &noise, key, &mut fa);
                     old.render(&rot, &pos, &world, &noise, key, &mut fb);
                     assert_same(&fa, &fb, &format!("{name} seed {seed} pose {k}"));
+                    // The portable copy too (`render` runs the AVX2 one
+                    // where the CPU has it).
+                    portable.render_passes(&rot, &pos, &world, &noise, key, &mut fc);
+                    assert_same(&fc, &fb, &format!("{name} seed {seed} pose {k}, portable"));
                     frames += 1;
                 }
             }
