@@ -5,18 +5,42 @@
 //! says why).
 
 use anyhow::Context;
-use cybo_agent::episode::EpisodeOptions;
+use cybo_agent::episode::{EpisodeOptions, EpisodeReport};
 use cybo_cli::run as r;
 
-async fn reaches_ground_truth_success(scene: &str, instruction: &str, seed: u64) -> anyhow::Result<()> {
+/// Runs `instruction` on `scene` (a built-in name or a scene file's text).
+async fn run_episode(scene: &str, name: &str, instruction: &str, seed: u64) -> anyhow::Result<EpisodeReport> {
     let up = cybo_cli::up::start(&r::ephemeral(cybo_runtime::Config::default())).await?;
     let endpoints = r::endpoints(|s| up.addr(s)).context("a service did not start")?;
     let opts = EpisodeOptions { scene: Some(scene.to_owned()), seed, ..Default::default() };
-    let task_id = format!("e2e-{scene}-{seed}");
+    let task_id = format!("e2e-{name}-{seed}");
     let report = r::run_task(&endpoints, &task_id, instruction, &opts, &r::Printer { quiet: true }).await;
     up.shutdown().await?;
-    let report = report?;
+    Ok(report?)
+}
+
+async fn reaches_ground_truth_success(scene: &str, instruction: &str, seed: u64) -> anyhow::Result<()> {
+    let report = run_episode(scene, scene, instruction, seed).await?;
     anyhow::ensure!(report.success(), "{scene} seed {seed}:\n{}", r::outcome_text(&report, 0.0));
+    Ok(())
+}
+
+/// A bottle on the floor: the G1 walks to it, finds it out of reach from
+/// where it stands, and the task ends failed within a minute of
+/// observation time, saying why (the planner has no recovery for an
+/// object below the arm's reach), instead of retrying closer approaches
+/// until its 600 s run out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bottle_on_the_floor_fails_fast_saying_it_is_out_of_reach() -> anyhow::Result<()> {
+    let scene = include_str!("scenes/floor-bottle.toml");
+    let report = run_episode(scene, "floor-bottle", "Fetch the bottle", 1).await?;
+    let text = r::outcome_text(&report, 0.0);
+    anyhow::ensure!(!report.success(), "the floor is out of reach:\n{text}");
+    anyhow::ensure!(
+        report.outcome.contains("no recovery") && report.outcome.contains("below the shoulder"),
+        "the outcome says why:\n{text}"
+    );
+    anyhow::ensure!(report.task_sec < 60.0, "failed after {:.1} s of observation time:\n{text}", report.task_sec);
     Ok(())
 }
 

@@ -187,6 +187,11 @@ pub struct EpisodeOptions {
     /// many ticks (a pick is done at 5 cm; its lift goes on to carrying
     /// height, which clears what stands beside it).
     pub settle_ticks: u32,
+    /// A LOCOMOTION subtask whose walk is complete (the body stands at its
+    /// stance) but whose success conditions still fail, certain, for this
+    /// many ticks fails then instead of at its timeout: standing still
+    /// changes nothing but the noise, and the retry or replan can.
+    pub arrival_ticks: u32,
     /// Before declaring the task done, re-check the lasting success
     /// conditions of its MANIPULATION subtasks (INSIDE, SUPPORTED_BY,
     /// UPRIGHT, CLEARED) in one PERCEPTION subtask per container or support
@@ -229,6 +234,7 @@ impl Default for EpisodeOptions {
             survey_yaws: vec![0.6, -0.6],
             acquire_ticks: 20,
             settle_ticks: 20,
+            arrival_ticks: 20,
             goal_recheck: true,
             max_reopens: 2,
             resume: None,
@@ -708,6 +714,7 @@ impl Episode<'_> {
         let mut last_phase = String::new();
         let mut primitive_done = false;
         let mut settling = 0u32;
+        let mut arrived_unmet = 0u32;
         loop {
             if self.cancel.cancelled() {
                 return Ok(SubtaskEnd::Cancelled);
@@ -765,6 +772,24 @@ impl Episode<'_> {
                         return Ok(SubtaskEnd::Failed(Box::new(fb)));
                     }
                     _ => {}
+                }
+                let unmet = v.predicates.iter().any(|p| !p.satisfied);
+                if !unmet {
+                    arrived_unmet = 0;
+                } else if st.kind == SubtaskType::Locomotion && primitive_done && !v.uncertain {
+                    arrived_unmet += 1;
+                    if arrived_unmet >= self.opts.arrival_ticks {
+                        let mut failed = v.clone();
+                        failed.status = pb::SubtaskStatus::Failed as i32;
+                        failed.reason = format!(
+                            "arrived, but {} still fails after {arrived_unmet} ticks standing",
+                            last_failing.join(", ")
+                        );
+                        self.emit(pb::TaskEventKind::Verdict, verdict_line(st, &failed), |e| {
+                            e.verdict = Some(failed.clone())
+                        });
+                        return Ok(SubtaskEnd::Failed(Box::new(feedback_from(&wire, &failed))));
+                    }
                 }
                 // Uncertain: pause briefly for a better look (re-observe),
                 // then go on with the tracked estimates (the supervisor will
@@ -1103,7 +1128,28 @@ impl Episode<'_> {
                                 );
                                 return Ok(());
                             }
-                            *plan = self.replan(plan, *fb).await?;
+                            match self.replan(plan, *fb).await {
+                                Ok(p) => *plan = p,
+                                // The planner found no recovery (the subtask
+                                // cannot succeed as the world is): the task
+                                // ends failed, saying why, instead of erroring.
+                                Err(EpisodeError::Upstream {
+                                    service: "planner",
+                                    code: tonic::Code::FailedPrecondition,
+                                    message,
+                                    ..
+                                }) => {
+                                    self.emit(
+                                        pb::TaskEventKind::Recovery,
+                                        format!("no recovery for subtask {}: {message}", st.subtask_id),
+                                        |_| {},
+                                    );
+                                    self.report.outcome =
+                                        format!("subtask {} failed with no recovery: {message}", st.subtask_id);
+                                    return Ok(());
+                                }
+                                Err(e) => return Err(e),
+                            }
                             continue 'plan;
                         }
                     }

@@ -250,7 +250,24 @@ pub fn measure(p: &Predicate, scene: &Scene<'_>, sigma: f64, cfg: &EvalConfig) -
                 .iter()
                 .map(|s| geom::point_aabb_distance(&shoulder(base, *s, cfg), &b))
                 .fold(f64::INFINITY, f64::min);
-            Measure::value(d).with("reach_distance", d, "m")
+            // The vertical part alone (> 0: the box is below the shoulder,
+            // < 0: above it): no stance shortens it (the body walks, it
+            // does not crouch), so the planner can tell "closer" from
+            // "never" (an object on the floor).
+            let gap = sides
+                .iter()
+                .map(|s| {
+                    let z = shoulder(base, *s, cfg).z;
+                    if z > b.max.z {
+                        z - b.max.z
+                    } else if z < b.min.z {
+                        z - b.min.z
+                    } else {
+                        0.0
+                    }
+                })
+                .fold(f64::INFINITY, |a: f64, g: f64| if g.abs() < a.abs() { g } else { a });
+            Measure::value(d).with("reach_distance", d, "m").with("reach_height_gap", gap, "m")
         }
         PredicateKey::Aligned => {
             let a = tri!(need(scene, p, "object"));

@@ -9,6 +9,7 @@
 //! | feedback | recovery |
 //! |---|---|
 //! | `HOLDING` fails in a PLACE, HANDOVER or carrying walk (object lost) | re-ground the object, approach, pick it again, then retry |
+//! | `REACHABLE` fails with the object farther above or below the shoulder than the arm reaches (`reach_height_gap` > threshold: on the floor) | none: an error, since no stance reaches it |
 //! | `REACHABLE` / `PERSON_NEAR` fails | reposition: a new approach 0.1 m closer (at least 0.25 m), then retry |
 //! | `VISIBLE` fails, or the record is uncertain | re-ground: a PERCEPTION subtask with the bare phrase (attributes and relations dropped), then retry |
 //! | PLACE failed (`INSIDE` / `SUPPORTED_BY` / `UPRIGHT`) | re-ground, re-pick, and place again; once the retry budget is spent, into an alternative container or onto an alternative support from the scene |
@@ -23,6 +24,28 @@ use cybo_proto::v1 as pb;
 use super::RulesError;
 use super::templates::{self, Hand, Obj, Place};
 use crate::scene::{Entity, Scene, usable_ref};
+
+/// Why a failing REACHABLE can never hold from any stance: the height
+/// between the shoulder and the object's box (the `reach_height_gap`
+/// diagnostic of the failing condition: > 0 below the shoulder, < 0
+/// above) alone exceeds the condition's threshold. The G1 walks; it does not crouch, so an object on the floor
+/// stays out of reach however close it stands.
+fn out_of_reach_standing(feedback: &pb::Feedback) -> Option<String> {
+    let diag = |name: String| feedback.diagnostics.iter().find(|d| d.name == name).map(|d| d.value);
+    feedback.failing.iter().find_map(|f| {
+        let p = f.predicate.as_ref()?;
+        if PredicateKey::parse(&p.key) != Some(PredicateKey::Reachable) {
+            return None;
+        }
+        let gap = diag(format!("{}.reach_height_gap", f.path))?;
+        let reach = diag(format!("{}.threshold", f.path))?;
+        let object = p.args.iter().find(|a| a.role == "object").map_or("the object", |a| a.r#ref.as_str());
+        (gap.abs() > reach).then(|| {
+            let (d, side) = if gap > 0.0 { (gap, "below") } else { (-gap, "above") };
+            format!("`{object}` is {d:.2} m {side} the shoulder, beyond the arm's {reach:.2} m reach from any stance")
+        })
+    })
+}
 
 /// A revised plan and what changed, in words.
 #[derive(Debug, Clone, PartialEq)]
@@ -72,6 +95,8 @@ pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &S
         r.reacquire(&obj, hand);
         r.retry(st, false);
         format!("{} was lost from the hand: re-ground it, approach, pick it again and retry subtask {id}", obj.r#ref)
+    } else if let Some(why) = out_of_reach_standing(feedback) {
+        return Err(err(format!("subtask {id} cannot succeed: {why}; no approach or retry changes that")));
     } else if (has(PredicateKey::Reachable) || has(PredicateKey::PersonNear)) && st.kind == SubtaskType::Locomotion {
         let mut again = st.clone();
         let d = st.locomotion.approach_distance.unwrap_or(templates::APPROACH_OBJECT_M);

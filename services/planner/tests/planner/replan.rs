@@ -197,3 +197,43 @@ fn a_sort_with_its_own_rules_sends_each_kind_where_it_says() -> anyhow::Result<(
     assert!(err.as_deref().is_some_and(|e| e.contains("needs a kind and a container")), "{err:?}");
     Ok(())
 }
+
+/// A REACHABLE that fails with the object farther below the shoulder than
+/// the arm reaches (on the floor) has no recovery: the replan is an error
+/// saying why, not another approach 0.1 m closer. Within reach vertically,
+/// the approach is retried closer as before.
+#[test]
+fn an_object_out_of_reach_below_the_shoulder_has_no_recovery() -> anyhow::Result<()> {
+    let FirstPlace(s, plan, place, _, completed) = sorting_first_place()?;
+    // The locomotion subtask before the first place's pick: its approach.
+    let approach = plan
+        .subtasks
+        .iter()
+        .take_while(|st| st.subtask_id != place)
+        .filter(|st| st.kind == SubtaskType::Locomotion)
+        .last()
+        .map(|st| st.subtask_id)
+        .ok_or_else(|| anyhow::anyhow!("no approach"))?;
+    let completed: Vec<u32> = completed.into_iter().filter(|id| *id < approach).collect();
+    let with_gap = |gap: f64| {
+        let mut fb = feedback(&plan, approach, pb::SubtaskStatus::Failed, &[PredicateKey::Reachable], 2);
+        if let Some(p) = fb.failing[0].predicate.as_mut() {
+            p.args = vec![pb::PredicateArg { role: "object".to_owned(), r#ref: "bottle_1".to_owned() }];
+        }
+        let d = |name: &str, value: f64| pb::Diagnostic { name: name.to_owned(), value, unit: "m".to_owned() };
+        fb.diagnostics = vec![
+            d("success_conditions[0].reach_distance", 0.95),
+            d("success_conditions[0].reach_height_gap", gap),
+            d("success_conditions[0].threshold", 0.55),
+        ];
+        rules::replan::replan(&plan, &fb, &completed, &s)
+    };
+    let err = with_gap(0.86).expect_err("no stance reaches the floor").to_string();
+    assert!(err.contains("`bottle_1` is 0.86 m below the shoulder") && err.contains("0.55 m reach"), "{err}");
+    let err = with_gap(-0.7).expect_err("nor a high shelf").to_string();
+    assert!(err.contains("0.70 m above the shoulder"), "{err}");
+    let r = with_gap(0.3)?;
+    assert!(r.rationale.contains("closer"), "{}", r.rationale);
+    assert_kept(&plan, &r.plan, &completed);
+    Ok(())
+}

@@ -331,3 +331,25 @@ fn a_stale_object_last_seen_far_from_its_container_is_not_in_it_for_certain() {
     let v = evaluate(&mut History::new(), &st, &ws(0.0, vec![faded_tray, bottle(3.9, 0.6)]), None).expect("evaluates");
     assert!(v.predicates[0].uncertain, "{:?}", v.predicates[0]);
 }
+
+/// REACHABLE reports the vertical part of the shoulder's distance to the
+/// box (`reach_height_gap`, > 0 below the shoulder, < 0 above): the part no
+/// stance shortens, which tells the planner an object on the floor from
+/// one a step away.
+#[test]
+fn reachable_reports_how_far_below_or_above_the_shoulder_the_box_is() {
+    let st = subtask(vec![], vec![is(K::Reachable, &[("object", "obj_1")], 1)], 30.0);
+    // The base frame at the origin puts the shoulders at z = 0.292.
+    let base = Some(robot(Some(base_at([0.0, 0.0, 0.0], Quat::IDENTITY)), vec![]));
+    let gap = |min: [f64; 3], max: [f64; 3]| {
+        let v = evaluate(&mut History::new(), &st, &ws(0.0, vec![object("obj_1", min, max)]), base.as_ref())
+            .expect("evaluates");
+        v.diagnostic("success_conditions[0].reach_height_gap").unwrap_or(f64::NAN)
+    };
+    // On the "floor" 0.9 m below: its top is 0.67 m under the shoulder.
+    assert!((gap([0.2, -0.1, -0.6], [0.3, 0.0, -0.378]) - 0.67).abs() < 1e-9);
+    // Above: its bottom 0.3 m over the shoulder.
+    assert!((gap([0.2, -0.1, 0.592], [0.3, 0.0, 0.7]) + 0.3).abs() < 1e-9);
+    // Spanning the shoulder's height: nothing to bridge vertically.
+    assert_eq!(gap([1.5, -0.1, 0.0], [1.6, 0.0, 0.5]), 0.0);
+}
