@@ -14,42 +14,8 @@ use cybo_runtime::Config;
 
 use crate::services::ServiceKind;
 
-/// Words that carry no meaning for picking a scene.
-const STOPWORDS: &[&str] = &[
-    "a", "an", "the", "me", "my", "i", "im", "i'm", "up", "help", "please", "to", "in", "on", "into", "and", "then",
-    "of", "it", "can", "you", "could", "would", "some", "for", "by", "am",
-];
-
-fn tokens(s: &str) -> Vec<String> {
-    s.split(|c: char| !c.is_alphanumeric() && c != '\'')
-        .map(|t| t.trim_matches('\'').to_lowercase())
-        .filter(|t| !t.is_empty() && !STOPWORDS.contains(&t.as_str()))
-        .map(|t| t.strip_suffix('s').filter(|s| s.len() > 3).map(str::to_owned).unwrap_or(t))
-        .collect()
-}
-
-/// Picks the built-in scene that fits an instruction best: the most
-/// content words shared with the scene's name and default instruction.
-/// `None` when no scene shares a word.
-pub fn pick_scene(instruction: &str, scenes: &[(String, String)]) -> Option<String> {
-    let want = tokens(instruction);
-    let mut best: Option<(usize, usize, &str)> = None;
-    for (name, default_instruction) in scenes {
-        let mut have = tokens(&name.replace('-', " "));
-        have.extend(tokens(default_instruction));
-        let score = want.iter().filter(|w| have.contains(w)).count();
-        // Ties go to the scene with fewer extra words (the closer fit).
-        let extra = have.len();
-        let better = match best {
-            None => score > 0,
-            Some((s, e, _)) => score > s || (score == s && extra < e),
-        };
-        if better && score > 0 {
-            best = Some((score, extra, name));
-        }
-    }
-    best.map(|(_, _, n)| n.to_owned())
-}
+/// The scene picker the agent uses for a task without `options.scene`.
+pub use cybo_agent::scene_pick::pick_scene;
 
 /// The built-in scenes with their default instructions.
 pub fn builtin_scenes() -> Vec<(String, String)> {
@@ -225,22 +191,6 @@ pub async fn run_task(
 mod tests {
     use super::*;
 
-    fn scenes() -> Vec<(String, String)> {
-        [
-            ("fetch-bottle", "Fetch the bottle from the table"),
-            ("deliver-basket", "Deliver the basket to the table"),
-            ("grasp-bottle", "Grasp the bottle"),
-            ("place-basket", "Place the basket on the table"),
-            ("place-coffee", "Place the coffee on the table"),
-            ("tidy-desk", "Help me tidy up the desk"),
-            ("tabletop-sorting", "Sort the objects into the containers by category"),
-            ("bring-me-a-drink", "I'm in a bad mood, bring me a drink"),
-        ]
-        .into_iter()
-        .map(|(a, b)| (a.to_owned(), b.to_owned()))
-        .collect()
-    }
-
     #[test]
     fn a_condition_mentions_its_argument_values_only() {
         let c = "INSIDE(container=tray_1|basket_1, object=cup_1)";
@@ -268,19 +218,9 @@ mod tests {
     }
 
     #[test]
-    fn picks_the_scene_that_fits() {
-        let s = scenes();
-        for (instruction, want) in [
-            ("Help me tidy up the desk", "tidy-desk"),
-            ("please tidy the desk", "tidy-desk"),
-            ("I'm thirsty, bring me a drink", "bring-me-a-drink"),
-            ("sort the objects by category", "tabletop-sorting"),
-            ("grasp the bottle", "grasp-bottle"),
-            ("place the coffee on the table", "place-coffee"),
-            ("deliver the basket to the table", "deliver-basket"),
-        ] {
-            assert_eq!(pick_scene(instruction, &s).as_deref(), Some(want), "{instruction}");
-        }
-        assert_eq!(pick_scene("juggle three flaming torches", &s), None);
+    fn the_agent_s_copy_of_the_builtin_scenes_is_the_simulator_s() {
+        let agent: Vec<(String, String)> =
+            cybo_agent::scene_pick::BUILTIN_SCENES.iter().map(|(n, i)| ((*n).to_owned(), (*i).to_owned())).collect();
+        assert_eq!(agent, builtin_scenes(), "update cybo_agent::scene_pick::BUILTIN_SCENES");
     }
 }

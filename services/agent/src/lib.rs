@@ -5,6 +5,8 @@
 //!
 //! - [`runner`]: one active task per robot; every event stored before it is
 //!   published; cancel, shutdown (INTERRUPTED) and resume;
+//! - [`scene_pick`]: the built-in simulation scene that fits an instruction
+//!   (a task without `options.scene` on the simulated body; `cybo run`);
 //! - [`task`]: the reducer that folds events into the task record;
 //! - [`record`]: the JSONL episode record per task, and its replay;
 //! - [`auth`]: bearer tokens with `read` and `command` scopes;
@@ -22,6 +24,7 @@ pub mod http;
 pub mod json;
 pub mod record;
 pub mod runner;
+pub mod scene_pick;
 pub mod store;
 pub mod task;
 
@@ -74,7 +77,7 @@ pub fn manager(config: &Config) -> Result<Arc<runner::Manager>, RunError> {
     let path = config.agent.store.clone();
     let store_err = |source| RunError::Store { path: path.clone(), source };
     let store = store::Store::open(&config.agent.store).map_err(store_err)?;
-    runner::Manager::new(&config.agent, store).map_err(store_err)
+    runner::Manager::new(&config.agent, config.bridge.backend, store).map_err(store_err)
 }
 
 /// The agent's gRPC routes over `manager` (health and reflection are added by the serve helper).

@@ -9,6 +9,11 @@
 //! (the store assigns `seq`), appends it to the episode record, and only
 //! then publishes it to watchers.
 //!
+//! A task submitted without `options.scene` to the simulated body (the
+//! config's `bridge.backend`) gets the built-in scene that fits its
+//! instruction ([`scene_pick`]), recorded in its stored options so that
+//! reads and a resume see the scene it ran on.
+//!
 //! Cancel sets the loop's cancel flag (checked every tick); the loop then
 //! holds the body and ends CANCELLED. A loop that does not return within
 //! [`CANCEL_GRACE`] (stuck in an RPC) is dropped and the runner itself
@@ -20,10 +25,11 @@
 use crate::episode::{self, Clients, Endpoints, EpisodeOptions};
 use crate::error::AgentError;
 use crate::record::Recorder;
+use crate::scene_pick::{self, SceneChoice};
 use crate::store::{ResumePoint, Store};
 use crate::task;
 use cybo_proto::v1 as pb;
-use cybo_runtime::config::AgentConfig;
+use cybo_runtime::config::{AgentConfig, BridgeBackend};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -116,6 +122,8 @@ pub struct Submit {
 pub struct Manager {
     store: Arc<Store>,
     config: AgentConfig,
+    /// The bridge's backend, from the config (`sim`: scenes are picked).
+    backend: BridgeBackend,
     endpoints: Endpoints,
     episodes_dir: Option<PathBuf>,
     active: Mutex<HashMap<String, Active>>,
@@ -132,9 +140,9 @@ enum End {
 }
 
 impl Manager {
-    /// A manager over `store`; marks tasks a previous run left queued or
-    /// running as INTERRUPTED.
-    pub fn new(config: &AgentConfig, store: Store) -> Result<Arc<Self>, AgentError> {
+    /// A manager over `store` for a bridge with `backend`; marks tasks a
+    /// previous run left queued or running as INTERRUPTED.
+    pub fn new(config: &AgentConfig, backend: BridgeBackend, store: Store) -> Result<Arc<Self>, AgentError> {
         let interrupted = store.mark_interrupted(INTERRUPTED_MESSAGE)?;
         if !interrupted.is_empty() {
             tracing::warn!(tasks = ?interrupted, "marked tasks of a previous run as interrupted");
@@ -151,6 +159,7 @@ impl Manager {
         Ok(Arc::new(Self {
             store: Arc::new(store),
             config: config.clone(),
+            backend,
             endpoints,
             episodes_dir,
             active: Mutex::new(HashMap::new()),
@@ -201,6 +210,8 @@ impl Manager {
     }
 
     /// Persists a task, makes it its robot's active task and starts it.
+    /// Without `options.scene` on the simulated body, the built-in scene
+    /// that fits the instruction is stored in its options.
     /// Fails with [`AgentError::RobotBusy`] naming the active task.
     pub fn submit(self: &Arc<Self>, req: Submit) -> Result<pb::Task, AgentError> {
         if self.closing.load(Ordering::Relaxed) {
@@ -210,11 +221,16 @@ impl Manager {
         if let Some(a) = active.get(&req.robot) {
             return Err(AgentError::RobotBusy { robot: req.robot, active_task_id: a.task_id.clone() });
         }
+        let mut options = req.options;
+        let scene = scene_pick::choose(self.backend, &req.instruction, options.scene.as_deref());
+        if let SceneChoice::Picked(name) = &scene {
+            options.scene = Some(name.clone());
+        }
         let now = task::now_ms();
         let record = pb::Task {
             instruction: req.instruction,
             robot: req.robot.clone(),
-            options: Some(req.options),
+            options: Some(options),
             created_unix_ms: now,
             updated_unix_ms: now,
             ..Default::default()
@@ -230,6 +246,15 @@ impl Manager {
         });
         drop(active);
         tracing::info!(task_id = %task.task_id, robot = %task.robot, "task accepted");
+        match scene {
+            SceneChoice::Picked(name) => {
+                tracing::info!(task_id = %task.task_id, scene = %name, "no scene given: picked the built-in scene that fits the instruction");
+            }
+            SceneChoice::NoneFits => {
+                tracing::info!(task_id = %task.task_id, "no scene given and no built-in scene fits the instruction: the bridge's current scene runs");
+            }
+            SceneChoice::Given | SceneChoice::RealBody => {}
+        }
         Ok(task)
     }
 

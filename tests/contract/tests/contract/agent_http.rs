@@ -1,12 +1,13 @@
 //! The HTTP/JSON Agent API: submit (202), get, list, SSE events, cancel;
 //! problem details for malformed JSON, unknown fields, too large bodies,
 //! unknown ids and routes, the 409 of a busy robot; bearer tokens (401,
-//! 403); an open API refusing to listen beyond loopback.
+//! 403); an open API refusing to listen beyond loopback; the built-in scene
+//! a task submitted without one gets on the simulated body.
 
-use crate::agent::{start_agent, with_fakes};
+use crate::agent::{AgentServer, start_agent, with_fakes};
 use crate::agent_fakes::Mode;
 use crate::support::test_config;
-use cybo_runtime::config::{ApiToken, TokenScope};
+use cybo_runtime::config::{ApiToken, BridgeBackend, TokenScope};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -252,6 +253,50 @@ async fn busy_robot_409_and_cancel_mid_task_over_http() -> anyhow::Result<()> {
     assert_problem(&again, 409, "task-ended", "CANCELLED");
     let other_id = other.2["task_id"].as_str().unwrap_or("").to_owned();
     read(c.post(agent.url(&format!("/v1/tasks/{other_id}/cancel"))).send().await?).await?;
+    agent.stop().await
+}
+
+/// Submits `body`, reads the stored task's `options.scene`, cancels the task.
+async fn stored_scene(c: &reqwest::Client, agent: &AgentServer, body: Value) -> anyhow::Result<Value> {
+    let (status, _, b) = read(c.post(agent.url("/v1/tasks")).json(&body).send().await?).await?;
+    assert_eq!(status, 202, "{b}");
+    let id = b["task_id"].as_str().unwrap_or("").to_owned();
+    let (status, _, task) = read(c.get(agent.url(&format!("/v1/tasks/{id}"))).send().await?).await?;
+    assert_eq!(status, 200, "{task}");
+    read(c.post(agent.url(&format!("/v1/tasks/{id}/cancel"))).send().await?).await?;
+    Ok(task["options"]["scene"].clone())
+}
+
+#[tokio::test]
+async fn a_task_without_a_scene_runs_the_builtin_scene_that_fits_on_the_simulated_body() -> anyhow::Result<()> {
+    let c = http()?;
+    let (config, _fakes) = with_fakes(Mode::Tick).await?;
+    let mut real = config.clone();
+    real.bridge.backend = BridgeBackend::G1;
+
+    let agent = start_agent(config).await?;
+    let tidy = "Help me tidy up the desk";
+    assert_eq!(stored_scene(&c, &agent, json!({"instruction": tidy, "robot": "a"})).await?, "tidy-desk");
+    let named = json!({"instruction": tidy, "robot": "b", "options": {"scene": "grasp-bottle"}});
+    assert_eq!(stored_scene(&c, &agent, named).await?, "grasp-bottle", "a named scene is kept");
+    let unfit = json!({"instruction": "juggle three flaming torches", "robot": "c"});
+    assert_eq!(stored_scene(&c, &agent, unfit).await?, Value::Null, "none fits: the bridge's current scene");
+    // Still a clear error naming the field.
+    let empty = json!({"instruction": tidy, "robot": "d", "options": {"scene": ""}});
+    assert_problem(
+        &read(c.post(agent.url("/v1/tasks")).json(&empty).send().await?).await?,
+        400,
+        "invalid-argument",
+        "options.scene",
+    );
+    agent.stop().await?;
+
+    let agent = start_agent(real).await?;
+    assert_eq!(
+        stored_scene(&c, &agent, json!({"instruction": tidy})).await?,
+        Value::Null,
+        "a real body loads no scene"
+    );
     agent.stop().await
 }
 
