@@ -15,7 +15,7 @@
 # them from secrets/agent.toml (mode 0600 on the host, made by the wrapper).
 #
 # Variables read here and by the scripts are CW_* (CW_IMAGE, CW_HTTP_PORT,
-# CW_GRPC_PORT, CW_EXECUTION, CW_BRIDGE), never CYBO_*: the services refuse unknown CYBO_* variables.
+# CW_GRPC_PORT, CW_EXECUTION, CW_BRIDGE, CW_BRIDGE_BACKEND), never CYBO_*: the services refuse unknown CYBO_* variables.
 #
 # Health checks are real gRPC health checks (grpc.health.v1) made by the
 # image's bash probe, `grpc-health 127.0.0.1:PORT SERVICE`. Podman runs
@@ -108,8 +108,10 @@ services:
     # Start order only (the agent connects to the others when a task starts).
     # execution and bridge are left out so that the workstation half of a
     # real robot can run without them (docs/deploy.md):
-    #   CW_EXECUTION=<robot-ip>:50055 CW_BRIDGE=<robot-ip>:50056 \
+    #   CW_EXECUTION=<robot-ip>:50055 CW_BRIDGE=<robot-ip>:50056 CW_BRIDGE_BACKEND=g1 \
     #     deploy/compose/compose up -d planner grounding supervisor agent
+    # (the agent picks a built-in sim scene for a task without one only
+    # when it knows its bridge is the simulated one)
     depends_on: [planner, grounding, supervisor]
     environment:
       <<: *env
@@ -120,6 +122,7 @@ services:
       CYBO_AGENT__SUPERVISOR: supervisor:50054
       CYBO_AGENT__EXECUTION: ${CW_EXECUTION:-execution:50055}
       CYBO_AGENT__BRIDGE: ${CW_BRIDGE:-bridge:50056}
+      CYBO_BRIDGE__BACKEND: ${CW_BRIDGE_BACKEND:-sim}
     volumes:
       - ./secrets/agent.toml:/etc/cybo/agent.toml:ro
       - agent-data:/var/lib/cybo
