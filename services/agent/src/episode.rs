@@ -1014,8 +1014,10 @@ impl Episode<'_> {
     }
 
     async fn execute(&mut self, plan: &mut Plan) -> Result<(), EpisodeError> {
-        // the goal re-checks, once appended: their ids and each condition's source
-        let mut rechecks: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+        // the goal re-checks, once appended: their ids and each condition's
+        // source (rebuilt from the plan when a resumed task's stored plan
+        // already has them)
+        let mut rechecks: BTreeMap<u32, Vec<u32>> = recheck_sources(plan);
         let mut reopens = 0u32;
         'plan: loop {
             let pending: Vec<Subtask> =
@@ -1253,6 +1255,27 @@ pub fn goal_checks(plan: &Plan, first_id: u32) -> Vec<(Subtask, Vec<u32>)> {
                 max_retry: 0,
             };
             (check, sources)
+        })
+        .collect()
+}
+
+/// The goal re-checks ([`goal_checks`]) already in `plan`, with the
+/// MANIPULATION subtasks whose lasting conditions each one holds: what
+/// `execute` keeps in memory after appending them, rebuilt from the plan
+/// alone (a resumed task's stored plan has the checks, not the map).
+pub fn recheck_sources(plan: &Plan) -> BTreeMap<u32, Vec<u32>> {
+    plan.subtasks
+        .iter()
+        .filter(|c| c.kind == SubtaskType::Perception && c.name.starts_with("recheck_"))
+        .filter_map(|check| {
+            let sources: Vec<u32> = plan
+                .subtasks
+                .iter()
+                .filter(|s| s.kind == SubtaskType::Manipulation)
+                .filter(|s| s.success_conditions.iter().any(|p| lasting(p.key) && check.success_conditions.contains(p)))
+                .map(|s| s.subtask_id)
+                .collect();
+            (!sources.is_empty()).then_some((check.subtask_id, sources))
         })
         .collect()
 }
@@ -1846,6 +1869,27 @@ mod tests {
         // nothing placed: nothing to re-check
         let walk = Plan { subtasks: plan.subtasks[..1].to_vec(), ..plan.clone() };
         assert!(goal_checks(&walk, 2).is_empty());
+    }
+
+    /// A resumed task's stored plan has the re-checks: their sources come
+    /// back from the plan alone, as `execute` had them in memory.
+    #[test]
+    fn the_rechecks_of_a_stored_plan_find_their_sources_again() {
+        let mut plan = tidy_plan();
+        assert!(recheck_sources(&plan).is_empty(), "none appended yet");
+        let six = plan.subtasks.iter_mut().find(|s| s.subtask_id == 6).expect("subtask 6");
+        six.destination =
+            Some(cybo_model::Destination { phrase: "basket".into(), r#ref: Some("basket_1".into()), category: None });
+        six.success_conditions[0] = pred(PredicateKey::Inside, &[("object", "bottle_1"), ("container", "basket_1")]);
+        let checks = goal_checks(&plan, 8);
+        let want: BTreeMap<u32, Vec<u32>> = checks.iter().map(|(c, s)| (c.subtask_id, s.clone())).collect();
+        plan.subtasks.extend(checks.into_iter().map(|(c, _)| c));
+        assert_eq!(recheck_sources(&plan), want);
+        // a PERCEPTION subtask of the planner's own is not a re-check
+        let mut look = step(10, SubtaskType::Perception, "tray_1", None, vec![]);
+        look.name = "reground_tray".into();
+        plan.subtasks.push(look);
+        assert_eq!(recheck_sources(&plan), want);
     }
 
     #[test]
