@@ -122,8 +122,8 @@ pub struct RunArgs {
     #[arg(value_name = "INSTRUCTION")]
     pub instruction: String,
     /// Scene: a built-in name (fetch-bottle, deliver-basket, grasp-bottle, place-basket,
-    /// place-coffee, tidy-desk, tabletop-sorting, bring-me-a-drink). Default: the one that
-    /// fits the instruction.
+    /// place-coffee, tidy-desk, tabletop-sorting, bring-me-a-drink) or a scene .toml file.
+    /// Default: the built-in one that fits the instruction.
     #[arg(long, value_name = "SCENE")]
     pub scene: Option<String>,
     /// Seed of the scene layout and of every noise source.

@@ -124,11 +124,22 @@ async fn run(args: RunArgs) -> anyhow::Result<bool> {
             format!("no built-in scene fits {:?}; pick one with --scene ({})", args.instruction, names.join(", "))
         })?,
     };
+    // A scene file goes to the bridge as its text (checked here first, so
+    // a bad file is reported with its path before anything starts).
+    let (scene, scene_arg) = if scenes.iter().any(|(n, _)| *n == scene) {
+        (scene.clone(), scene)
+    } else if scene.ends_with(".toml") || std::path::Path::new(&scene).exists() {
+        let text = std::fs::read_to_string(&scene).with_context(|| format!("cannot read the scene file {scene}"))?;
+        let spec = cybo_sim::SceneSpec::from_toml(&text, &scene)?;
+        (spec.scene.name.clone(), text)
+    } else {
+        (scene.clone(), scene)
+    };
     let opts = cybo_agent::episode::EpisodeOptions {
         no_supervisor: args.no_supervisor,
         stable_frames: args.stable_frames,
         no_replan: args.no_replan,
-        scene: Some(scene.clone()),
+        scene: Some(scene_arg),
         seed: args.seed,
         ..Default::default()
     };

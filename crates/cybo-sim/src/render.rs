@@ -128,6 +128,17 @@ impl Frame {
     }
 }
 
+/// What one frame is rendered from: the camera's rotation and position,
+/// the scene's primitives, the noise model and the frame's noise key.
+#[derive(Debug, Clone, Copy)]
+struct View<'a> {
+    cam_rot: &'a Matrix3<f64>,
+    cam_pos: &'a Vector3<f64>,
+    world: &'a [WorldPrim],
+    noise: &'a NoiseParams,
+    frame_key: u64,
+}
+
 /// The renderer and its reusable buffers.
 #[derive(Debug, Clone)]
 pub(crate) struct Renderer {
@@ -317,13 +328,13 @@ impl Renderer {
         }
     }
 
-    /// Render into `out` (resized as needed). `frame_key` seeds this frame's noise.
-    /// Renders one frame into `out`. On x86-64 CPUs with AVX2 the passes
-    /// run in a copy compiled for AVX2 (their loops vectorise 8 lanes
-    /// wide instead of SSE2's 4); the results are the same bits, since
-    /// the code is the same and no floating-point operation is fused or
-    /// reordered (`frames_match_reference_renderer` checks it on the CPU it runs on).
-    #[allow(clippy::too_many_arguments)]
+    /// Renders one frame into `out` (resized as needed); `frame_key` seeds
+    /// its noise. On x86-64 CPUs with AVX2 the passes run in a copy
+    /// compiled for AVX2 (their loops vectorise 8 lanes wide instead of
+    /// SSE2's 4); the results are the same bits, since the code is the same
+    /// and no floating-point operation is fused or reordered
+    /// (`frames_match_reference_renderer` checks both copies on the CPU it
+    /// runs on).
     pub(crate) fn render(
         &mut self,
         cam_rot: &Matrix3<f64>,
@@ -333,46 +344,32 @@ impl Renderer {
         frame_key: u64,
         out: &mut Frame,
     ) {
+        let view = View { cam_rot, cam_pos, world, noise, frame_key };
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: `render_avx2` only needs AVX2, which the CPU was
             // just found to have.
             #[allow(unsafe_code)]
             unsafe {
-                self.render_avx2(cam_rot, cam_pos, world, noise, frame_key, out)
+                self.render_avx2(&view, out)
             };
             return;
         }
-        self.render_passes(cam_rot, cam_pos, world, noise, frame_key, out);
+        self.render_passes(&view, out);
     }
 
     /// [`Self::render_passes`] compiled for AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn render_avx2(
-        &mut self,
-        cam_rot: &Matrix3<f64>,
-        cam_pos: &Vector3<f64>,
-        world: &[WorldPrim],
-        noise: &NoiseParams,
-        frame_key: u64,
-        out: &mut Frame,
-    ) {
-        self.render_passes(cam_rot, cam_pos, world, noise, frame_key, out);
+    fn render_avx2(&mut self, view: &View<'_>, out: &mut Frame) {
+        self.render_passes(view, out);
     }
 
     /// The passes, inlined (with everything they call in their loops) into
     /// each copy of [`Self::render`].
     #[inline(always)]
-    fn render_passes(
-        &mut self,
-        cam_rot: &Matrix3<f64>,
-        cam_pos: &Vector3<f64>,
-        world: &[WorldPrim],
-        noise: &NoiseParams,
-        frame_key: u64,
-        out: &mut Frame,
-    ) {
+    fn render_passes(&mut self, view: &View<'_>, out: &mut Frame) {
+        let View { cam_rot, cam_pos, world, noise, frame_key } = *view;
         self.prepare(cam_rot, cam_pos, world);
         self.zbuffer_pass();
         let n = self.intr.pixels();
@@ -1417,7 +1414,8 @@ mod tests {
                     assert_same(&fa, &fb, &format!("{name} seed {seed} pose {k}"));
                     // The portable copy too (`render` runs the AVX2 one
                     // where the CPU has it).
-                    portable.render_passes(&rot, &pos, &world, &noise, key, &mut fc);
+                    let view = View { cam_rot: &rot, cam_pos: &pos, world: &world, noise: &noise, frame_key: key };
+                    portable.render_passes(&view, &mut fc);
                     assert_same(&fc, &fb, &format!("{name} seed {seed} pose {k}, portable"));
                     frames += 1;
                 }
