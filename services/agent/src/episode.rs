@@ -188,9 +188,11 @@ pub struct EpisodeOptions {
     /// height, which clears what stands beside it).
     pub settle_ticks: u32,
     /// A LOCOMOTION subtask whose walk is complete (the body stands at its
-    /// stance) but whose success conditions still fail, certain, for this
-    /// many ticks fails then instead of at its timeout: standing still
-    /// changes nothing but the noise, and the retry or replan can.
+    /// stance), or any subtask whose execution reports itself stuck (no
+    /// stance, no path, out of reach), whose conditions still fail,
+    /// certain, for this many ticks fails then instead of at its timeout:
+    /// standing still changes nothing but the noise, and the retry or
+    /// replan can.
     pub arrival_ticks: u32,
     /// Before declaring the task done, re-check the lasting success
     /// conditions of its MANIPULATION subtasks (INSIDE, SUPPORTED_BY,
@@ -715,6 +717,9 @@ impl Episode<'_> {
         let mut primitive_done = false;
         let mut settling = 0u32;
         let mut arrived_unmet = 0u32;
+        // what execution said on the last tick when it cannot go on (no
+        // stance, no path, unreachable): the body stands still meanwhile
+        let mut stuck: Option<String> = None;
         loop {
             if self.cancel.cancelled() {
                 return Ok(SubtaskEnd::Cancelled);
@@ -776,13 +781,17 @@ impl Episode<'_> {
                 let unmet = v.predicates.iter().any(|p| !p.satisfied);
                 if !unmet {
                     arrived_unmet = 0;
-                } else if st.kind == SubtaskType::Locomotion && primitive_done && !v.uncertain {
+                } else if ((st.kind == SubtaskType::Locomotion && primitive_done) || stuck.is_some()) && !v.uncertain {
                     arrived_unmet += 1;
                     if arrived_unmet >= self.opts.arrival_ticks {
                         let mut failed = v.clone();
                         failed.status = pb::SubtaskStatus::Failed as i32;
+                        let standing = match &stuck {
+                            Some(why) => format!("execution is stuck ({why})"),
+                            None => "arrived".to_owned(),
+                        };
                         failed.reason = format!(
-                            "arrived, but {} still fails after {arrived_unmet} ticks standing",
+                            "{standing}, but {} still fails after {arrived_unmet} ticks standing",
                             last_failing.join(", ")
                         );
                         self.emit(pb::TaskEventKind::Verdict, verdict_line(st, &failed), |e| {
@@ -852,6 +861,7 @@ impl Episode<'_> {
                 .map_err(upstream("execution", "Step"))?
                 .into_inner();
             primitive_done |= step.primitive_complete;
+            stuck = step.stuck.then(|| step.detail.clone());
             if step.phase != last_phase {
                 let msg = format!("execution: {} ({})", step.phase, step.detail);
                 self.emit(pb::TaskEventKind::Log, msg, |_| {});
