@@ -190,9 +190,9 @@ pub struct EpisodeOptions {
     /// A LOCOMOTION subtask whose walk is complete (the body stands at its
     /// stance), or any subtask whose execution reports itself stuck (no
     /// stance, no path, out of reach), whose conditions still fail,
-    /// certain, for this many ticks fails then instead of at its timeout:
-    /// standing still changes nothing but the noise, and the retry or
-    /// replan can.
+    /// certain, for this many ticks (uncertain: three times as many) fails
+    /// then instead of at its timeout: standing still changes nothing but
+    /// the noise, and the retry or replan can.
     pub arrival_ticks: u32,
     /// Before declaring the task done, re-check the lasting success
     /// conditions of its MANIPULATION subtasks (INSIDE, SUPPORTED_BY,
@@ -781,9 +781,13 @@ impl Episode<'_> {
                 let unmet = v.predicates.iter().any(|p| !p.satisfied);
                 if !unmet {
                     arrived_unmet = 0;
-                } else if ((st.kind == SubtaskType::Locomotion && primitive_done) || stuck.is_some()) && !v.uncertain {
+                } else if (st.kind == SubtaskType::Locomotion && primitive_done) || stuck.is_some() {
                     arrived_unmet += 1;
-                    if arrived_unmet >= self.opts.arrival_ticks {
+                    // an uncertain verdict (the target not seen from where
+                    // the body stands) gets three times as long: the
+                    // re-observation may still find it
+                    let limit = if v.uncertain { 3 * self.opts.arrival_ticks } else { self.opts.arrival_ticks };
+                    if arrived_unmet >= limit {
                         let mut failed = v.clone();
                         failed.status = pb::SubtaskStatus::Failed as i32;
                         let standing = match &stuck {

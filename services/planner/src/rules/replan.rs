@@ -10,6 +10,7 @@
 //! |---|---|
 //! | `HOLDING` fails in a PLACE, HANDOVER or carrying walk (object lost) | re-ground the object, approach, pick it again, then retry |
 //! | `REACHABLE` fails with the object farther above or below the shoulder than the arm reaches (`reach_height_gap` > threshold: on the floor) | none: an error, since no stance reaches it |
+//! | `REACHABLE` fails in a walk, uncertain and unmeasured (the target not seen from where it arrived) | re-ground: a PERCEPTION subtask with the bare phrase, then retry |
 //! | `REACHABLE` / `PERSON_NEAR` fails | reposition: a new approach 0.1 m closer (at least 0.25 m), then retry |
 //! | `VISIBLE` fails, or the record is uncertain | re-ground: a PERCEPTION subtask with the bare phrase (attributes and relations dropped), then retry |
 //! | PLACE failed (`INSIDE` / `SUPPORTED_BY` / `UPRIGHT`) | re-ground, re-pick, and place again; once the retry budget is spent, into an alternative container or onto an alternative support from the scene |
@@ -45,6 +46,17 @@ fn out_of_reach_standing(feedback: &pb::Feedback) -> Option<String> {
             format!("`{object}` is {d:.2} m {side} the shoulder, beyond the arm's {reach:.2} m reach from any stance")
         })
     })
+}
+
+/// Whether every failing `key` condition of `feedback` went unmeasured (its
+/// entity missing from the workspace state).
+fn unmeasured(feedback: &pb::Feedback, key: PredicateKey) -> bool {
+    let mut of_key = feedback
+        .failing
+        .iter()
+        .filter(|f| f.predicate.as_ref().and_then(|p| PredicateKey::parse(&p.key)) == Some(key))
+        .peekable();
+    of_key.peek().is_some() && of_key.all(|f| f.measure.is_none())
 }
 
 /// A revised plan and what changed, in words.
@@ -97,6 +109,16 @@ pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &S
         format!("{} was lost from the hand: re-ground it, approach, pick it again and retry subtask {id}", obj.r#ref)
     } else if let Some(why) = out_of_reach_standing(feedback) {
         return Err(err(format!("subtask {id} cannot succeed: {why}; no approach or retry changes that")));
+    } else if has(PredicateKey::Reachable)
+        && st.kind == SubtaskType::Locomotion
+        && feedback.uncertain
+        && unmeasured(feedback, PredicateKey::Reachable)
+    {
+        // arrived where it was going, and the place is not seen from there:
+        // a new look (reset track, bare phrase), not another step closer
+        r.reground(st)?;
+        r.retry(st, false);
+        format!("arrived but the target is not seen: re-ground it with the bare phrase, then retry subtask {id}")
     } else if (has(PredicateKey::Reachable) || has(PredicateKey::PersonNear)) && st.kind == SubtaskType::Locomotion {
         let mut again = st.clone();
         let d = st.locomotion.approach_distance.unwrap_or(templates::APPROACH_OBJECT_M);

@@ -235,5 +235,14 @@ fn an_object_out_of_reach_below_the_shoulder_has_no_recovery() -> anyhow::Result
     let r = with_gap(0.3)?;
     assert!(r.rationale.contains("closer"), "{}", r.rationale);
     assert_kept(&plan, &r.plan, &completed);
+    // Arrived, and the target not in the workspace at all (uncertain, not
+    // measured): a new look, not a step closer.
+    let mut fb = feedback(&plan, approach, pb::SubtaskStatus::Failed, &[PredicateKey::Reachable], 2);
+    fb.uncertain = true;
+    let r = rules::replan::replan(&plan, &fb, &completed, &s)?;
+    assert!(r.rationale.contains("re-ground"), "{}", r.rationale);
+    assert_kept(&plan, &r.plan, &completed);
+    let max_old = plan.subtasks.iter().map(|st| st.subtask_id).max().unwrap_or(0);
+    assert!(r.plan.subtasks.iter().any(|st| st.subtask_id > max_old && st.kind == SubtaskType::Perception));
     Ok(())
 }
