@@ -22,6 +22,9 @@ async fn run_episode(scene: &str, name: &str, instruction: &str, seed: u64) -> a
 async fn reaches_ground_truth_success(scene: &str, instruction: &str, seed: u64) -> anyhow::Result<()> {
     let report = run_episode(scene, scene, instruction, seed).await?;
     anyhow::ensure!(report.success(), "{scene} seed {seed}:\n{}", r::outcome_text(&report, 0.0));
+    // and the agent knows it: every subtask done, not a run to the time
+    // limit that the ground truth happens to find successful
+    anyhow::ensure!(report.agent_success, "{scene} seed {seed}, not declared done:\n{}", r::outcome_text(&report, 0.0));
     Ok(())
 }
 
