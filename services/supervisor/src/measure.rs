@@ -246,27 +246,19 @@ pub fn measure(p: &Predicate, scene: &Scene<'_>, sigma: f64, cfg: &EvalConfig) -
             // to the nearest point of the box: a hand reaches into a tray
             // at its near side, not at its centre
             let b = gbox(&o.aabb);
-            let d = sides
-                .iter()
-                .map(|s| geom::point_aabb_distance(&shoulder(base, *s, cfg), &b))
-                .fold(f64::INFINITY, f64::min);
-            // The vertical part alone (> 0: the box is below the shoulder,
-            // < 0: above it): no stance shortens it (the body walks, it
-            // does not crouch), so the planner can tell "closer" from
-            // "never" (an object on the floor).
-            let gap = sides
-                .iter()
-                .map(|s| {
-                    let z = shoulder(base, *s, cfg).z;
-                    if z > b.max.z {
-                        z - b.max.z
-                    } else if z < b.min.z {
-                        z - b.min.z
-                    } else {
-                        0.0
-                    }
-                })
-                .fold(f64::INFINITY, |a: f64, g: f64| if g.abs() < a.abs() { g } else { a });
+            // With it, the vertical part alone (> 0: the box is below the
+            // shoulder, < 0: above it): no stance shortens that (the body
+            // walks, it does not crouch), so the planner can tell "closer"
+            // from "never" (an object on the floor).
+            let (mut d, mut gap) = (f64::INFINITY, f64::INFINITY);
+            for s in sides {
+                let at = shoulder(base, *s, cfg);
+                d = d.min(geom::point_aabb_distance(&at, &b));
+                let g = (at.z - b.max.z).max(0.0) + (at.z - b.min.z).min(0.0);
+                if g.abs() < gap.abs() {
+                    gap = g;
+                }
+            }
             Measure::value(d).with("reach_distance", d, "m").with("reach_height_gap", gap, "m")
         }
         PredicateKey::Aligned => {
