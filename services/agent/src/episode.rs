@@ -717,7 +717,6 @@ impl Episode<'_> {
         let mut primitive_done = false;
         let mut settling = 0u32;
         let mut arrived_unmet = 0u32;
-        let mut met_though_blocked = false;
         // what execution said on the last tick when it cannot go on (no
         // stance, no path, unreachable): the body stands still meanwhile
         let mut stuck: Option<String> = None;
@@ -753,30 +752,7 @@ impl Episode<'_> {
                     rpc: "Evaluate",
                     field: "verdict",
                 })?;
-                let mut status = pb::SubtaskStatus::try_from(v.status).unwrap_or(pb::SubtaskStatus::Unspecified);
-                // Blocked by a precondition the outcome itself undid (the
-                // person took the drink, so the hand holds nothing) while
-                // every success condition holds, certain: the subtask's
-                // purpose is met, as a retry after a hand-over finds.
-                let success = || v.predicates.iter().filter(|p| p.kind == pb::ConditionKind::Success as i32);
-                if status == pb::SubtaskStatus::Blocked
-                    && !v.uncertain
-                    && success().next().is_some()
-                    && success().all(|p| p.satisfied)
-                {
-                    if !met_though_blocked {
-                        self.emit(
-                            pb::TaskEventKind::Log,
-                            format!(
-                                "subtask {}: every success condition holds though a precondition does not: done",
-                                st.subtask_id
-                            ),
-                            |_| {},
-                        );
-                    }
-                    met_though_blocked = true;
-                    status = pb::SubtaskStatus::Done;
-                }
+                let status = pb::SubtaskStatus::try_from(v.status).unwrap_or(pb::SubtaskStatus::Unspecified);
                 let failing: Vec<String> =
                     v.predicates.iter().filter(|p| !p.satisfied).map(|p| p.path.clone()).collect();
                 if status != last_status || failing != last_failing {

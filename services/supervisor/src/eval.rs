@@ -16,7 +16,8 @@
 //! 1. `failed` when an invariant has been violated (evaluated and false) for
 //!    its last n frames;
 //! 2. `done` when Ready (or, with [`EvalConfig::latch_ready`], every
-//!    precondition has been satisfied at some frame of the attempt) and Done
+//!    precondition has been satisfied at some frame of the attempt; with
+//!    [`EvalConfig::done_when_met`], whatever the preconditions) and Done
 //!    and nothing is uncertain;
 //! 3. `failed` when more than `timeout_sec` of observation time (stamps,
 //!    never the wall clock) has passed since the subtask's first frame;
@@ -62,6 +63,11 @@ pub struct EvalConfig {
     /// reported): the cup may be hidden by the hand that carries it, and
     /// HOLDING ends when PLACE lets go.
     pub latch_ready: bool,
+    /// Every success condition satisfied, nothing uncertain: `done` even
+    /// when a precondition fails now, since the subtask's purpose is met
+    /// (a hand-over retried after the person took the drink: the hand no
+    /// longer holds it, which HOLDING required).
+    pub done_when_met: bool,
     /// Shoulder position in the pelvis frame (left; y mirrored for the
     /// right), m. G1: shoulder pitch joint via the waist (URDF).
     pub shoulder_offset: [f64; 3],
@@ -88,6 +94,7 @@ impl Default for EvalConfig {
             max_speed: 2.0,
             jump_sigmas: 3.0,
             latch_ready: true,
+            done_when_met: true,
             shoulder_offset: [0.004, 0.100, 0.292],
             hand_radius: 0.04,
             base_radius: 0.15,
@@ -616,7 +623,7 @@ impl Evaluator {
                 SubtaskStatus::Failed,
                 format!("invariant {} ({}) violated for {} frames", r.predicate.key, r.path, next_counters[i].fails),
             )
-        } else if ready_now && done && !uncertain {
+        } else if (ready_now || cfg.done_when_met) && done && !uncertain {
             (SubtaskStatus::Done, String::new())
         } else if elapsed > subtask.timeout_sec {
             (

@@ -106,7 +106,7 @@ fn ready_latches_so_an_occluded_target_does_not_block() {
     assert_eq!(v.status, S::InProgress, "{}", v.reason);
     assert!(!v.predicates[0].holds);
     // Without the latch the paper's literal rule blocks.
-    let strict = Evaluator::new(EvalConfig { latch_ready: false, ..Default::default() });
+    let strict = Evaluator::new(EvalConfig { latch_ready: false, done_when_met: false, ..Default::default() });
     let mut h = History::new();
     strict.evaluate(&mut h, &st, &on_table(0.0, 0.2), None).expect("evaluates");
     let v = strict.evaluate(&mut h, &st, &hidden, None).expect("evaluates");
@@ -134,7 +134,7 @@ fn each_precondition_latches_on_its_own() {
     assert!(!v.predicates[0].holds);
     assert_eq!(v.status, S::Done, "{}", v.reason);
     // without the latch both must hold at once
-    let strict = Evaluator::new(EvalConfig { latch_ready: false, ..Default::default() });
+    let strict = Evaluator::new(EvalConfig { latch_ready: false, done_when_met: false, ..Default::default() });
     let mut h = History::new();
     strict.evaluate(&mut h, &st, &on_table(0.0, 0.2), None).expect("evaluates");
     let v = strict.evaluate(&mut h, &st, &hidden, None).expect("evaluates");
@@ -352,4 +352,30 @@ fn reachable_reports_how_far_below_or_above_the_shoulder_the_box_is() {
     assert!((gap([0.2, -0.1, 0.592], [0.3, 0.0, 0.7]) + 0.3).abs() < 1e-9);
     // Spanning the shoulder's height: nothing to bridge vertically.
     assert_eq!(gap([1.5, -0.1, 0.0], [1.6, 0.0, 0.5]), 0.0);
+}
+
+/// A precondition the outcome itself undid (HOLDING once the person took
+/// the drink; here VISIBLE of an object the hand now hides) does not keep a
+/// met subtask from being done; the paper's literal rule (no latch,
+/// `done_when_met` off) blocks it.
+#[test]
+fn a_met_subtask_is_done_though_a_precondition_fails_now() {
+    let st = subtask(vec![is(K::Visible, &[("object", "obj_1")], 1)], vec![is(K::SupportedBy, &ON, 2)], 30.0);
+    let hidden = |t: f64| {
+        let mut w = on_table(t, 0.0);
+        w.objects[0].visible = false;
+        w.objects[0].stale_for = 1;
+        w
+    };
+    let mut h = History::new();
+    let v = evaluate(&mut h, &st, &hidden(0.0), None).expect("evaluates");
+    assert!(!v.predicates[0].holds && !v.uncertain, "{v:?}");
+    assert_eq!(v.status, S::Blocked, "not yet stable: {}", v.reason);
+    let v = evaluate(&mut h, &st, &hidden(0.1), None).expect("evaluates");
+    assert_eq!(v.status, S::Done, "{}", v.reason);
+    let strict = Evaluator::new(EvalConfig { latch_ready: false, done_when_met: false, ..Default::default() });
+    let mut h = History::new();
+    strict.evaluate(&mut h, &st, &hidden(0.0), None).expect("evaluates");
+    let v = strict.evaluate(&mut h, &st, &hidden(0.1), None).expect("evaluates");
+    assert_eq!(v.status, S::Blocked, "{}", v.reason);
 }
