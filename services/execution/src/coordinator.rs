@@ -479,8 +479,28 @@ impl Executor {
                 };
                 active.stages = stages(m.action, &scene).ok_or_else(|| ExecError::invalid("destination", "missing"))?;
                 active.staged_holding = scene_holding;
+                // a put-down into a container that already holds things:
+                // its free point is chosen now, so that the stance is taken
+                // for it (a can sent 10 cm past a bottle to the tray's far
+                // side, from a stance for its near side, stopped 4 cm short
+                // and was lowered onto the bottle)
+                if scene_holding
+                    && m.action == Action::Place
+                    && let Some(d) = destination
+                {
+                    active.free_point = free_spot(&mut active.stages, t, d, world, None);
+                }
                 // reposition first when the first goal is out of reach
-                let first = first_reach_point(m.action, &scene);
+                // (the free point's, where a stance reaches it)
+                let planned = first_reach_point(m.action, &scene);
+                let first = match (active.free_point, destination) {
+                    (Some([x, y]), Some(d))
+                        if self.stance_for(&Vector3::new(x, y, d.centroid[2]), sides[0], world, state, t).is_some() =>
+                    {
+                        Vector3::new(x, y, d.centroid[2])
+                    }
+                    _ => planned,
+                };
                 let lean = sides.len() == 1;
                 let reachable = sides.iter().all(|s| self.reachable(*s, state, &first, lean));
                 if !reachable && !matches!(m.action, Action::Retract | Action::Release | Action::Lift) {
@@ -1580,11 +1600,14 @@ fn lift_over_neighbours(stages: &mut [Stage], at: usize, lifted: &TargetHandle, 
         .map(Obstacle::top)
         .reduce(f64::max);
     let Some(top) = top else { return };
-    // the lift ends within its tolerance of the goal: below it, at worst.
-    // (Measuring from the lower of the perceived bottom and the support's
-    // top lifts a partly hidden can higher; tried: it changed tidy-desk
-    // seed 1 from success to failure, so it is not done.)
-    let need = top + CARRY_CLEARANCE_M + *tolerance - lifted.bottom();
+    // The lift ends within its tolerance of the goal: below it, at worst.
+    // The rise is measured from the lower of the perceived bottom and the
+    // support's top: an object standing on the support has its bottom
+    // there, and a partly hidden one is perceived with its bottom too high
+    // (tabletop-sorting seed 1: a can's bottom 4.3 cm above the table; the
+    // can then cleared the 22 cm bottle in the tray by 0.3 cm and swept it
+    // off the table).
+    let need = top + CARRY_CLEARANCE_M + *tolerance - lifted.bottom().min(support);
     let room = CARRY_MAX_HAND_Z - lifted.center().z;
     *dz = dz.max(need.min(room));
 }
@@ -1828,6 +1851,12 @@ mod tests {
         let mut st = lift();
         lift_over_neighbours(&mut st, 0, &can, &Workspace { obstacles: vec![table, tray, far] });
         assert!((dz(&st) - 0.18).abs() < 1e-12, "{}", dz(&st));
+        // a can perceived 4 cm above the table it stands on (its foot
+        // hidden): the rise counts from the table's top
+        let high = handle("can_1", [0.40, 0.16, 0.85], [0.066, 0.066, 0.12]);
+        let mut st = lift();
+        lift_over_neighbours(&mut st, 0, &high, &ws);
+        assert!((dz(&st) - (0.98 + CARRY_CLEARANCE_M + 0.025 - 0.75)).abs() < 1e-9, "{}", dz(&st));
     }
 
     #[test]
