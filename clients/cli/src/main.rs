@@ -114,7 +114,7 @@ fn schema(args: &SchemaArgs) -> ExitCode {
 async fn run(args: RunArgs) -> anyhow::Result<bool> {
     use cybo_cli::run as r;
     let mut config = Config::load(args.config.config.as_deref(), &process_env())?;
-    quiet_by_default(&mut config);
+    quiet_by_default(&mut config, "warn");
     init_tracing(&config.log)?;
     let scenes = r::builtin_scenes();
     let scene = match &args.scene {
@@ -166,7 +166,9 @@ async fn run(args: RunArgs) -> anyhow::Result<bool> {
 async fn bench(args: BenchArgs) -> anyhow::Result<()> {
     use cybo_cli::bench as b;
     let mut config = Config::load(args.config.config.as_deref(), &process_env())?;
-    quiet_by_default(&mut config);
+    // the episodes' warnings (a stance not found, say) would break
+    // into the progress bar; each episode's outcome is in its JSON file
+    quiet_by_default(&mut config, "error");
     init_tracing(&config.log)?;
     let scenes = match &args.scenes {
         Some(dir) => b::suite_from_dir(dir)?,
@@ -211,9 +213,11 @@ async fn bench(args: BenchArgs) -> anyhow::Result<()> {
 
 /// `run` and `bench` print their own progress: unless CYBO_LOG or the config
 /// asks for more, service logs show warnings only.
-fn quiet_by_default(config: &mut Config) {
+/// Unless logging was configured (`CYBO_LOG`, `log.filter`), log from
+/// `level` up only, and nothing of each request.
+fn quiet_by_default(config: &mut Config, level: &str) {
     if std::env::var_os("CYBO_LOG").is_none() && config.log.filter == "info" {
-        config.log.filter = "warn,tower_http=off".to_owned();
+        config.log.filter = format!("{level},tower_http=off");
     }
 }
 
