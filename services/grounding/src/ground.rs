@@ -539,6 +539,7 @@ impl Grounder {
         follow_hands(session, robot, &preferred);
 
         // Tracking.
+        let mut missed_here: Vec<String> = Vec::new();
         for (i, spec) in specs.iter().enumerate() {
             let key = &keys[i].0;
             let m = chosen[i].and_then(|k| {
@@ -561,6 +562,7 @@ impl Grounder {
                         outcome != UpdateOutcome::Accepted && in_clear_view(frame, t, self.settings.lift.max_depth_m);
                     if clear {
                         t.missed_in_view = t.missed_in_view.saturating_add(1);
+                        missed_here.push(key.clone());
                     }
                     if outcome != UpdateOutcome::Accepted {
                         tracing::debug!(
@@ -582,21 +584,7 @@ impl Grounder {
                         "track box"
                     );
                     if t.missed_in_view > trk.max_stale_frames && t.attached.is_none() {
-                        let retired = Retired {
-                            key: key.clone(),
-                            id: t.id,
-                            x: t.x,
-                            half_extents: t.half_extents,
-                            extents_truncated: t.extents_truncated,
-                            colour: t.last.colour,
-                        };
-                        session.tracks.remove(key);
-                        session.absent.insert(key.clone());
-                        tracing::debug!(entity = %key, "gone from where it was last seen");
-                        session.graveyard.push_back(retired);
-                        while session.graveyard.len() > trk.graveyard_size {
-                            session.graveyard.pop_front();
-                        }
+                        retire(session, key, trk);
                     }
                 }
                 None => {
@@ -614,6 +602,21 @@ impl Grounder {
                         session.tracks.insert(key.clone(), track);
                         session.absent.remove(key);
                     }
+                }
+            }
+        }
+
+        // Where another object now stands, what was there is gone: two
+        // solid things cannot share a place, though the newcomer hides it
+        // from the clear-view test (a can put where the bottle it knocked
+        // to the floor had stood, and the bottle's track kept it "in the
+        // tray", hidden, for good).
+        for key in displaced(session, &missed_here) {
+            if let Some(t) = session.tracks.get_mut(&key) {
+                t.missed_in_view = t.missed_in_view.saturating_add(1);
+                tracing::debug!(entity = %key, missed_in_view = t.missed_in_view, "another object stands where it was");
+                if t.missed_in_view > trk.max_stale_frames {
+                    retire(session, &key, trk);
                 }
             }
         }
@@ -972,6 +975,50 @@ fn project(frame: &Frame, p: &Vector3<f64>, max_depth: f64) -> Option<(u32, u32,
 
 /// Half-width of the depth window sampled around a track's projection, px.
 const CLEAR_VIEW_WINDOW_PX: u32 = 2;
+/// A fresh box taking a stale track's place displaces it only when it is
+/// at most this many times the stale one's volume (an apple stays in the
+/// basket whose box holds its centre).
+const DISPLACING_MAX_VOLUME_RATIO: f64 = 4.0;
+
+/// The stale, unattached, movable tracks (not already counted missed this
+/// frame, `counted`) whose centre lies inside the box of another movable
+/// track updated this frame and not much larger than it.
+fn displaced(session: &Session, counted: &[String]) -> Vec<String> {
+    let volume = |t: &Track| t.half_extents.iter().product::<f64>();
+    let fresh: Vec<(&String, &Track)> =
+        session.tracks.iter().filter(|(_, t)| t.stale_for == 0 && !t.fixed && t.attached.is_none()).collect();
+    session
+        .tracks
+        .iter()
+        .filter(|(k, t)| t.stale_for > 0 && !t.fixed && t.attached.is_none() && !counted.contains(k))
+        .filter(|(k, t)| {
+            fresh.iter().any(|(fk, f)| {
+                fk != k && volume(f) <= DISPLACING_MAX_VOLUME_RATIO * volume(t) && f.world_box().contains_point(&t.x)
+            })
+        })
+        .map(|(k, _)| k.clone())
+        .collect()
+}
+
+/// Retires `key`'s track: gone from where it was last seen (reported
+/// absent), kept in the graveyard for re-identification.
+fn retire(session: &mut Session, key: &str, trk: &TrackingParams) {
+    let Some(t) = session.tracks.remove(key) else { return };
+    session.graveyard.push_back(Retired {
+        key: key.to_owned(),
+        id: t.id,
+        x: t.x,
+        half_extents: t.half_extents,
+        extents_truncated: t.extents_truncated,
+        colour: t.last.colour,
+    });
+    session.absent.insert(key.to_owned());
+    tracing::debug!(entity = %key, "gone from where it was last seen");
+    while session.graveyard.len() > trk.graveyard_size {
+        session.graveyard.pop_front();
+    }
+}
+
 /// Fewest valid depth readings in that window to tell anything.
 const CLEAR_VIEW_MIN_READINGS: usize = 5;
 /// How much nearer than the track's near side (m) the median depth may be
@@ -1271,6 +1318,39 @@ mod tests {
         assert!(!in_clear_view(&with_depth(700), &track, 6.0), "something nearer hides it");
         let behind = Track::new(2, crate::track::tests::measurement([-1.0, 0.0, 1.0], [0.03; 3], false), 0);
         assert!(!in_clear_view(&with_depth(1400), &behind, 6.0), "out of view");
+    }
+
+    #[test]
+    fn an_object_standing_where_a_stale_one_was_displaces_it() {
+        let m = crate::track::tests::measurement;
+        let mut session = Session::default();
+        // the bottle's track, stale: where it last stood, the can now stands
+        let mut bottle = Track::new(1, m([0.42, -0.47, 0.87], [0.033, 0.033, 0.11], false), 0);
+        bottle.stale_for = 30;
+        session.tracks.insert("bottle_1".into(), bottle);
+        session.tracks.insert("can_1".into(), Track::new(2, m([0.43, -0.46, 0.84], [0.033, 0.033, 0.06], false), 0));
+        // the tray under them, fresh and far larger: displaces nothing
+        session.tracks.insert("tray_1".into(), Track::new(3, m([0.50, -0.48, 0.78], [0.18, 0.13, 0.15], false), 0));
+        assert_eq!(displaced(&session, &[]), vec!["bottle_1".to_owned()]);
+        // counted missed already this frame: not twice
+        assert!(displaced(&session, &["bottle_1".to_owned()]).is_empty());
+        // the can 10 cm away: the bottle may be hidden behind it, not gone
+        session.tracks.insert("can_1".into(), Track::new(2, m([0.52, -0.47, 0.84], [0.033, 0.033, 0.06], false), 0));
+        assert!(displaced(&session, &[]).is_empty());
+        // an apple in the basket that holds its centre: the basket is no
+        // rival of the apple's
+        let mut apple = Track::new(4, m([0.45, 0.45, 0.80], [0.04, 0.04, 0.04], false), 0);
+        apple.stale_for = 30;
+        session.tracks.insert("apple_1".into(), apple);
+        session.tracks.insert("basket_1".into(), Track::new(5, m([0.45, 0.45, 0.81], [0.15, 0.10, 0.06], false), 0));
+        assert!(displaced(&session, &[]).is_empty());
+        // a held track is where the hand is, not displaced
+        let mut held = Track::new(6, m([0.43, -0.46, 0.84], [0.033, 0.033, 0.11], false), 0);
+        held.stale_for = 5;
+        held.attached = Some((1, Vector3::zeros()));
+        session.tracks.insert("can_1".into(), Track::new(2, m([0.43, -0.46, 0.84], [0.033, 0.033, 0.06], false), 0));
+        session.tracks.insert("cup_1".into(), held);
+        assert_eq!(displaced(&session, &[]), vec!["bottle_1".to_owned()]);
     }
 
     #[test]
