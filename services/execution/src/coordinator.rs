@@ -1530,8 +1530,12 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
     best
 }
 
-/// Margin (m) by which a carried object's bottom clears what it passes over.
-const CARRY_CLEARANCE_M: f64 = 0.04;
+/// Margin (m) by which a carried object's bottom clears what it passes over
+/// (7 cm: the perceived top of a bottle is often 1.5–4 cm low, its thin top
+/// eroded and noisy, and at 4 cm a cup carried over one swept it off the
+/// desk; tidy-desk and tabletop-sorting seeds 1–20 went from 29/40 to
+/// 33/40).
+const CARRY_CLEARANCE_M: f64 = 0.07;
 /// Margin (m) beside a carried object's way within which what stands there
 /// counts as under it (perceived sides are a centimetre or two off, and the
 /// carried object sways).

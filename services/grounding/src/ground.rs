@@ -431,15 +431,24 @@ impl Grounder {
             let category = spec.category_or_noun();
             let track = session.tracks.get(&keys[i].0);
             let track_box = track.map(Track::world_box);
-            // other tracked furniture answering this phrase (the other
-            // table): a view of it is not this entity unless it lies in this
-            // entity's own gate. (Furniture only: a movable object can be
-            // tracked under two names, its survey name and the plan's.)
-            let rivals: Vec<Aabb> = if track.is_some() && is_furniture_phrase(&spec.phrase) {
+            // other tracked instances answering this phrase (the other
+            // table; the other cup): a view of one is not this entity unless
+            // it lies in this entity's own gate. Furniture answering the
+            // phrase is always another instance; a movable object only when
+            // both are survey names of the phrase (`cup_1` and `cup_2`), as
+            // a movable object can be tracked under two names, its survey
+            // name and the plan's. (The white cup's track, its cup out of
+            // view, jumped onto the coffee cup tracked as `cup_1`, and the
+            // coffee cup then counted as "another object" for the plan's
+            // name of it.)
+            let furniture = is_furniture_phrase(&spec.phrase);
+            let stem = phrase_from_ref(&keys[i].0);
+            let rivals: Vec<Aabb> = if track.is_some() {
                 session
                     .tracks
                     .iter()
                     .filter(|(k, _)| **k != keys[i].0 && answers_phrase(session, k, &spec.phrase))
+                    .filter(|(k, _)| furniture || (stem.is_some() && phrase_from_ref(k) == stem))
                     .map(|(_, t)| t.world_box())
                     .collect()
             } else {
@@ -993,11 +1002,22 @@ fn displaced(session: &Session, counted: &[String]) -> Vec<String> {
         .filter(|(k, t)| t.stale_for > 0 && !t.fixed && t.attached.is_none() && !counted.contains(k))
         .filter(|(k, t)| {
             fresh.iter().any(|(fk, f)| {
-                fk != k && volume(f) <= DISPLACING_MAX_VOLUME_RATIO * volume(t) && f.world_box().contains_point(&t.x)
+                fk != k
+                    && !maybe_one_object(session, k, t, fk, f)
+                    && volume(f) <= DISPLACING_MAX_VOLUME_RATIO * volume(t)
+                    && f.world_box().contains_point(&t.x)
             })
         })
         .map(|(k, _)| k.clone())
         .collect()
+}
+
+/// Whether two tracks may follow one object under two names (its survey
+/// name and the plan's: `cup_1` answering "coffee" too, and the plan's
+/// `obj_1` last seen as "coffee"): either answers the phrase the other was
+/// last seen under.
+fn maybe_one_object(session: &Session, a: &str, ta: &Track, b: &str, tb: &Track) -> bool {
+    answers_phrase(session, a, &tb.last.origin.phrase) || answers_phrase(session, b, &ta.last.origin.phrase)
 }
 
 /// Retires `key`'s track: gone from where it was last seen (reported
@@ -1351,6 +1371,18 @@ mod tests {
         session.tracks.insert("can_1".into(), Track::new(2, m([0.43, -0.46, 0.84], [0.033, 0.033, 0.06], false), 0));
         session.tracks.insert("cup_1".into(), held);
         assert_eq!(displaced(&session, &[]), vec!["bottle_1".to_owned()]);
+        // the plan's name of a coffee cup, stale, where its survey name
+        // (answering "coffee" too) is fresh: one object, not displaced
+        session.tracks.clear();
+        let mut seen_as_coffee = m([1.61, 1.71, 0.70], [0.04, 0.04, 0.05], false);
+        seen_as_coffee.origin.phrase = "coffee".into();
+        let mut coffee = Track::new(7, seen_as_coffee, 0);
+        coffee.stale_for = 2;
+        session.tracks.insert("obj_1".into(), coffee);
+        session.tracks.insert("cup_1".into(), Track::new(8, m([1.61, 1.71, 0.70], [0.04, 0.04, 0.05], false), 0));
+        assert_eq!(displaced(&session, &[]), vec!["obj_1".to_owned()], "no alias recorded: two objects");
+        add_alias(&mut session.aliases, "cup_1", "coffee");
+        assert!(displaced(&session, &[]).is_empty());
     }
 
     #[test]

@@ -316,3 +316,32 @@ async fn a_bottle_gone_from_its_place_is_absent_and_a_hidden_one_is_not() -> Res
     assert!(!o.visible && o.stale_for >= 40, "{o:?}");
     Ok(())
 }
+
+#[tokio::test]
+async fn a_hidden_cup_s_track_does_not_jump_onto_the_other_cup() -> Result<(), Box<dyn std::error::Error>> {
+    let g = grounder(SimNoise::off());
+    let survey = pb::EntityQuery { phrase: "cup".into(), all_instances: true, ..Default::default() };
+    let resp = g.ground(&request(&scene_with_two_cups(), TICK, vec![survey], Noise::NONE)).await?;
+    let ws = resp.workspace.ok_or("no workspace")?;
+    let name_at = |want_y: f64| {
+        ws.objects.iter().find(|o| (y_of(o) - want_y).abs() < 0.03).map(|o| o.r#ref.clone()).ok_or("cup not surveyed")
+    };
+    let (left, right) = (name_at(0.18)?, name_at(-0.22)?);
+    assert_ne!(left, right);
+    // a box now hides the right cup: only the left one answers "cup", and
+    // the right cup's track, asked for every frame, must not take it
+    let mut hidden = scene_with_two_cups();
+    hidden.push(Object::boxed(9, "box", &["box"], [90, 60, 30], [0.8, -0.22, 0.9], [0.02, 0.1, 0.2]));
+    let q = || {
+        vec![query(&left, "cup", pb::EntityRole::Target, vec![]), query(&right, "cup", pb::EntityRole::Target, vec![])]
+    };
+    let mut last = None;
+    for f in 1..30i64 {
+        last = Some(g.ground(&request(&hidden, (f + 1) * TICK, q(), Noise::NONE)).await?);
+    }
+    let resp = last.ok_or("no frames")?;
+    let (l, r) = (object(&resp, &left), object(&resp, &right));
+    assert!((y_of(l) - 0.18).abs() < 0.02 && l.visible, "{l:?}");
+    assert!((y_of(r) + 0.22).abs() < 0.02 && !r.visible, "the hidden cup's track moved: {r:?}");
+    Ok(())
+}
