@@ -66,6 +66,38 @@ def test_busy_robot_and_cancel(up):
     assert c.wait(first, timeout=60).done
 
 
+def test_keep_scene_options_json():
+    assert "keep_scene" not in TaskOptions(scene="tidy-desk").to_json()
+    assert TaskOptions(keep_scene=True).to_json()["keep_scene"] is True
+    assert TaskOptions.from_json({"keep_scene": True}).keep_scene
+    assert not TaskOptions.from_json({}).keep_scene
+
+
+def test_keep_scene_over_http_and_grpc(up):
+    c = AgentClient(up.http)
+    for bad in (TaskOptions(keep_scene=True, scene="tidy-desk"), TaskOptions(keep_scene=True, seed=1)):
+        with pytest.raises(InvalidRequest) as e:
+            c.submit("Help me tidy up the desk.", robot="py-keep", options=bad)
+        assert e.value.problem.status == 400
+        assert "options.keep_scene" in e.value.problem.detail
+        with AgentGrpcClient(up.grpc) as g, pytest.raises(InvalidRequest) as e:
+            g.submit("Help me tidy up the desk.", robot="py-keep", options=bad)
+        assert e.value.problem.code == "INVALID_ARGUMENT"
+        assert "options.keep_scene" in e.value.problem.detail
+    # Alone it is accepted and stored; no scene is picked for an instruction that fits one.
+    task_id = c.submit("Help me tidy up the desk.", robot="py-keep", options=TaskOptions(keep_scene=True))
+    try:
+        task = c.get(task_id)
+        assert task.options.keep_scene
+        assert task.options.scene is None
+    finally:
+        try:
+            c.cancel(task_id)
+        except Conflict:
+            pass
+    assert c.wait(task_id, timeout=60).done
+
+
 def test_grpc_client(up):
     with AgentGrpcClient(up.grpc) as g:
         task_id = g.submit("Help me tidy up the desk.", robot="py-grpc", options=BAD_SCENE)

@@ -349,4 +349,25 @@ mod tests {
         }
         Ok(())
     }
+
+    #[test]
+    fn the_openapi_task_options_are_the_json_options() -> Result<(), serde_json::Error> {
+        let doc: Value = serde_json::from_str(OPENAPI)?;
+        let schema = &doc["components"]["schemas"]["TaskOptions"]["properties"];
+        let mut documented: Vec<&String> = schema.as_object().map(|o| o.keys().collect()).unwrap_or_default();
+        // Every optional field set, so that every field serializes.
+        let all = crate::json::OptionsBody {
+            stable_frames: Some(1),
+            scene: Some("tidy-desk".to_owned()),
+            seed: Some(0),
+            ..Default::default()
+        };
+        let json = serde_json::to_value(all)?;
+        let mut served: Vec<&String> = json.as_object().map(|o| o.keys().collect()).unwrap_or_default();
+        documented.sort();
+        served.sort();
+        assert_eq!(documented, served);
+        assert_eq!(schema["keep_scene"]["type"], "boolean");
+        Ok(())
+    }
 }

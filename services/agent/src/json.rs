@@ -40,6 +40,10 @@ pub struct OptionsBody {
     /// Simulation seed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Simulation: pick no scene, reset nothing; the bridge's current scene
+    /// runs as it is (not together with `scene` or `seed`).
+    #[serde(default)]
+    pub keep_scene: bool,
 }
 
 impl From<OptionsBody> for pb::TaskOptions {
@@ -50,6 +54,7 @@ impl From<OptionsBody> for pb::TaskOptions {
             no_replan: o.no_replan,
             scene: o.scene,
             seed: o.seed,
+            keep_scene: o.keep_scene,
         }
     }
 }
@@ -62,6 +67,7 @@ impl From<&pb::TaskOptions> for OptionsBody {
             no_replan: o.no_replan,
             scene: o.scene.clone(),
             seed: o.seed,
+            keep_scene: o.keep_scene,
         }
     }
 }
@@ -214,6 +220,21 @@ mod tests {
         assert_eq!(v["subtasks"][0]["status"], "DONE");
         assert_eq!(v["last_verdict"], Value::Null);
         assert_eq!(v["options"]["no_supervisor"], false);
+        assert_eq!(v["options"]["keep_scene"], false);
+    }
+
+    #[test]
+    fn keep_scene_travels_both_ways() -> Result<(), serde_json::Error> {
+        let body: SubmitBody = serde_json::from_str(r#"{"instruction":"x","options":{"keep_scene":true}}"#)?;
+        let options = pb::TaskOptions::from(body.options.unwrap_or_default());
+        assert!(options.keep_scene);
+        assert_eq!(options.scene, None);
+        let t = pb::Task { options: Some(options), ..Default::default() };
+        assert_eq!(task(&t)["options"]["keep_scene"], true);
+        // Left out, it is false.
+        let body: SubmitBody = serde_json::from_str(r#"{"instruction":"x","options":{}}"#)?;
+        assert!(!pb::TaskOptions::from(body.options.unwrap_or_default()).keep_scene);
+        Ok(())
     }
 
     #[test]

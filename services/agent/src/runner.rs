@@ -12,7 +12,9 @@
 //! A task submitted without `options.scene` to the simulated body (the
 //! config's `bridge.backend`) gets the built-in scene that fits its
 //! instruction ([`scene_pick`]), recorded in its stored options so that
-//! reads and a resume see the scene it ran on.
+//! reads and a resume see the scene it ran on. One submitted with
+//! `options.keep_scene` gets none: the bridge's current scene runs as it is,
+//! and a resume (which reruns the stored options) keeps it too.
 //!
 //! Cancel sets the loop's cancel flag (checked every tick); the loop then
 //! holds the body and ends CANCELLED. A loop that does not return within
@@ -206,12 +208,27 @@ impl Manager {
         {
             return Err(AgentError::InvalidArgument("options.scene: 1 to 128 characters".to_owned()));
         }
+        if options.keep_scene {
+            let with = match (options.scene.is_some(), options.seed.is_some()) {
+                (true, true) => Some("options.scene and options.seed"),
+                (true, false) => Some("options.scene"),
+                (false, true) => Some("options.seed"),
+                (false, false) => None,
+            };
+            if let Some(with) = with {
+                return Err(AgentError::InvalidArgument(format!(
+                    "options.keep_scene: not together with {with} (keep_scene runs the bridge's current scene \
+                     without a reset; scene and seed only apply to a reset)"
+                )));
+            }
+        }
         Ok(Submit { instruction: instruction.to_owned(), robot: robot.to_owned(), options })
     }
 
     /// Persists a task, makes it its robot's active task and starts it.
     /// Without `options.scene` on the simulated body, the built-in scene
-    /// that fits the instruction is stored in its options.
+    /// that fits the instruction is stored in its options, unless
+    /// `options.keep_scene` asks for the bridge's current scene.
     /// Fails with [`AgentError::RobotBusy`] naming the active task.
     pub fn submit(self: &Arc<Self>, req: Submit) -> Result<pb::Task, AgentError> {
         if self.closing.load(Ordering::Relaxed) {
@@ -222,7 +239,7 @@ impl Manager {
             return Err(AgentError::RobotBusy { robot: req.robot, active_task_id: a.task_id.clone() });
         }
         let mut options = req.options;
-        let scene = scene_pick::choose(self.backend, &req.instruction, options.scene.as_deref());
+        let scene = scene_pick::choose(self.backend, &req.instruction, options.scene.as_deref(), options.keep_scene);
         if let SceneChoice::Picked(name) = &scene {
             options.scene = Some(name.clone());
         }
@@ -252,6 +269,9 @@ impl Manager {
             }
             SceneChoice::NoneFits => {
                 tracing::info!(task_id = %task.task_id, "no scene given and no built-in scene fits the instruction: the bridge's current scene runs");
+            }
+            SceneChoice::Kept => {
+                tracing::info!(task_id = %task.task_id, "keep_scene: no scene picked, no reset; the bridge's current scene runs as it is");
             }
             SceneChoice::Given | SceneChoice::RealBody => {}
         }
@@ -609,5 +629,42 @@ async fn halt(clients: &Clients, task_id: &str, dt: f64, reason: &str) {
         Ok(Ok(_)) => {}
         Ok(Err(status)) => tracing::warn!(task_id, %status, "bridge.Step failed while halting"),
         Err(_) => tracing::warn!(task_id, "bridge.Step timed out while halting"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manager() -> Result<Arc<Manager>, AgentError> {
+        Manager::new(&AgentConfig::default(), BridgeBackend::Sim, Store::open(crate::store::MEMORY)?)
+    }
+
+    #[test]
+    fn keep_scene_is_refused_with_a_scene_or_a_seed() -> Result<(), AgentError> {
+        let m = manager()?;
+        let tidy = "Help me tidy up the desk";
+        let keep = pb::TaskOptions { keep_scene: true, ..Default::default() };
+        assert_eq!(m.validate(tidy, "", keep.clone())?.options, keep);
+        for (options, names) in [
+            (pb::TaskOptions { scene: Some("tidy-desk".to_owned()), ..keep.clone() }, "options.scene"),
+            (pb::TaskOptions { seed: Some(1), ..keep.clone() }, "options.seed"),
+            (
+                pb::TaskOptions { scene: Some("tidy-desk".to_owned()), seed: Some(1), ..keep.clone() },
+                "options.scene and options.seed",
+            ),
+        ] {
+            match m.validate(tidy, "", options.clone()) {
+                Err(AgentError::InvalidArgument(msg)) => {
+                    assert!(msg.starts_with("options.keep_scene: "), "{msg}");
+                    assert!(msg.contains(names), "{msg}");
+                }
+                other => panic!("{options:?}: {other:?}"),
+            }
+        }
+        // Without keep_scene, scene and seed are fine.
+        let reset = pb::TaskOptions { scene: Some("tidy-desk".to_owned()), seed: Some(1), ..Default::default() };
+        assert_eq!(m.validate(tidy, "", reset.clone())?.options, reset);
+        Ok(())
     }
 }

@@ -1,6 +1,7 @@
 //! Which built-in simulation scene fits an instruction: `cybo run` uses it
 //! when no `--scene` is given, and the runner when a task submitted to the
-//! simulated body names no `options.scene`.
+//! simulated body names no `options.scene` (unless it asks to keep the
+//! bridge's current scene, `options.keep_scene`).
 //!
 //! The agent does not depend on the simulator, so [`BUILTIN_SCENES`] copies
 //! the built-in scenes' names and default instructions (`cybo-sim`'s
@@ -78,19 +79,26 @@ pub enum SceneChoice {
     Picked(String),
     /// The simulated body, no scene named, none fits: the bridge's current scene runs.
     NoneFits,
+    /// The simulated body, `keep_scene` asked for: nothing is picked, the
+    /// bridge's current scene runs as it is.
+    Kept,
     /// A real body (`g1`) loads no scene.
     RealBody,
 }
 
-/// The scene of a task submitted with `scene` (its `options.scene`) to a
-/// bridge whose backend is `backend` (the config's `bridge.backend`): the
-/// one named, else on `sim` the built-in scene that fits `instruction`.
-pub fn choose(backend: BridgeBackend, instruction: &str, scene: Option<&str>) -> SceneChoice {
+/// The scene of a task submitted with `scene` and `keep_scene` (its
+/// `options.scene` and `options.keep_scene`) to a bridge whose backend is
+/// `backend` (the config's `bridge.backend`): the one named, else on `sim`
+/// the bridge's current scene when `keep_scene` asks for it, else the
+/// built-in scene that fits `instruction`. The runner's validation refuses
+/// `keep_scene` together with a scene; should both come, the named scene wins.
+pub fn choose(backend: BridgeBackend, instruction: &str, scene: Option<&str>, keep_scene: bool) -> SceneChoice {
     if scene.is_some() {
         return SceneChoice::Given;
     }
     match backend {
         BridgeBackend::G1 => SceneChoice::RealBody,
+        BridgeBackend::Sim if keep_scene => SceneChoice::Kept,
         BridgeBackend::Sim => pick_builtin(instruction).map_or(SceneChoice::NoneFits, SceneChoice::Picked),
     }
 }
@@ -154,11 +162,22 @@ mod tests {
     #[test]
     fn a_task_without_a_scene_gets_the_one_that_fits_on_the_simulated_body_only() {
         let tidy = "Help me tidy up the desk";
-        assert_eq!(choose(BridgeBackend::Sim, tidy, None), SceneChoice::Picked("tidy-desk".to_owned()));
-        assert_eq!(choose(BridgeBackend::Sim, tidy, Some("grasp-bottle")), SceneChoice::Given);
-        assert_eq!(choose(BridgeBackend::Sim, "juggle three flaming torches", None), SceneChoice::NoneFits);
-        assert_eq!(choose(BridgeBackend::G1, tidy, None), SceneChoice::RealBody);
-        assert_eq!(choose(BridgeBackend::G1, tidy, Some("tidy-desk")), SceneChoice::Given);
+        assert_eq!(choose(BridgeBackend::Sim, tidy, None, false), SceneChoice::Picked("tidy-desk".to_owned()));
+        assert_eq!(choose(BridgeBackend::Sim, tidy, Some("grasp-bottle"), false), SceneChoice::Given);
+        assert_eq!(choose(BridgeBackend::Sim, "juggle three flaming torches", None, false), SceneChoice::NoneFits);
+        assert_eq!(choose(BridgeBackend::G1, tidy, None, false), SceneChoice::RealBody);
+        assert_eq!(choose(BridgeBackend::G1, tidy, Some("tidy-desk"), false), SceneChoice::Given);
+    }
+
+    #[test]
+    fn keep_scene_picks_nothing_even_when_a_scene_fits() {
+        let tidy = "Help me tidy up the desk";
+        assert_eq!(choose(BridgeBackend::Sim, tidy, None, true), SceneChoice::Kept);
+        assert_eq!(choose(BridgeBackend::Sim, "juggle three flaming torches", None, true), SceneChoice::Kept);
+        // A real body loads no scene either way.
+        assert_eq!(choose(BridgeBackend::G1, tidy, None, true), SceneChoice::RealBody);
+        // Validation refuses the pair; the named scene would win.
+        assert_eq!(choose(BridgeBackend::Sim, tidy, Some("grasp-bottle"), true), SceneChoice::Given);
     }
 
     #[test]

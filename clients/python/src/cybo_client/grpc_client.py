@@ -61,6 +61,7 @@ class AgentGrpcClient:
                 opts.scene = options.scene
             if options.seed is not None:
                 opts.seed = options.seed
+            opts.keep_scene = options.keep_scene
         req = pb.SubmitTaskRequest(instruction=instruction, robot=robot, options=opts)
         return self._call(self.stub.SubmitTask, req, timeout=self.timeout).task_id
 

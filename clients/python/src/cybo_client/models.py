@@ -15,6 +15,10 @@ class TaskOptions:
     no_replan: bool = False
     scene: Optional[str] = None
     seed: Optional[int] = None
+    # Simulation: pick no scene, reset nothing; the bridge's current scene runs
+    # as the previous task left it. Not together with `scene` or `seed` (the
+    # agent answers 400 naming `options.keep_scene`).
+    keep_scene: bool = False
 
     def to_json(self) -> Dict[str, Any]:
         out: Dict[str, Any] = {"no_supervisor": self.no_supervisor, "no_replan": self.no_replan}
@@ -22,6 +26,9 @@ class TaskOptions:
             v = getattr(self, k)
             if v is not None:
                 out[k] = v
+        # Sent only when asked for: an agent without the option rejects unknown fields.
+        if self.keep_scene:
+            out["keep_scene"] = True
         return out
 
     @classmethod
@@ -33,6 +40,7 @@ class TaskOptions:
             no_replan=bool(d.get("no_replan", False)),
             scene=d.get("scene"),
             seed=d.get("seed"),
+            keep_scene=bool(d.get("keep_scene", False)),
         )
 
 

@@ -177,6 +177,16 @@ async fn unknown_ids_and_bad_requests() -> anyhow::Result<()> {
         ..submit("tidy", "")
     };
     assert_invalid(client.submit_task(zero_frames).await, &["options.stable_frames"]);
+    let keep_and_scene = pb::SubmitTaskRequest {
+        options: Some(pb::TaskOptions { keep_scene: true, scene: Some("tidy-desk".to_owned()), ..Default::default() }),
+        ..submit("tidy", "")
+    };
+    assert_invalid(client.submit_task(keep_and_scene).await, &["options.keep_scene", "options.scene"]);
+    let keep_and_seed = pb::SubmitTaskRequest {
+        options: Some(pb::TaskOptions { keep_scene: true, seed: Some(1), ..Default::default() }),
+        ..submit("tidy", "")
+    };
+    assert_invalid(client.submit_task(keep_and_seed).await, &["options.keep_scene", "options.seed"]);
     assert_invalid(
         client.list_tasks(pb::ListTasksRequest { page_size: 10, page_token: "garbage".to_owned() }).await,
         &["page_token"],

@@ -14,8 +14,8 @@ use pb::grounding_service_server::{GroundingService, GroundingServiceServer};
 use pb::planner_service_server::{PlannerService, PlannerServiceServer};
 use pb::supervisor_service_server::{SupervisorService, SupervisorServiceServer};
 use std::net::SocketAddr;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 use tokio::net::TcpListener;
 use tonic::{Request, Response, Status};
@@ -33,6 +33,15 @@ pub(crate) struct Seen {
     pub(crate) halts: AtomicU64,
     pub(crate) steps: AtomicU64,
     nanos: AtomicI64,
+    /// The scene of every bridge `Reset`, in order.
+    resets: Mutex<Vec<String>>,
+}
+
+impl Seen {
+    /// The scenes the bridge was reset to so far, in order.
+    pub(crate) fn resets(&self) -> Vec<String> {
+        self.resets.lock().unwrap_or_else(PoisonError::into_inner).clone()
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -141,7 +150,8 @@ impl ExecutionService for Fake {
 
 #[tonic::async_trait]
 impl BridgeService for Fake {
-    async fn reset(&self, _r: Request<pb::ResetBodyRequest>) -> R<pb::ResetBodyResponse> {
+    async fn reset(&self, r: Request<pb::ResetBodyRequest>) -> R<pb::ResetBodyResponse> {
+        self.seen.resets.lock().unwrap_or_else(PoisonError::into_inner).push(r.into_inner().scene);
         Ok(Response::new(pb::ResetBodyResponse::default()))
     }
     async fn observe(&self, _r: Request<pb::ObserveRequest>) -> R<pb::Observation> {

@@ -2,7 +2,8 @@
 //! problem details for malformed JSON, unknown fields, too large bodies,
 //! unknown ids and routes, the 409 of a busy robot; bearer tokens (401,
 //! 403); an open API refusing to listen beyond loopback; the built-in scene
-//! a task submitted without one gets on the simulated body.
+//! a task submitted without one gets on the simulated body, and
+//! `options.keep_scene`, which keeps the bridge's current scene instead.
 
 use crate::agent::{AgentServer, start_agent, with_fakes};
 use crate::agent_fakes::Mode;
@@ -281,6 +282,19 @@ async fn a_task_without_a_scene_runs_the_builtin_scene_that_fits_on_the_simulate
     assert_eq!(stored_scene(&c, &agent, named).await?, "grasp-bottle", "a named scene is kept");
     let unfit = json!({"instruction": "juggle three flaming torches", "robot": "c"});
     assert_eq!(stored_scene(&c, &agent, unfit).await?, Value::Null, "none fits: the bridge's current scene");
+    let keep = json!({"instruction": tidy, "robot": "e", "options": {"keep_scene": true}});
+    assert_eq!(stored_scene(&c, &agent, keep).await?, Value::Null, "keep_scene: the bridge's current scene");
+    for (robot, options) in
+        [("f", json!({"keep_scene": true, "scene": "tidy-desk"})), ("g", json!({"keep_scene": true, "seed": 1}))]
+    {
+        let both = json!({"instruction": tidy, "robot": robot, "options": options});
+        assert_problem(
+            &read(c.post(agent.url("/v1/tasks")).json(&both).send().await?).await?,
+            400,
+            "invalid-argument",
+            "options.keep_scene",
+        );
+    }
     // Still a clear error naming the field.
     let empty = json!({"instruction": tidy, "robot": "d", "options": {"scene": ""}});
     assert_problem(
@@ -297,6 +311,40 @@ async fn a_task_without_a_scene_runs_the_builtin_scene_that_fits_on_the_simulate
         Value::Null,
         "a real body loads no scene"
     );
+    agent.stop().await
+}
+
+/// Submits `body`, follows the task until its first verdict (the loop has
+/// reset the body or not by then), cancels it and returns the cancelled task.
+async fn run_to_first_verdict(c: &reqwest::Client, agent: &AgentServer, body: Value) -> anyhow::Result<Value> {
+    let (status, _, b) = read(c.post(agent.url("/v1/tasks")).json(&body).send().await?).await?;
+    assert_eq!(status, 202, "{b}");
+    let id = b["task_id"].as_str().unwrap_or("").to_owned();
+    let r = c.get(agent.url(&format!("/v1/tasks/{id}/events"))).send().await?;
+    let seen = read_sse(r, |e| e.event == "verdict").await?;
+    assert!(seen.iter().any(|e| e.event == "verdict"), "{seen:?}");
+    let (status, _, task) = read(c.post(agent.url(&format!("/v1/tasks/{id}/cancel"))).send().await?).await?;
+    assert_eq!(status, 200, "{task}");
+    Ok(task)
+}
+
+#[tokio::test]
+async fn keep_scene_runs_the_bridge_s_current_scene_without_a_reset() -> anyhow::Result<()> {
+    let c = http()?;
+    let (config, fakes) = with_fakes(Mode::Tick).await?;
+    let agent = start_agent(config).await?;
+    let tidy = "Help me tidy up the desk";
+    // Without keep_scene the body is reset to the scene that fits ...
+    let picked = run_to_first_verdict(&c, &agent, json!({"instruction": tidy})).await?;
+    assert_eq!(picked["options"]["scene"], "tidy-desk", "{picked}");
+    assert_eq!(picked["options"]["keep_scene"], false, "{picked}");
+    assert_eq!(fakes.seen.resets(), ["tidy-desk"]);
+    // ... with it, the same instruction runs on the scene as the first task left it.
+    let kept = run_to_first_verdict(&c, &agent, json!({"instruction": tidy, "options": {"keep_scene": true}})).await?;
+    assert_eq!(kept["options"]["scene"], Value::Null, "{kept}");
+    assert_eq!(kept["options"]["keep_scene"], true, "GET shows it: {kept}");
+    assert_eq!(fakes.seen.resets(), ["tidy-desk"], "keep_scene resets nothing");
+    assert_eq!(kept["state"], "CANCELLED", "{kept}");
     agent.stop().await
 }
 

@@ -2,7 +2,8 @@
 //! (a child process: this test binary re-executed) loses no acknowledged
 //! task or event; the running task comes back INTERRUPTED and can be resumed;
 //! a graceful stop marks running tasks INTERRUPTED too. Episode records are
-//! written per task and replay to the stored task.
+//! written per task and replay to the stored task. A resumed task runs on
+//! its stored options: one that kept the bridge's scene keeps it again.
 
 use crate::agent::{AgentServer, is_verdict, start_agent, submit, wait_for_event, watch_all, with_fakes};
 use crate::agent_fakes::Mode;
@@ -198,6 +199,40 @@ fn a_crash_loses_nothing_acknowledged_and_the_running_task_is_interrupted() -> a
     })?;
     drop((failing, ticking));
     fakes_rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_resumed_keep_scene_task_resets_nothing_either() -> anyhow::Result<()> {
+    let dir = temp_dir("keep-scene")?;
+    let (mut config, fakes) = with_fakes(Mode::Tick).await?;
+    on_disk(&mut config, &dir);
+    let agent = start_agent(config.clone()).await?;
+    let mut client = agent.client();
+    let keep = pb::SubmitTaskRequest {
+        options: Some(pb::TaskOptions { keep_scene: true, ..Default::default() }),
+        ..submit("Help me tidy up the desk.", "r-keep")
+    };
+    let id = client.submit_task(keep).await?.into_inner().task_id;
+    wait_for_event(&mut client, &id, is_verdict).await?;
+    // A graceful stop interrupts it; the next agent resumes it.
+    agent.stop().await?;
+    let agent = start_agent(config).await?;
+    let mut client = agent.client();
+    let stored = watch_all(&mut client, &id).await?;
+    assert_eq!(stored.last().map(|e| e.state), Some(pb::TaskState::Interrupted as i32));
+    let r = reqwest::Client::new().post(agent.url(&format!("/v1/tasks/{id}/resume"))).send().await?;
+    assert_eq!(r.status().as_u16(), 202);
+    let n = stored.len() as u64;
+    wait_for_event(&mut client, &id, |e| is_verdict(e) && e.seq > n).await?;
+    let task = client.get_task(pb::GetTaskRequest { task_id: id.clone() }).await?.into_inner();
+    let options = task.options.unwrap_or_default();
+    assert!(options.keep_scene, "{options:?}");
+    assert_eq!(options.scene, None, "no scene was picked on resume");
+    assert_eq!(fakes.seen.resets(), Vec::<String>::new(), "neither run reset the body");
+    client.cancel_task(pb::CancelTaskRequest { task_id: id }).await?;
+    agent.stop().await?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
