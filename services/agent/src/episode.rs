@@ -369,10 +369,21 @@ impl Episode<'_> {
     }
 
     async fn observe(&mut self) -> Result<pb::Observation, EpisodeError> {
+        self.observe_with(false).await
+    }
+
+    /// The robot state without the images: for the ticks whose frame
+    /// nobody grounds (the survey's turns, the head's moves), which the
+    /// simulated body then does not render.
+    async fn observe_state(&mut self) -> Result<pb::Observation, EpisodeError> {
+        self.observe_with(true).await
+    }
+
+    async fn observe_with(&mut self, state_only: bool) -> Result<pb::Observation, EpisodeError> {
         let obs = self
             .clients
             .bridge
-            .observe(pb::ObserveRequest { state_only: false })
+            .observe(pb::ObserveRequest { state_only })
             .await
             .map_err(upstream("bridge", "Observe"))?
             .into_inner();
@@ -510,18 +521,19 @@ impl Episode<'_> {
     /// Tilts the head to `pitch` and holds the body still until the camera
     /// has settled (or a second of observation time has passed).
     async fn look(&mut self, pitch: f64) -> Result<pb::Observation, EpisodeError> {
-        let mut obs = self.observe().await?;
+        let mut state = self.observe_state().await?;
         for _ in 0..10 {
-            let now = obs.robot.as_ref().map(|r| r.head_pitch).unwrap_or(pitch);
+            let now = state.robot.as_ref().map(|r| r.head_pitch).unwrap_or(pitch);
             if (now - pitch).abs() < 0.02 {
                 break;
             }
             let mut cmd = self.hold_command("look").await?;
             cmd.head_pitch = Some(pitch);
             self.step_body(cmd).await?;
-            obs = self.observe().await?;
+            state = self.observe_state().await?;
         }
-        Ok(obs)
+        // the frame from where the head came to rest (the same instant)
+        self.observe().await
     }
 
     /// Looks around before planning: at each survey pitch, prompts the
@@ -575,7 +587,7 @@ impl Episode<'_> {
     async fn turn_to(&mut self, yaw: Option<f64>) -> Result<(), EpisodeError> {
         let Some(yaw) = yaw else { return Ok(()) };
         for _ in 0..60 {
-            let obs = self.observe().await?;
+            let obs = self.observe_state().await?;
             let Some(now) = yaw_of(&obs) else { return Ok(()) };
             let err = (yaw - now + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
             if err.abs() < 0.05 {

@@ -320,12 +320,23 @@ fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
 
 /// Little-endian bytes of a u16 image (one pass of fixed-size copies, which
 /// the compiler turns into a bulk copy on little-endian targets).
-fn u16_bytes(v: &[u16]) -> Vec<u8> {
-    let mut out = vec![0u8; v.len() * 2];
-    for (o, x) in out.chunks_exact_mut(2).zip(v) {
-        o.copy_from_slice(&x.to_le_bytes());
+/// A `u16` image's pixels as the little-endian bytes the wire carries.
+struct U16Le(Vec<u16>);
+
+impl AsRef<[u8]> for U16Le {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(&self.0)
     }
-    out
+}
+
+/// `v` as little-endian bytes: on a little-endian host the pixels
+/// themselves, without a copy (a frame's depth and ids are 1.2 MB).
+fn u16_bytes(v: Vec<u16>) -> bytes::Bytes {
+    if cfg!(target_endian = "little") {
+        bytes::Bytes::from_owner(U16Le(v))
+    } else {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>().into()
+    }
 }
 
 fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
@@ -366,12 +377,9 @@ fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
 pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
     let f = obs.frame;
     let i = &obs.camera.intrinsics;
-    let image = |encoding: pb::ImageEncoding, data: Vec<u8>| pb::Image {
-        width: f.width,
-        height: f.height,
-        encoding: encoding as i32,
-        data: data.into(),
-    };
+    let (width, height) = (f.width, f.height);
+    let image =
+        |encoding: pb::ImageEncoding, data: bytes::Bytes| pb::Image { width, height, encoding: encoding as i32, data };
     let frame = pb::RgbdFrame {
         stamp: Some(stamp(obs.stamp)),
         intrinsics: Some(pb::CameraIntrinsics {
@@ -383,9 +391,9 @@ pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
             cy: i.cy,
         }),
         camera_pose: Some(pose_to_pb(&obs.camera.pose)),
-        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb)),
-        depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(&f.depth))),
-        instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(&f.ids))),
+        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb.into())),
+        depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(f.depth))),
+        instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(f.ids))),
         labels: obs
             .labels
             .iter()
@@ -454,6 +462,12 @@ pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Vec<(f64, BodyCommand)>, S
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn u16_images_go_out_little_endian() {
+        let b = u16_bytes(vec![0x0102, 0xFFFE, 0, 1000]);
+        assert_eq!(&b[..], &[0x02, 0x01, 0xFE, 0xFF, 0, 0, 0xE8, 0x03]);
+    }
 
     fn traj(names: &[&str], points: &[(f64, Vec<f64>)]) -> pb::BodyCommand {
         pb::BodyCommand {

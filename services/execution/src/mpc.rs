@@ -92,7 +92,12 @@ pub struct MpcConfig {
     /// |u₀ − u₀*|: median 1.0e-7 rad/s (was 1.3e-7), p90 5.2e-5 (1.1e-4),
     /// max 7.7e-4 (8.8e-4); at 1e-5 it would be median 4.7e-6, p90 1.8e-3.
     pub tolerance: f64,
-    /// Wall-clock limit of one solve, s.
+    /// Wall-clock limit of one solve, s: a guard against a solve that
+    /// hangs, not a budget (`max_iter` bounds the work). 50 ms, half a
+    /// tick: at 10 ms a loaded machine (two bench workers and a build)
+    /// preempted solves past the limit, the previous trajectory was kept,
+    /// and the same simulated episode came out differently from run to run
+    /// (tidy-desk seed 12: 1183 ticks alone, 1111 beside three busy loops).
     pub time_limit: f64,
     /// Iteration limit of one solve.
     pub max_iter: u32,
@@ -124,7 +129,7 @@ impl Default for MpcConfig {
             max_halfspaces: 4,
             halfspace_margin: 0.01,
             tolerance: 3e-7,
-            time_limit: 0.01,
+            time_limit: 0.05,
             max_iter: 50,
             equilibrate: false,
         }

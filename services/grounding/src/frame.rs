@@ -132,7 +132,15 @@ impl U16Image {
                 format!("{} bytes, expected {} for {}x{} u16", img.data.len(), 2 * n, img.width, img.height),
             ));
         }
-        let data = img.data.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+        let mut data = vec![0u16; n];
+        if cfg!(target_endian = "little") {
+            // one copy of the wire bytes (alignment need not match, so not a view)
+            bytemuck::cast_slice_mut::<u16, u8>(&mut data).copy_from_slice(&img.data);
+        } else {
+            for (d, c) in data.iter_mut().zip(img.data.chunks_exact(2)) {
+                *d = u16::from_le_bytes([c[0], c[1]]);
+            }
+        }
         Ok(Self { width: img.width, height: img.height, data })
     }
 
