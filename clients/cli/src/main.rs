@@ -211,10 +211,9 @@ async fn bench(args: BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `run` and `bench` print their own progress: unless CYBO_LOG or the config
-/// asks for more, service logs show warnings only.
-/// Unless logging was configured (`CYBO_LOG`, `log.filter`), log from
-/// `level` up only, and nothing of each request.
+/// `run` and `bench` print their own progress: unless logging was
+/// configured (`CYBO_LOG`, `log.filter`), the services log from `level` up
+/// only, and nothing of each request.
 fn quiet_by_default(config: &mut Config, level: &str) {
     if std::env::var_os("CYBO_LOG").is_none() && config.log.filter == "info" {
         config.log.filter = format!("{level},tower_http=off");

@@ -318,8 +318,6 @@ fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
     format!("{}({})", c.key, args.join(", "))
 }
 
-/// Little-endian bytes of a u16 image (one pass of fixed-size copies, which
-/// the compiler turns into a bulk copy on little-endian targets).
 /// A `u16` image's pixels as the little-endian bytes the wire carries.
 struct U16Le(Vec<u16>);
 
