@@ -479,38 +479,49 @@ impl Renderer {
         }
     }
 
-    /// Colour and id per pixel from the winners: flat faces from the table,
-    /// curved surfaces shaded per pixel.
+    /// Colour and id per pixel from the winners: every pixel from the flat
+    /// faces' table first (one branch-free lookup per pixel; a curved tag's
+    /// entry is a placeholder), then the pixels curved surfaces won, shaded
+    /// one by one within their primitives' rectangles.
     #[inline(always)]
     fn shading_pass(&self, out: &mut Frame) {
         let w = self.intr.width as usize;
         if w == 0 {
             return;
         }
+        let flat = &self.flat[..];
+        for (tag, (px, id)) in self.tag.iter().zip(out.rgb.chunks_exact_mut(3).zip(out.ids.iter_mut())) {
+            let f = flat[*tag as usize];
+            px.copy_from_slice(&f.rgb);
+            *id = f.id;
+        }
         // Light from above, slightly from the front-left (world frame).
         let light = Vector3::new(0.3f32, 0.2, 1.0).normalize();
-        let rows = self.tag.chunks_exact(w).zip(self.zbuf.chunks_exact(w));
-        let out_rows = out.rgb.chunks_exact_mut(w * 3).zip(out.ids.chunks_exact_mut(w));
-        for (((trow, zrow), (rgb_row, id_row)), &b) in rows.zip(out_rows).zip(&self.ray_b) {
-            for (u, ((&tag, px), id)) in trow.iter().zip(rgb_row.chunks_exact_mut(3)).zip(id_row.iter_mut()).enumerate()
-            {
-                if tag % FACES as u32 != CURVED {
-                    let f = self.flat[tag as usize];
-                    px.copy_from_slice(&f.rgb);
-                    *id = f.id;
-                    continue;
+        for (pi, p) in self.prims.iter().enumerate() {
+            if !matches!(p.shape, PrimShape::Cylinder(..) | PrimShape::Sphere(_)) {
+                continue;
+            }
+            let curved = (pi as u32 + 1) * FACES as u32 + CURVED;
+            let [u0, v0, u1, v1] = p.rect;
+            for v in v0..v1 {
+                let b = self.ray_b[v];
+                for u in u0..u1 {
+                    let i = v * w + u;
+                    if self.tag[i] != curved {
+                        continue;
+                    }
+                    let t = self.zbuf[i];
+                    let d = p.c0 * self.ray_a[u] + p.c1 * b + p.c2;
+                    let hit = p.o + d * t;
+                    let nl = curved_normal(&p.shape, &hit);
+                    let head = d.normalize().dot(&nl).abs();
+                    let shade = 0.35 + 0.45 * (p.rot * nl).dot(&light).max(0.0) + 0.2 * head;
+                    let px = &mut out.rgb[i * 3..i * 3 + 3];
+                    px[0] = channel(p.color[0], shade);
+                    px[1] = channel(p.color[1], shade);
+                    px[2] = channel(p.color[2], shade);
+                    out.ids[i] = p.id;
                 }
-                let p = &self.prims[(tag / FACES as u32 - 1) as usize];
-                let t = zrow[u];
-                let d = p.c0 * self.ray_a[u] + p.c1 * b + p.c2;
-                let hit = p.o + d * t;
-                let nl = curved_normal(&p.shape, &hit);
-                let head = d.normalize().dot(&nl).abs();
-                let shade = 0.35 + 0.45 * (p.rot * nl).dot(&light).max(0.0) + 0.2 * head;
-                px[0] = channel(p.color[0], shade);
-                px[1] = channel(p.color[1], shade);
-                px[2] = channel(p.color[2], shade);
-                *id = p.id;
             }
         }
     }
