@@ -590,6 +590,8 @@ impl Grounder {
                         max = ?t.world_box().max.as_slice(),
                         truncated = t.extents_truncated,
                         seen_truncated = t.last.lifted.truncated,
+                        half = ?t.half_extents.as_slice(),
+                        yaw_deg = t.last.lifted.obb.rotation.euler_angles().2.to_degrees(),
                         "track box"
                     );
                     if t.missed_in_view > trk.max_stale_frames && t.attached.is_none() {

@@ -392,7 +392,14 @@ pub fn lift(
     let cov_w = rm * cov_c * rm.transpose();
 
     // 7. axes
-    let axes = if p.gravity_aligned { gravity_axes(&cov_w, p.isotropy_ratio) } else { pca_axes(&cov_w) };
+    s.inl.clear();
+    s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
+    let axes = if p.gravity_aligned {
+        let band = TOP_BAND_MIN_M.max(sigma_med);
+        gravity_axes(&cov_w, top_layer_cov(&s.inl, &rm, band, &mut s.tmp), p.isotropy_ratio)
+    } else {
+        pca_axes(&cov_w)
+    };
 
     // 8. percentile extents along the box axes, and along the world axes for the AABB
     let t = camera_pose.translation.vector;
@@ -404,8 +411,6 @@ pub fn lift(
         erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
         gravity_aligned: p.gravity_aligned,
     };
-    s.inl.clear();
-    s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
     let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, inliers);
     let obb_center = mean_w + axes * ((lo + hi) * 0.5);
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
@@ -649,11 +654,73 @@ fn select(v: &mut [f32], k: usize) -> f32 {
     *x
 }
 
-/// Gravity-aligned axes: yaw from the xy covariance, z up.
-fn gravity_axes(cov: &Matrix3<f64>, isotropy_ratio: f64) -> Matrix3<f64> {
+/// The top layer of a cloud is the points within this much (m) of its top
+/// level, at least (σ_z at the median depth when that is more).
+const TOP_BAND_MIN_M: f64 = 0.02;
+/// Fewer top-layer points than this give no yaw of their own.
+const TOP_LAYER_MIN_POINTS: usize = 16;
+/// The top level: this percentile of the points' heights (the highest one
+/// may be an outlier).
+const TOP_PERCENTILE: f64 = 0.95;
+
+/// The world-frame xy covariance of the cloud's top layer (the points of
+/// `inl`, camera frame, within `band` of the top level), each weighted by
+/// the surface it stands for (∝ z², the pixel's footprint), or None when the
+/// layer holds too few points.
+///
+/// The yaw of a gravity-aligned box comes from this rather than from the
+/// whole cloud: the side faces seen with a table's top fall, in xy, on its
+/// near edges, and that L of edge lines turned the covariance's axes (a
+/// 0.6 × 1.0 m coffee table at yaw 0, seen from 3 m across a corner, came out
+/// 16–20° off, its near corner 14 cm beyond the true one, and a cup put down
+/// there fell to the floor). The top layer of a table, a box or a tray is its
+/// whole footprint (3–4° off in that view).
+fn top_layer_cov(inl: &[[f32; 3]], rm: &Matrix3<f64>, band: f64, heights: &mut Vec<f32>) -> Option<Matrix3<f64>> {
+    if inl.is_empty() {
+        return None;
+    }
+    let row = |i: usize| (rm[(i, 0)] as f32, rm[(i, 1)] as f32, rm[(i, 2)] as f32);
+    let (rx, ry, rz) = (row(0), row(1), row(2));
+    let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
+    heights.clear();
+    heights.extend(inl.iter().map(|q| dot(rz, q)));
+    let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
+    // (select reorders the heights: they are computed again below)
+    let top = select(heights, k);
+    let (lo, hi) = (top - band as f32, top + band as f32);
+    // xy moments in the camera-centred world frame (a shift changes no
+    // covariance), f64 sums
+    let (mut w_sum, mut sx, mut sy, mut sxx, mut syy, mut sxy, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0usize);
+    for q in inl {
+        if !(lo..=hi).contains(&dot(rz, q)) {
+            continue;
+        }
+        let w = f64::from(q[2]) * f64::from(q[2]);
+        let (x, y) = (f64::from(dot(rx, q)), f64::from(dot(ry, q)));
+        w_sum += w;
+        sx += w * x;
+        sy += w * y;
+        sxx += w * x * x;
+        syy += w * y * y;
+        sxy += w * x * y;
+        n += 1;
+    }
+    if n < TOP_LAYER_MIN_POINTS || w_sum <= 0.0 {
+        return None;
+    }
+    let (mx, my) = (sx / w_sum, sy / w_sum);
+    let (cxx, cyy, cxy) = (sxx / w_sum - mx * mx, syy / w_sum - my * my, sxy / w_sum - mx * my);
+    Some(Matrix3::new(cxx, cxy, 0.0, cxy, cyy, 0.0, 0.0, 0.0, 0.0))
+}
+
+/// Gravity-aligned axes: yaw from the xy covariance of the top layer when
+/// there is one (see [`top_layer_cov`]), else of the whole cloud, z up. The
+/// whole cloud's footprint decides whether there is a yaw at all.
+fn gravity_axes(cov: &Matrix3<f64>, top: Option<Matrix3<f64>>, isotropy_ratio: f64) -> Matrix3<f64> {
     let (cxx, cyy, cxy) = (cov[(0, 0)], cov[(1, 1)], cov[(0, 1)]);
     let spread = ((cxx - cyy).powi(2) + 4.0 * cxy * cxy).sqrt();
     let anisotropy = spread / (cxx + cyy).max(1e-18);
+    let (cxx, cyy, cxy) = top.map_or((cxx, cyy, cxy), |c| (c[(0, 0)], c[(1, 1)], c[(0, 1)]));
     // θ ∈ (−π/2, π/2]: the major axis with x ≥ 0
     let theta = if anisotropy < isotropy_ratio { 0.0 } else { 0.5 * (2.0 * cxy).atan2(cxx - cyy) };
     let (s, c) = theta.sin_cos();
@@ -891,7 +958,13 @@ mod tests {
             let cov_w = rm * cov_c * rm.transpose();
 
             // 7. axes
-            let axes = if p.gravity_aligned { gravity_axes(&cov_w, p.isotropy_ratio) } else { pca_axes(&cov_w) };
+            let axes = if p.gravity_aligned {
+                let inl: Vec<[f32; 3]> = s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q).collect();
+                let band = TOP_BAND_MIN_M.max(sigma_med);
+                gravity_axes(&cov_w, top_layer_cov(&inl, &rm, band, &mut Vec::new()), p.isotropy_ratio)
+            } else {
+                pca_axes(&cov_w)
+            };
 
             // 8. percentile extents along the box axes, and along the world axes for the AABB
             let t = camera_pose.translation.vector;

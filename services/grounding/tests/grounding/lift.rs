@@ -124,6 +124,32 @@ fn yawed_box_gets_a_gravity_aligned_yaw() {
     assert!((l.centroid - Vector3::new(1.0, 0.0, 0.79)).norm() < 0.01, "{:?}", l.centroid);
 }
 
+/// A low table seen from 3 m across its corner (the place-coffee scene's
+/// view from the robot's start): the side faces the camera sees fall, in xy,
+/// on the table's near edges; the box's yaw comes from the table's top, so
+/// those edge lines do not turn it (from the whole cloud it came out 20° off).
+#[test]
+fn a_table_seen_across_its_corner_keeps_its_yaw() {
+    let table =
+        Object::boxed(1, "coffee table", &["coffee table"], [100, 60, 40], [1.11, 2.38, 0.325], [0.3, 0.5, 0.325]);
+    let scene = vec![table];
+    for seed in 0..4u64 {
+        let pose = raycast::looking_at([-0.9, 0.0, 1.25], [1.11, 2.38, 0.4]);
+        let r = raycast::render(&scene, &pose, Noise::d435(seed));
+        let depth = U16Image { width: W, height: H, data: r.depth };
+        let m = mask_of(&r.ids, 1);
+        let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default())
+            .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        // the major axis (the table's 1 m side) is world y
+        let x = l.obb.rotation * Vector3::x();
+        let off = x.y.atan2(x.x).abs().to_degrees();
+        let off = (off - 90.0).abs();
+        assert!(off < 6.0, "seed {seed}: the major axis is {off:.1}° off the table's long side");
+        let half = l.obb.half_extents;
+        assert!((half.x - 0.5).abs() < 0.08 && (half.y - 0.3).abs() < 0.08, "seed {seed}: half extents {half:?}");
+    }
+}
+
 #[test]
 fn a_flat_object_gets_an_upward_normal() {
     let scene = vec![
