@@ -8,8 +8,9 @@
 //! room (floor, walls, ceiling) is one inside-out box tested everywhere.
 //! A z-buffer pass finds the nearest primitive per pixel (one branch-free,
 //! auto-vectorised loop per shape over a row of its rectangle), then one
-//! shading pass (flat faces' colours come from a per-frame table, curved
-//! surfaces are shaded per pixel) and one noise pass write the outputs. No
+//! shading pass (every pixel's colour and id from a per-frame table of the
+//! flat faces, then the pixels curved surfaces won, shaded one by one within
+//! those primitives' rectangles) and one noise pass write the outputs. No
 //! allocation per pixel; the buffers live in the renderer and are reused.
 //!
 //! Simplifications: flat colours with Lambert shading from one fixed light

@@ -18,8 +18,9 @@
 //!    `sor_min_ratio`·μ), or it has no neighbour;
 //! 6. centroid and covariance weighted by 1/σ_z² (σ_z = k·z²), in the camera
 //!    frame, then rotated to the world once;
-//! 7. axes: gravity-aligned (world z, yaw from the xy covariance, snapped to 0
-//!    when the footprint is isotropic) for tabletop objects, or full PCA;
+//! 7. axes: gravity-aligned (world z, yaw from the xy covariance of the
+//!    cloud's top layer, see `top_layer_cov`, snapped to 0 when the whole
+//!    footprint is isotropic) for tabletop objects, or full PCA;
 //!    deterministic order (major first) and signs (right-handed, first axis
 //!    with x ≥ 0);
 //! 8. extents as `extent_percentile`…`1 − extent_percentile` percentiles along
