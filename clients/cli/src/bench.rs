@@ -115,6 +115,8 @@ pub struct EpisodeResult {
     pub replans: u32,
     pub recoveries: u32,
     pub ticks: u64,
+    /// Ticks whose frame was rendered and grounded.
+    pub frames: u64,
     pub sim_sec: f64,
     pub wall_sec: f64,
     /// Set when the episode could not run (an upstream error).
@@ -242,6 +244,7 @@ pub async fn run_bench(config: &Config, plan: &BenchPlan) -> anyhow::Result<Vec<
                         replans: r.replans,
                         recoveries: r.recoveries,
                         ticks: r.ticks,
+                        frames: r.frames,
                         sim_sec: r.task_sec,
                         wall_sec,
                         error: None,
@@ -260,6 +263,7 @@ pub async fn run_bench(config: &Config, plan: &BenchPlan) -> anyhow::Result<Vec<
                         replans: 0,
                         recoveries: 0,
                         ticks: 0,
+                        frames: 0,
                         sim_sec: 0.0,
                         wall_sec,
                         error: Some(e.to_string()),
@@ -327,6 +331,7 @@ mod tests {
             replans: 0,
             recoveries: 0,
             ticks: 0,
+            frames: 0,
             sim_sec: 0.0,
             wall_sec: 0.0,
             error: None,

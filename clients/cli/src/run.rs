@@ -161,8 +161,8 @@ pub fn outcome_text(report: &EpisodeReport, wall_sec: f64) -> String {
     }
     let _ = writeln!(
         out,
-        "observation time {:.1} s, {} ticks, {} retries, {} replans, {} recoveries; wall {:.1} s",
-        report.task_sec, report.ticks, report.retries, report.replans, report.recoveries, wall_sec
+        "observation time {:.1} s, {} ticks ({} frames grounded), {} retries, {} replans, {} recoveries; wall {:.1} s",
+        report.task_sec, report.ticks, report.frames, report.retries, report.replans, report.recoveries, wall_sec
     );
     out
 }

@@ -260,6 +260,8 @@ pub struct EpisodeReport {
     pub replans: u32,
     pub recoveries: u32,
     pub ticks: u64,
+    /// Frames grounded (ticks that rendered a frame, survey included).
+    pub frames: u64,
     pub task_sec: f64,
     pub last_verdict: Option<pb::Verdict>,
 }
@@ -401,6 +403,7 @@ impl Episode<'_> {
         obs: &mut pb::Observation,
         queries: &[pb::EntityQuery],
     ) -> Result<pb::GroundResponse, EpisodeError> {
+        self.report.frames += 1;
         let resp = self
             .clients
             .grounding
@@ -1675,6 +1678,20 @@ pub fn verdict_line(st: &Subtask, v: &pb::Verdict) -> String {
     if !failing.is_empty() {
         line.push_str(" — failing: ");
         line.push_str(&failing.join(", "));
+    }
+    // what holds but is uncertain (the failing ones carry their reason above)
+    let doubted: Vec<String> = v
+        .predicates
+        .iter()
+        .filter(|p| p.satisfied && p.uncertain)
+        .map(|p| {
+            let key = p.predicate.as_ref().map(|p| p.key.as_str()).unwrap_or("?");
+            if p.detail.is_empty() { key.to_owned() } else { format!("{key} ({})", p.detail) }
+        })
+        .collect();
+    if !doubted.is_empty() {
+        line.push_str(" — holding but uncertain: ");
+        line.push_str(&doubted.join(", "));
     }
     line
 }

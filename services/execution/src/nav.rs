@@ -298,6 +298,12 @@ pub struct FollowerConfig {
     pub turn_in_place: f64,
     /// Distance under which the final approach is omnidirectional (side and backward steps), m.
     pub fine_radius: f64,
+    /// On the path's last (straight, obstacle-free) segment, a goal closer
+    /// than this is stepped to directly, omnidirectionally, with the heading
+    /// corrected on the way, instead of turning to face it, walking and
+    /// turning back: a stance 36 cm to the side took two 90° turns and about
+    /// 9 s that way, m.
+    pub step_radius: f64,
     /// Heading gain, 1/s.
     pub k_yaw: f64,
     /// Position gain of the final approach, 1/s.
@@ -312,6 +318,7 @@ impl Default for FollowerConfig {
             yaw_tolerance: 0.06,
             turn_in_place: 0.6,
             fine_radius: 0.30,
+            step_radius: 0.8,
             k_yaw: 1.5,
             k_pos: 1.2,
         }
@@ -419,7 +426,10 @@ impl PathFollower {
                 prim = if yaw_err > 0.0 { Primitive::TurnLeft } else { Primitive::TurnRight };
                 want = BaseVelocity { vx: 0.0, vy: 0.0, wz: self.cfg.k_yaw * yaw_err };
             }
-        } else if dist_goal <= self.cfg.fine_radius || remaining <= self.cfg.fine_radius {
+        } else if dist_goal <= self.cfg.fine_radius
+            || remaining <= self.cfg.fine_radius
+            || (seg + 2 >= pts.len() && dist_goal <= self.cfg.step_radius)
+        {
             let l = pose.to_local(goal);
             let (vx, vy) = (self.cfg.k_pos * l[0], self.cfg.k_pos * l[1]);
             prim = if l[1].abs() > l[0].abs() {
@@ -560,6 +570,32 @@ mod tests {
             assert!(pose.dist([goal.x, goal.y]) < 0.05);
             assert_eq!(prims.contains("CarryAndWalk"), carrying, "{prims:?}");
             assert!(!prims.contains("Run"));
+        }
+    }
+
+    /// A stance a short straight step away (tidy-desk: 36 cm to the side,
+    /// beside the desk, to the tray) is stepped to without turning to face
+    /// it; turning in place to walk there and back took two 90° turns.
+    #[test]
+    fn a_short_step_to_the_side_or_back_is_taken_without_turning() {
+        for (goal, carrying) in [([0.05, -0.36], true), ([0.0, 0.6], false), ([-0.5, 0.1], true)] {
+            let path = Path { points: vec![[0.0, 0.0], goal] };
+            let mut f = PathFollower::new(path, 0.0, FollowerConfig::default(), None);
+            let mut pose = Pose2::default();
+            let mut worst_yaw: f64 = 0.0;
+            let mut ticks = 0;
+            while ticks < 600 {
+                let c = f.step(pose, carrying, ClipSelection::Canonical, 0.1);
+                if c.arrived {
+                    break;
+                }
+                pose = integrate(pose, c.velocity, 0.1);
+                worst_yaw = worst_yaw.max(pose.yaw.abs());
+                ticks += 1;
+            }
+            assert!(ticks < 600 && pose.dist(goal) <= 0.04, "{goal:?}: ended at {pose:?}");
+            assert!(worst_yaw < 0.1, "{goal:?}: turned {worst_yaw:.2} rad on the way");
+            assert!(ticks <= 40, "{goal:?}: {ticks} ticks");
         }
     }
 }
