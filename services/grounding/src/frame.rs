@@ -161,8 +161,10 @@ pub struct RgbImage {
     pub width: u32,
     /// Height, pixels.
     pub height: u32,
-    /// Three bytes a pixel.
-    pub data: Vec<u8>,
+    /// Three bytes a pixel: the wire image's own buffer, shared rather than
+    /// copied (decoding the frame and handing the colour image on to the
+    /// segmenter each copied its 0.9 MB at 640×480).
+    pub data: bytes::Bytes,
 }
 
 impl RgbImage {
@@ -316,7 +318,7 @@ impl Frame {
                             format!("{} bytes, expected {n} for {}x{} RGB8", img.data.len(), img.width, img.height),
                         ));
                     }
-                    Colour::Rgb8(RgbImage { width: img.width, height: img.height, data: img.data.to_vec() })
+                    Colour::Rgb8(RgbImage { width: img.width, height: img.height, data: img.data.clone() })
                 } else {
                     if img.data.is_empty() {
                         return Err(FieldError::new(format!("{p}.data"), "is empty"));
@@ -343,7 +345,7 @@ impl Frame {
                 width: img.width,
                 height: img.height,
                 encoding: pb::ImageEncoding::Rgb8 as i32,
-                data: img.data.clone().into(),
+                data: img.data.clone(),
             }),
             Colour::Encoded(img) => Some(img.clone()),
             Colour::None => None,
