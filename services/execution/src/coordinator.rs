@@ -800,6 +800,26 @@ impl Executor {
                 clear_the_way(&mut fresh, a.stage, t, input.world);
                 lift_over_neighbours(&mut fresh, a.stage, t, input.world);
             }
+            // The put-down spot moved since the hand went over it: go back
+            // over the new one at carrying height rather than lower onto it
+            // on a slant past what stands in the container.
+            let over_at = a.stages.iter().position(|s| s.phase == Phase::OverDestination);
+            if let (Some(over_at), Some(Goal::HandTo { position: new, .. }), Some(Goal::HandTo { position: old, .. })) =
+                (over_at, fresh.get(a.stage).map(|s| s.goal), a.stages.get(a.stage).map(|s| s.goal))
+                && a.stages[a.stage].phase == Phase::Lower
+                && (new.x - old.x).hypot(new.y - old.y) > LOWER_SPOT_SHIFT_M
+            {
+                tracing::debug!(from = ?[old.x, old.y], to = ?[new.x, new.y], "the put-down spot moved: over it again");
+                for i in over_at..=a.stage {
+                    a.stages[i].goal = fresh[i].goal;
+                }
+                a.stage = over_at;
+                a.refreshed = Some(over_at);
+                a.stage_started = input.state.stamp;
+                a.best_error = f64::INFINITY;
+                a.best_at = input.state.stamp;
+                return;
+            }
             if let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage)) {
                 old.goal = new.goal;
             }
@@ -1363,6 +1383,10 @@ pub const CLOSER_LOOK_BEYOND_M: f64 = 1.5;
 /// A PLACE whose lowering stalls within this distance (m) of its contact
 /// point releases from there (the drop is that short).
 const LOWER_STALL_RELEASE_M: f64 = 0.09;
+/// A put-down spot that moves farther than this (m, horizontally) between
+/// the hand going over it and the lowering sends the hand over the new spot
+/// first.
+const LOWER_SPOT_SHIFT_M: f64 = 0.03;
 
 /// A walk whose base has not moved this far (m) or turned this much (rad) …
 const BLOCKED_PROGRESS_M: f64 = 0.01;
@@ -1460,7 +1484,14 @@ fn free_spot(
     else {
         return None;
     };
-    let best = free_point(carried, dest, world, [over.x, over.y]).or(chosen)?;
+    // The spot chosen before stays while it is still free, and when it is
+    // not the nearest free one to it is taken: re-choosing around the
+    // planned point let a new view of the others move the spot across the
+    // tray between the stages (tidy-desk seed 11: 22 cm, from over the
+    // destination to the start of the lowering, and the can lowered on the
+    // diagonal swept the bottle out of the tray).
+    let from = chosen.unwrap_or([over.x, over.y]);
+    let best = free_point(carried, dest, world, from).or(chosen)?;
     let (dx, dy) = (best[0] - over.x, best[1] - over.y);
     for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
         if let Goal::HandTo { position, .. } = &mut st.goal {
@@ -1808,6 +1839,21 @@ mod tests {
         let mut later = fresh.clone();
         assert_eq!(free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![] }, chosen), chosen);
         assert_eq!(goals(&later), g);
+        // the cup seen 2 cm off where it was: the chosen point is still free
+        // and stays (re-choosing around the tray's centre would move it)
+        let moved = obstacle("cup_1", [0.42, -0.41, 0.83], [0.04, 0.04, 0.05]);
+        let mut later = fresh.clone();
+        let again = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![moved.clone()] }, chosen);
+        assert_eq!(again, chosen);
+        let fresh_choice = free_spot(&mut fresh.clone(), &bottle, &tray, &Workspace { obstacles: vec![moved] }, None);
+        assert_ne!(fresh_choice, chosen, "the test's cup shift changes the choice made afresh");
+        // a cup standing on the chosen point: the nearest free point to it
+        let c = chosen.unwrap_or_default();
+        let on_it = obstacle("cup_1", [c[0], c[1], 0.83], [0.04, 0.04, 0.05]);
+        let mut later = fresh.clone();
+        let moved_to = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![on_it] }, chosen);
+        let m = moved_to.unwrap_or_default();
+        assert!((m[0] - c[0]).hypot(m[1] - c[1]) >= 0.04 + 0.0325 + FREE_SPOT_GAP_M - 1e-9, "{m:?} off the cup");
     }
 
     #[test]

@@ -112,11 +112,14 @@ impl Scene {
         self.entities.iter().filter(|e| e.container).collect()
     }
 
-    /// Movable, non-container objects resting on `support`, in scene order.
+    /// Movable, non-container objects resting on `support` that a tidy-up
+    /// puts away (not [`LEFT_BY_TIDY`]), in scene order.
     pub fn clutter_on(&self, support: &str) -> Vec<&Entity> {
         self.entities
             .iter()
-            .filter(|e| e.support.as_deref() == Some(support) && e.is_movable() && !e.container)
+            .filter(|e| {
+                e.support.as_deref() == Some(support) && e.is_movable() && !e.container && !left_by_tidy(&e.category)
+            })
             .collect()
     }
 }
@@ -160,6 +163,17 @@ pub const FIXTURES: &[&str] =
 /// Whether `c` is a fixture (never picked by tidy or sort).
 pub fn is_fixture(c: &str) -> bool {
     c.split('_').any(|w| FIXTURES.contains(&canonical(w).as_str()))
+}
+
+/// Things a tidy-up leaves where they lie: it puts the loose things into a
+/// tray or basket, and a book belongs on the desk, not in the tray (put in
+/// after the rest, it tipped what stood there out: tidy-desk seed 4). A sort
+/// by class still takes them ("stationery into the box").
+pub const LEFT_BY_TIDY: &[&str] = &["book", "notebook"];
+
+/// Whether a tidy-up leaves things of category `c` where they lie.
+pub fn left_by_tidy(c: &str) -> bool {
+    c.split('_').any(|w| LEFT_BY_TIDY.contains(&canonical(w).as_str()))
 }
 
 /// Words for people.
@@ -271,6 +285,29 @@ mod tests {
         assert_eq!(canonical("Mugs"), "cup");
         assert_eq!(class_of("apples"), Some("fruit"));
         assert_eq!(normalise_category(" Paper Cup "), "paper_cup");
+    }
+
+    #[test]
+    fn a_tidy_up_leaves_books_and_fixtures_on_the_desk() {
+        let on_desk = |r: &str, category: &str, container: bool| Entity {
+            r#ref: r.into(),
+            category: category.into(),
+            phrases: vec![category.replace('_', " ")],
+            support: Some("desk_1".into()),
+            container,
+        };
+        let scene = Scene {
+            entities: vec![
+                on_desk("cup_1", "cup", false),
+                on_desk("book_1", "book", false),
+                on_desk("notebook_1", "spiral_notebook", false),
+                on_desk("lamp_1", "lamp", false),
+                on_desk("pen_1", "pen", false),
+                on_desk("tray_1", "tray", true),
+            ],
+        };
+        let refs: Vec<&str> = scene.clutter_on("desk_1").iter().map(|e| e.r#ref.as_str()).collect();
+        assert_eq!(refs, ["cup_1", "pen_1"]);
     }
 
     #[test]
