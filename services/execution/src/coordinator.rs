@@ -1490,8 +1490,11 @@ fn free_spot(
     // tray between the stages (tidy-desk seed 11: 22 cm, from over the
     // destination to the start of the lowering, and the can lowered on the
     // diagonal swept the bottle out of the tray).
-    let from = chosen.unwrap_or([over.x, over.y]);
-    let best = free_point(carried, dest, world, from).or(chosen)?;
+    // (A spot the container has moved away from, pushed or re-measured, is
+    // chosen afresh.)
+    let kept = chosen.filter(|p| within_floor(carried, dest, *p));
+    let from = kept.unwrap_or([over.x, over.y]);
+    let best = free_point(carried, dest, world, from).or(kept)?;
     let (dx, dy) = (best[0] - over.x, best[1] - over.y);
     for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
         if let Goal::HandTo { position, .. } = &mut st.goal {
@@ -1500,6 +1503,17 @@ fn free_spot(
         }
     }
     Some(best)
+}
+
+/// Whether `carried` stood at `p` (world xy) stays inside `dest`'s floor,
+/// [`FREE_SPOT_WALL_M`] off its walls.
+fn within_floor(carried: &TargetHandle, dest: &TargetHandle, p: [f64; 2]) -> bool {
+    let (s, c) = dest.yaw.sin_cos();
+    let (dx, dy) = (p[0] - dest.centroid[0], p[1] - dest.centroid[1]);
+    let r = 0.5 * carried.extent[0].max(carried.extent[1]);
+    let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
+    let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
+    (c * dx + s * dy).abs() <= hx + 1e-9 && (-s * dx + c * dy).abs() <= hy + 1e-9
 }
 
 /// The point of `dest`'s floor (world xy) nearest `here` where `carried`
@@ -1854,6 +1868,19 @@ mod tests {
         let moved_to = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![on_it] }, chosen);
         let m = moved_to.unwrap_or_default();
         assert!((m[0] - c[0]).hypot(m[1] - c[1]) >= 0.04 + 0.0325 + FREE_SPOT_GAP_M - 1e-9, "{m:?} off the cup");
+        // the tray pushed 25 cm: the old spot is no longer over its floor,
+        // and the spot is chosen afresh inside it
+        let pushed = handle("tray_1", [0.40, -0.15, 0.78], [0.36, 0.26, 0.06]);
+        let cup = obstacle("cup_1", [0.40, -0.15, 0.83], [0.04, 0.04, 0.05]);
+        let p = free_spot(
+            &mut carried_place(&bottle, &pushed),
+            &bottle,
+            &pushed,
+            &Workspace { obstacles: vec![cup] },
+            chosen,
+        )
+        .unwrap_or_default();
+        assert!(within_floor(&bottle, &pushed, p) && !within_floor(&bottle, &pushed, c), "{p:?} (was {c:?})");
     }
 
     #[test]
