@@ -278,6 +278,21 @@ struct Active {
     lean: f64,
 }
 
+impl Active {
+    /// Makes `stage` the running one from `stamp`: its progress bookkeeping
+    /// starts afresh, and so do the arms' per-stage references.
+    fn start_stage(&mut self, stage: usize, stamp: f64) {
+        self.stage = stage;
+        self.stage_started = stamp;
+        self.best_error = f64::INFINITY;
+        self.best_at = stamp;
+        for r in &mut self.arms {
+            r.stage_origin = None;
+            r.held_offset = None;
+        }
+    }
+}
+
 /// The execution core. Build once per robot; `begin` a subtask, `step` every tick.
 #[derive(Debug)]
 pub struct Executor {
@@ -813,11 +828,8 @@ impl Executor {
                 for i in over_at..=a.stage {
                     a.stages[i].goal = fresh[i].goal;
                 }
-                a.stage = over_at;
+                a.start_stage(over_at, input.state.stamp);
                 a.refreshed = Some(over_at);
-                a.stage_started = input.state.stamp;
-                a.best_error = f64::INFINITY;
-                a.best_at = input.state.stamp;
                 return;
             }
             if let (Some(new), Some(old)) = (fresh.get(a.stage), a.stages.get_mut(a.stage)) {
@@ -1064,14 +1076,7 @@ impl Executor {
                 offset = ?a.arms.first().and_then(|r| r.held_offset).map(|o| [o.x, o.y, o.z]),
                 "stage done"
             );
-            a.stage += 1;
-            a.stage_started = state.stamp;
-            a.best_error = f64::INFINITY;
-            a.best_at = state.stamp;
-            for r in &mut a.arms {
-                r.stage_origin = None;
-                r.held_offset = None;
-            }
+            a.start_stage(a.stage + 1, state.stamp);
             if a.stage >= a.stages.len() {
                 a.mode = Mode::Finished(ExecStatus::Succeeded);
                 out.complete = true;
@@ -1508,12 +1513,23 @@ fn free_spot(
 /// Whether `carried` stood at `p` (world xy) stays inside `dest`'s floor,
 /// [`FREE_SPOT_WALL_M`] off its walls.
 fn within_floor(carried: &TargetHandle, dest: &TargetHandle, p: [f64; 2]) -> bool {
+    let l = container_local(dest, p);
+    let [hx, hy] = floor_half(carried, dest);
+    l[0].abs() <= hx + 1e-9 && l[1].abs() <= hy + 1e-9
+}
+
+/// `p` (world xy) in `dest`'s frame (centred, along its yaw).
+fn container_local(dest: &TargetHandle, p: [f64; 2]) -> [f64; 2] {
     let (s, c) = dest.yaw.sin_cos();
     let (dx, dy) = (p[0] - dest.centroid[0], p[1] - dest.centroid[1]);
+    [c * dx + s * dy, -s * dx + c * dy]
+}
+
+/// Half extents (m, container frame) of the part of `dest`'s floor where
+/// `carried`'s centre may stand, [`FREE_SPOT_WALL_M`] off the walls.
+fn floor_half(carried: &TargetHandle, dest: &TargetHandle) -> [f64; 2] {
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
-    let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
-    let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
-    (c * dx + s * dy).abs() <= hx + 1e-9 && (-s * dx + c * dy).abs() <= hy + 1e-9
+    [0, 1].map(|i| (0.5 * dest.extent[i] - r - FREE_SPOT_WALL_M).max(0.0))
 }
 
 /// The point of `dest`'s floor (world xy) nearest `here` where `carried`
@@ -1521,12 +1537,8 @@ fn within_floor(carried: &TargetHandle, dest: &TargetHandle, p: [f64; 2]) -> boo
 /// way at `here` (or nothing stands in it).
 fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, here: [f64; 2]) -> Option<[f64; 2]> {
     let (s, c) = dest.yaw.sin_cos();
-    let to_local = |p: [f64; 2]| {
-        let (dx, dy) = (p[0] - dest.centroid[0], p[1] - dest.centroid[1]);
-        [c * dx + s * dy, -s * dx + c * dy]
-    };
     let inside = |p: [f64; 2]| {
-        let l = to_local(p);
+        let l = container_local(dest, p);
         l[0].abs() <= 0.5 * dest.extent[0] && l[1].abs() <= 0.5 * dest.extent[1]
     };
     let others: Vec<([f64; 2], f64)> = world
@@ -1549,8 +1561,7 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
     let clearance =
         |p: [f64; 2]| others.iter().map(|(q, r)| (p[0] - q[0]).hypot(p[1] - q[1]) - r).fold(f64::INFINITY, f64::min);
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
-    let hx = (0.5 * dest.extent[0] - r - FREE_SPOT_WALL_M).max(0.0);
-    let hy = (0.5 * dest.extent[1] - r - FREE_SPOT_WALL_M).max(0.0);
+    let [hx, hy] = floor_half(carried, dest);
     let need = r + FREE_SPOT_GAP_M;
     if clearance(here) >= need {
         return None;
