@@ -154,6 +154,10 @@ pub(crate) struct Renderer {
     /// Colour and id per tag for flat faces (boxes and the room); entry 0 is
     /// "nothing" (black, id 0), curved tags' entries are unused.
     flat: Vec<Flat>,
+    /// The z-buffer pass's scratch: a copy of the row of `zbuf` and `tag`
+    /// a primitive is tested against (see [`Self::raster`]).
+    old_z: Vec<f32>,
+    old_tag: Vec<u32>,
     /// Standard normal samples, indexed by noise bits.
     noise: Box<[f32; NOISE_TABLE]>,
     row_noise: RowNoise,
@@ -168,13 +172,32 @@ struct RowNoise {
     hi: Vec<u32>,
     /// Standard normal sample per pixel (table entry picked by the draw).
     g: Vec<f32>,
+    /// Each pixel's right neighbour's z (the last pixel's own).
+    right: Vec<f32>,
 }
 
 /// The shaded colour and id of one flat face of one primitive.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 struct Flat {
     rgb: [u8; 3],
     id: u16,
+    /// `rgb` for 16 pixels in a row (what [`fill_run`] stores).
+    rgb16: [u8; 48],
+}
+
+impl Flat {
+    /// Black, id 0: "nothing" (and the curved tags' placeholder).
+    const NOTHING: Flat = Flat::new([0; 3], 0);
+
+    const fn new(rgb: [u8; 3], id: u16) -> Self {
+        let mut rgb16 = [0; 48];
+        let mut i = 0;
+        while i < 48 {
+            rgb16[i] = rgb[i % 3];
+            i += 1;
+        }
+        Self { rgb, id, rgb16 }
+    }
 }
 
 #[inline(always)]
@@ -211,8 +234,10 @@ impl Renderer {
             tag: vec![NOTHING; n],
             prims: Vec::new(),
             flat: Vec::new(),
+            old_z: vec![0.0; w],
+            old_tag: vec![0; w],
             noise,
-            row_noise: RowNoise { lo: vec![0; w], hi: vec![0; w], g: vec![0.0; w] },
+            row_noise: RowNoise { lo: vec![0; w], hi: vec![0; w], g: vec![0.0; w], right: vec![0.0; w] },
             wall_id,
         }
     }
@@ -224,7 +249,7 @@ impl Renderer {
     fn prepare(&mut self, cam_rot: &Matrix3<f64>, cam_pos: &Vector3<f64>, world: &[WorldPrim]) {
         self.prims.clear();
         self.flat.clear();
-        self.flat.resize(FACES, Flat::default());
+        self.flat.resize(FACES, Flat::NOTHING);
         let (w, h) = (self.intr.width as usize, self.intr.height as usize);
         let cam_rot_t = cam_rot.transpose();
         for p in world {
@@ -298,7 +323,7 @@ impl Renderer {
             let color = [p.color[0] as f32, p.color[1] as f32, p.color[2] as f32];
             let alt_color = [p.alt_color[0] as f32, p.alt_color[1] as f32, p.alt_color[2] as f32];
             // Each flat face's shade, colour and id (the same for all its pixels).
-            let mut faces = [Flat::default(); FACES];
+            let mut faces = [Flat::NOTHING; FACES];
             for (f, flat) in faces.iter_mut().enumerate().take(6) {
                 let axis = f / 2;
                 let sign = if f % 2 == 1 { 1.0 } else { -1.0 };
@@ -312,7 +337,7 @@ impl Renderer {
                 // Room: every face but the floor (z−, code 4) is wall.
                 let wall = inward && f != 4;
                 let (id, col) = if wall { (self.wall_id, alt_color) } else { (p.id, color) };
-                *flat = Flat { rgb: [channel(col[0], shade), channel(col[1], shade), channel(col[2], shade)], id };
+                *flat = Flat::new([channel(col[0], shade), channel(col[1], shade), channel(col[2], shade)], id);
             }
             self.flat.extend_from_slice(&faces);
             self.prims.push(Prim {
@@ -445,7 +470,11 @@ impl Renderer {
     /// the first primitive, over the whole screen, writes every pixel. `hit`
     /// takes the ray direction in the primitive's frame. The inner loop is
     /// plain `f32`/`u32` lanes with selects and no early exit, so it
-    /// vectorises.
+    /// vectorises. Its stores are unconditional: storing a select between a
+    /// new value and the one just loaded from the same address is turned
+    /// into a per-lane masked store (`vmaskmovps`, which made a box's loop
+    /// take about twice as long on an AMD Zen 3), so the old values are
+    /// read from a copy of the row instead.
     #[inline(always)]
     fn raster<const FIRST: bool, F: Fn([f32; 3]) -> (f32, u32)>(&mut self, pi: usize, p: &Prim, hit: F) {
         let w = self.intr.width as usize;
@@ -459,31 +488,38 @@ impl Renderer {
             let row = v * w;
             let zrow = &mut self.zbuf[row + u0..row + u1];
             let trow = &mut self.tag[row + u0..row + u1];
-            for ((z, tag), &a) in zrow.iter_mut().zip(trow.iter_mut()).zip(arow) {
-                // d = c0·a + base, component by component.
-                let d = [c0.x * a + base.x, c0.y * a + base.y, c0.z * a + base.z];
-                let (t, f) = hit(d);
-                if FIRST {
+            // d = c0·a + base, component by component.
+            let dir = |a: f32| [c0.x * a + base.x, c0.y * a + base.y, c0.z * a + base.z];
+            if FIRST {
+                for ((z, tag), &a) in zrow.iter_mut().zip(trow.iter_mut()).zip(arow) {
+                    let (t, f) = hit(dir(a));
                     // As against a cleared buffer: a hit is finite.
                     *z = t;
                     *tag = (tag0 | f) & u32::from(t < f32::INFINITY).wrapping_neg();
-                } else {
-                    // Unconditional stores (a select of the old value would
-                    // be turned into per-lane conditional stores): neither
-                    // value is NaN, so `min` keeps `t` exactly where it is
-                    // nearer.
-                    let nearer = u32::from(t < *z).wrapping_neg();
-                    *z = t.min(*z);
-                    *tag ^= (*tag ^ (tag0 | f)) & nearer;
+                }
+            } else {
+                let old_z = &mut self.old_z[..zrow.len()];
+                let old_tag = &mut self.old_tag[..trow.len()];
+                old_z.copy_from_slice(zrow);
+                old_tag.copy_from_slice(trow);
+                let old = old_z.iter().zip(old_tag.iter());
+                for (((z, tag), &a), (&z_old, &tag_old)) in zrow.iter_mut().zip(trow.iter_mut()).zip(arow).zip(old) {
+                    let (t, f) = hit(dir(a));
+                    let nearer = t < z_old;
+                    *z = if nearer { t } else { z_old };
+                    *tag = if nearer { tag0 | f } else { tag_old };
                 }
             }
         }
     }
 
     /// Colour and id per pixel from the winners: every pixel from the flat
-    /// faces' table first (one branch-free lookup per pixel; a curved tag's
-    /// entry is a placeholder), then the pixels curved surfaces won, shaded
-    /// one by one within their primitives' rectangles.
+    /// faces' table first (a curved tag's entry is a placeholder), then the
+    /// pixels curved surfaces won, shaded one by one within their
+    /// primitives' rectangles. The table is read once per run of equal tags
+    /// (rows are long runs of one face, like the id runs `Sim::render`
+    /// counts): a run's end is found 16 tags at a time (a compare that
+    /// vectorises) and the run is filled with wide stores ([`fill_run`]).
     #[inline(always)]
     fn shading_pass(&self, out: &mut Frame) {
         let w = self.intr.width as usize;
@@ -491,10 +527,22 @@ impl Renderer {
             return;
         }
         let flat = &self.flat[..];
-        for (tag, (px, id)) in self.tag.iter().zip(out.rgb.chunks_exact_mut(3).zip(out.ids.iter_mut())) {
-            let f = flat[*tag as usize];
-            px.copy_from_slice(&f.rgb);
-            *id = f.id;
+        let tags = &self.tag[..];
+        let mut i = 0;
+        while let Some(&cur) = tags.get(i) {
+            let mut j = i + 1;
+            while let Some(block) = tags.get(j..j + 16) {
+                if block.iter().fold(0, |acc, &t| acc | (t ^ cur)) != 0 {
+                    break;
+                }
+                j += 16;
+            }
+            while tags.get(j) == Some(&cur) {
+                j += 1;
+            }
+            let f = &flat[cur as usize];
+            fill_run(&mut out.rgb[i * 3..j * 3], &mut out.ids[i..j], f);
+            i = j;
         }
         // Light from above, slightly from the front-left (world frame).
         let light = Vector3::new(0.3f32, 0.2, 1.0).normalize();
@@ -530,8 +578,8 @@ impl Renderer {
     /// Depth in mm from the z-buffer, with the noise model: per pixel one
     /// 64-bit splitmix draw r gives dropout (bits 0..24), flying pixel
     /// (24..48, where it lands: 48..64) and the Gaussian sample (12..24).
-    /// Per row the draws are made first (eight at a time, which vectorises),
-    /// then a branch-free float loop (which vectorises too) applies them.
+    /// Per row the draws are made first (one loop, which vectorises), then
+    /// a branch-free float loop (which vectorises too) applies them.
     #[inline(always)]
     fn depth_pass(&mut self, noise: &NoiseParams, frame_key: u64, out: &mut Frame) {
         let (w, h) = (self.intr.width as usize, self.intr.height as usize);
@@ -546,12 +594,13 @@ impl Renderer {
         let (drop, fly) = (cap(noise.dropout), cap(noise.flying_pixel));
         let edge = noise.edge_threshold as f32;
         let key = splitmix(frame_key);
+        const STEP: u64 = 0xD6E8_FEB8_6659_FD93;
         let mm = |z: f32| {
             let mm = trunc_u16((z * 1000.0 + 0.5).clamp(1.0, 65535.0));
             if (z < zmin) | (z > zmax) { 0 } else { mm }
         };
         let table = &*self.noise;
-        let RowNoise { lo, hi, g } = &mut self.row_noise;
+        let RowNoise { lo, hi, g, right } = &mut self.row_noise;
         for v in 0..h {
             let row = &self.zbuf[v * w..(v + 1) * w];
             // Below the last row is the row itself (no step there).
@@ -563,20 +612,14 @@ impl Renderer {
                 }
                 continue;
             }
-            // The draws (also made for pixels without depth: unused there).
-            let draw = |u: usize| splitmix(key ^ ((v * w + u) as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93));
-            let mut lo8 = lo.chunks_exact_mut(8);
-            let mut hi8 = hi.chunks_exact_mut(8);
-            for (c, (lo8, hi8)) in (&mut lo8).zip(&mut hi8).enumerate() {
-                for l in 0..8 {
-                    let r = draw(c * 8 + l);
-                    lo8[l] = r as u32;
-                    hi8[l] = (r >> 32) as u32;
-                }
-            }
-            let done = w - lo8.len();
-            for (u, (lo, hi)) in lo8.into_remainder().iter_mut().zip(hi8.into_remainder()).enumerate() {
-                let r = draw(done + u);
+            // The draws (also made for pixels without depth: unused there):
+            // pixel i's is splitmix(key ^ i·STEP), with i·STEP stepped by
+            // additions (the same value modulo 2⁶⁴, one multiplication less
+            // per pixel; the loop vectorises).
+            let mut i_step = ((v * w) as u64).wrapping_mul(STEP);
+            for (lo, hi) in lo.iter_mut().zip(hi.iter_mut()) {
+                let r = splitmix(key ^ i_step);
+                i_step = i_step.wrapping_add(STEP);
                 (*lo, *hi) = (r as u32, (r >> 32) as u32);
             }
             for (g, &lo) in g.iter_mut().zip(lo.iter()) {
@@ -599,15 +642,31 @@ impl Renderer {
                 let z_mm = mm(zn);
                 if z.is_finite() & keep { z_mm } else { 0 }
             };
-            // The last column's right neighbour is itself.
-            let n1 = w - 1;
-            let (zs, right, below) = (&row[..n1], &row[1..], &below_row[..n1]);
-            let (gs, los, his, ds) = (&g[..n1], &lo[..n1], &hi[..n1], &mut drow[..n1]);
-            for i in 0..n1 {
-                ds[i] = noisy(zs[i], right[i], below[i], gs[i], los[i], his[i]);
+            // The last column's right neighbour is itself. (A shifted copy
+            // of the row, so that one loop of equal-length slices covers
+            // every pixel and only `w % 8` of them are left to scalar code.)
+            right[..w - 1].copy_from_slice(&row[1..]);
+            right[w - 1] = row[w - 1];
+            let (right, below, g, lo, hi) = (&right[..w], &below_row[..w], &g[..w], &lo[..w], &hi[..w]);
+            for i in 0..w {
+                drow[i] = noisy(row[i], right[i], below[i], g[i], lo[i], hi[i]);
             }
-            drow[n1] = noisy(row[n1], row[n1], below_row[n1], g[n1], lo[n1], hi[n1]);
         }
+    }
+}
+
+/// Every pixel of a run gets one flat face's colour and id: the colour
+/// goes out 16 pixels at a time (two wide stores of the face's `rgb16`,
+/// made once per frame in `prepare`), the rest pixel by pixel.
+#[inline(always)]
+fn fill_run(rgb: &mut [u8], ids: &mut [u16], f: &Flat) {
+    ids.fill(f.id);
+    let mut wide = rgb.chunks_exact_mut(48);
+    for chunk in &mut wide {
+        chunk.copy_from_slice(&f.rgb16);
+    }
+    for px in wide.into_remainder().chunks_exact_mut(3) {
+        px.copy_from_slice(&f.rgb);
     }
 }
 
@@ -1434,6 +1493,63 @@ mod tests {
             }
         }
         assert!(frames > 100);
+    }
+
+    /// Frame sizes that are not whole multiples of the passes' chunks (8
+    /// lanes, the shading pass's 16-tag blocks and 16-pixel colour stores),
+    /// down to one pixel, from poses near the robot's view with extra
+    /// primitives and random noise settings: the same bytes as the
+    /// reference renderer, in both copies of the passes.
+    #[test]
+    fn odd_frame_sizes_match_reference_renderer() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0x0DD5_12E5);
+        let mut frames = 0;
+        for name in ["tidy-desk", "bring-me-a-drink"] {
+            let Ok(sim) = Sim::builtin(name, 1) else { panic!("scene {name}") };
+            let c = &sim.layout().spec.camera;
+            let base_noise = sim.noise();
+            let scene = scene_prims(&sim);
+            let robot_cam = sim.camera_pose();
+            for (width, height) in [(1u32, 1u32), (1, 9), (9, 1), (7, 5), (37, 23), (65, 17), (127, 3), (203, 150)] {
+                // The camera's field of view at this size.
+                let (sx, sy) = (f64::from(width) / f64::from(c.width), f64::from(height) / f64::from(c.height));
+                let intr = Intrinsics { width, height, fx: c.fx * sx, fy: c.fy * sy, cx: c.cx * sx, cy: c.cy * sy };
+                let mut new = Renderer::new(intr, 0x0DD, 2);
+                let mut old = RefRenderer::new(intr, 0x0DD, 2);
+                let mut portable = Renderer::new(intr, 0x0DD, 2);
+                let (mut fa, mut fb, mut fc) = (Frame::default(), Frame::default(), Frame::default());
+                for k in 0..6 {
+                    let r = robot_cam.rotation
+                        * UnitQuaternion::from_scaled_axis(Vector3::new(
+                            rng.random_range(-0.3..0.3),
+                            rng.random_range(-0.3..0.3),
+                            rng.random_range(-0.3..0.3),
+                        ));
+                    let pos = robot_cam.translation.vector
+                        + Vector3::new(
+                            rng.random_range(-0.5..0.5),
+                            rng.random_range(-0.5..0.5),
+                            rng.random_range(-0.3..0.2),
+                        );
+                    let rot = *r.to_rotation_matrix().matrix();
+                    let mut world = scene.clone();
+                    if k > 0 {
+                        world.extend(extra_prims(&mut rng, &Isometry3::from_parts(Translation3::from(pos), r), false));
+                    }
+                    let noise = if k == 0 { base_noise } else { random_noise(&mut rng, &base_noise) };
+                    let key: u64 = rng.random();
+                    new.render(&rot, &pos, &world, &noise, key, &mut fa);
+                    old.render(&rot, &pos, &world, &noise, key, &mut fb);
+                    let what = format!("{name} {width}x{height} pose {k}");
+                    assert_same(&fa, &fb, &what);
+                    let view = View { cam_rot: &rot, cam_pos: &pos, world: &world, noise: &noise, frame_key: key };
+                    portable.render_passes(&view, &mut fc);
+                    assert_same(&fc, &fb, &format!("{what}, portable"));
+                    frames += 1;
+                }
+            }
+        }
+        assert!(frames > 90);
     }
 
     /// `Sim::render`'s per-id pixel counts (counted by runs) against a
