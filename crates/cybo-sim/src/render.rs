@@ -9,9 +9,11 @@
 //! A z-buffer pass finds the nearest primitive per pixel (one branch-free,
 //! auto-vectorised loop per shape over a row of its rectangle), then one
 //! shading pass (every pixel's colour and id from a per-frame table of the
-//! flat faces, then the pixels curved surfaces won, shaded one by one within
-//! those primitives' rectangles) and one noise pass write the outputs. No
-//! allocation per pixel; the buffers live in the renderer and are reused.
+//! flat faces, read once per run of pixels with the same winner and stored
+//! 16 pixels at a time, then the pixels curved surfaces won, shaded one by
+//! one within those primitives' rectangles) and one noise pass write the
+//! outputs. No allocation per pixel; the buffers live in the renderer and
+//! are reused.
 //!
 //! Simplifications: flat colours with Lambert shading from one fixed light
 //! plus a head-light term; no shadows, textures, reflections or lens
@@ -473,8 +475,8 @@ impl Renderer {
     /// vectorises. Its stores are unconditional: storing a select between a
     /// new value and the one just loaded from the same address is turned
     /// into a per-lane masked store (`vmaskmovps`, which made a box's loop
-    /// take about twice as long on an AMD Zen 3), so the old values are
-    /// read from a copy of the row instead.
+    /// take about twice as long in a micro-benchmark on an AMD Zen 3), so
+    /// the old values are read from a copy of the row instead.
     #[inline(always)]
     fn raster<const FIRST: bool, F: Fn([f32; 3]) -> (f32, u32)>(&mut self, pi: usize, p: &Prim, hit: F) {
         let w = self.intr.width as usize;
