@@ -27,7 +27,8 @@
 //! 5. `in_progress` otherwise.
 //!
 //! Uncertainty: an entity argument whose confidence is below
-//! [`EvalConfig::min_confidence`], whose track is stale for more than
+//! [`EvalConfig::min_confidence`] (once it has been at or above it in the
+//! attempt, below `min_confidence − confidence_hysteresis`), whose track is stale for more than
 //! [`EvalConfig::max_stale_frames`], which the grounding marked
 //! inconsistent, or whose centroid jumped faster than physics allows
 //! between two frames, makes its predicate uncertain; so does a φ that
@@ -52,6 +53,13 @@ use crate::robot::RobotView;
 pub struct EvalConfig {
     /// An argument with a lower confidence q makes its predicate uncertain.
     pub min_confidence: f64,
+    /// Hysteresis of that test: an argument found confident in the previous
+    /// frame of the attempt turns weak only below `min_confidence` minus
+    /// this. A confidence hovering at the threshold (a desk segmented by
+    /// the head noun of the survey's "coffee table", 0.48–0.52) flipped the
+    /// verdict between certain and uncertain frame by frame, and every
+    /// uncertain frame holds the arm for a re-observation.
+    pub confidence_hysteresis: f64,
     /// A track not seen for more frames than this is stale (uncertain).
     pub max_stale_frames: u32,
     /// Fastest plausible motion of an object between frames, m/s; a larger
@@ -90,6 +98,7 @@ impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
             min_confidence: 0.5,
+            confidence_hysteresis: 0.05,
             max_stale_frames: 3,
             max_speed: 2.0,
             jump_sigmas: 3.0,
@@ -129,17 +138,20 @@ struct Memo {
     r#ref: String,
     centroid: Vec3,
     sigma: f64,
+    /// Weakly seen (confidence under the threshold) in that frame.
+    weak: bool,
 }
 
 impl Clone for Memo {
     fn clone(&self) -> Self {
-        Memo { r#ref: self.r#ref.clone(), centroid: self.centroid, sigma: self.sigma }
+        Memo { r#ref: self.r#ref.clone(), centroid: self.centroid, sigma: self.sigma, weak: self.weak }
     }
 
     fn clone_from(&mut self, other: &Self) {
         self.r#ref.clone_from(&other.r#ref);
         self.centroid = other.centroid;
         self.sigma = other.sigma;
+        self.weak = other.weak;
     }
 }
 
@@ -226,6 +238,10 @@ struct ArgInfo<'a> {
     r#ref: &'a str,
     object: Option<&'a ObjectState>,
     jumped: bool,
+    /// Confidence under `min_q`.
+    weak: bool,
+    /// The confidence threshold in force for it (with the hysteresis).
+    min_q: f64,
 }
 
 /// How many of its position σ a faded object must lie beyond its place …
@@ -418,7 +434,13 @@ impl Evaluator {
                     continue;
                 }
                 let object = scene.object(r);
-                let jumped = match (object, history.state.last, history.state.memos.iter().find(|m| m.r#ref == r)) {
+                let memo = history.state.memos.iter().find(|m| m.r#ref == r);
+                let min_q = match memo {
+                    Some(m) if !m.weak => cfg.min_confidence - cfg.confidence_hysteresis,
+                    _ => cfg.min_confidence,
+                };
+                let weak = object.is_some_and(|o| o.confidence < min_q);
+                let jumped = match (object, history.state.last, memo) {
                     (Some(o), Some(last), Some(m)) => {
                         let dt = stamp.secs_since(last).max(0.0);
                         let allowed =
@@ -427,7 +449,7 @@ impl Evaluator {
                     }
                     _ => false,
                 };
-                args.push(ArgInfo { r#ref: r, object, jumped });
+                args.push(ArgInfo { r#ref: r, object, jumped, weak, min_q });
             }
         }
 
@@ -466,9 +488,9 @@ impl Evaluator {
                 };
                 // VISIBLE measures confidence and staleness itself.
                 if p.key != PredicateKey::Visible {
-                    let weak = o.confidence < cfg.min_confidence;
+                    let weak = info.weak;
                     if weak {
-                        note(format!("`{r}` confidence {:.2} < {:.2}", o.confidence, cfg.min_confidence));
+                        note(format!("`{r}` confidence {:.2} < {:.2}", o.confidence, info.min_q));
                     }
                     let stale = o.stale_for > cfg.max_stale_frames;
                     if stale {
@@ -563,10 +585,14 @@ impl Evaluator {
                         }
                         m.centroid = o.centroid;
                         m.sigma = o.position_sigma;
+                        m.weak = a.weak;
                     }
-                    None => {
-                        memos.push(Memo { r#ref: a.r#ref.to_owned(), centroid: o.centroid, sigma: o.position_sigma })
-                    }
+                    None => memos.push(Memo {
+                        r#ref: a.r#ref.to_owned(),
+                        centroid: o.centroid,
+                        sigma: o.position_sigma,
+                        weak: a.weak,
+                    }),
                 }
                 k += 1;
             }

@@ -179,8 +179,41 @@ fn uncertain_when_confidence_drops_and_never_done() {
     assert!(v.uncertain && v.reobserve);
     assert_eq!(v.status, S::InProgress);
     assert!(v.predicates[0].holds && v.predicates[0].satisfied && v.predicates[0].uncertain);
-    assert!(v.predicates[0].detail.contains("confidence 0.30 < 0.50"), "{}", v.predicates[0].detail);
+    // (Confident in the previous frame: the threshold is 0.5 less the
+    // hysteresis.)
+    assert!(v.predicates[0].detail.contains("confidence 0.30 < 0.45"), "{}", v.predicates[0].detail);
     assert_eq!(v.diagnostic("obj_1.confidence"), Some(0.3));
+}
+
+/// A confidence hovering at the threshold does not flip the verdict frame
+/// by frame: once confident, an argument turns weak only below
+/// `min_confidence − confidence_hysteresis`, and once weak it is confident
+/// again only from `min_confidence` up. Without the hysteresis every frame
+/// under 0.5 is uncertain.
+#[test]
+fn confidence_at_the_threshold_has_hysteresis() {
+    let st = subtask(vec![], vec![is(K::SupportedBy, &ON, 1)], 30.0);
+    let frame = |t: f64, q: f64| {
+        let mut w = on_table(t, 0.0);
+        w.objects[0].confidence = q;
+        w
+    };
+    let run = |cfg: EvalConfig| {
+        let e = Evaluator::new(cfg);
+        let mut h = History::new();
+        [0.48, 0.52, 0.47, 0.46, 0.44, 0.48, 0.49, 0.50, 0.46]
+            .iter()
+            .enumerate()
+            .map(|(k, &q)| e.evaluate(&mut h, &st, &frame(k as f64 * 0.1, q), None).expect("evaluates").uncertain)
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        run(EvalConfig::default()),
+        [true, false, false, false, true, true, true, false, false],
+        "weak at first below 0.5; confident from 0.52 down to 0.46; weak from 0.44 until 0.50"
+    );
+    let plain = EvalConfig { confidence_hysteresis: 0.0, ..EvalConfig::default() };
+    assert_eq!(run(plain), [true, false, true, true, true, true, true, false, true]);
 }
 
 #[test]
