@@ -946,7 +946,9 @@ impl Episode<'_> {
                     self.hold_for(ticks, "re-observe").await?;
                 }
                 RecoveryAction::Reground => self.reground(st.entity_refs()).await?,
-                RecoveryAction::Reposition => insert_reposition(plan, st),
+                RecoveryAction::Reposition => {
+                    insert_reposition(plan, st, &mut self.retries);
+                }
                 RecoveryAction::Adapt | RecoveryAction::Retry => {}
                 RecoveryAction::Replan => wants_replan = true,
             }
@@ -1133,7 +1135,9 @@ impl Episode<'_> {
                             let before = plan.subtasks.len();
                             let wants_replan = self.recover(&st, &fb, plan).await?;
                             if plan.subtasks.len() != before {
-                                // A reposition subtask was inserted before this one.
+                                // A reposition subtask was inserted before
+                                // this one (using one of its retries).
+                                self.report.retries += 1;
                                 let p = plan.clone();
                                 self.add_revision(&p, format!("reposition before subtask {}", st.subtask_id));
                                 continue 'plan;
@@ -1561,10 +1565,20 @@ pub fn add_neighbours(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSumma
 const FURNITURE: &[&str] = &["desk", "coffee table", "counter", "shelf", "table"];
 
 /// Inserts a LOCOMOTION subtask that approaches `st`'s target right before it.
-fn insert_reposition(plan: &mut Plan, st: &Subtask) {
+/// Inserts a locomotion subtask to a new stance before `st`, using one of
+/// `st`'s retries; `false` (and nothing inserted) when they are used up.
+/// (Unbounded, a target nowhere to be seen had the body walk to a new
+/// stance and back until the task timed out: tabletop-sorting seed 5, 15
+/// repositions in 500 s.)
+fn insert_reposition(plan: &mut Plan, st: &Subtask, retries: &mut BTreeMap<u32, u32>) -> bool {
     let Some(pos) = plan.subtasks.iter().position(|s| s.subtask_id == st.subtask_id) else {
-        return;
+        return false;
     };
+    let used = retries.entry(st.subtask_id).or_insert(0);
+    if *used >= st.max_retry {
+        return false;
+    }
+    *used += 1;
     let id = plan.subtasks.iter().map(|s| s.subtask_id).max().unwrap_or(0) + 1;
     let mut target = st.target.clone();
     target.relations.clear();
@@ -1595,6 +1609,7 @@ fn insert_reposition(plan: &mut Plan, st: &Subtask) {
         max_retry: 1,
     };
     plan.subtasks.insert(pos, reposition);
+    true
 }
 
 fn feedback_from(st: &pb::Subtask, v: &pb::Verdict) -> pb::Feedback {
@@ -1933,6 +1948,35 @@ mod tests {
         look.name = "reground_tray".into();
         plan.subtasks.push(look);
         assert_eq!(recheck_sources(&plan), want);
+    }
+
+    /// A reposition uses one of the subtask's retries: once they are used up
+    /// none is inserted (the failure goes on to a replan or ends the task).
+    #[test]
+    fn repositions_are_bounded_by_the_subtask_s_retries() {
+        let mut plan = tidy_plan();
+        let mut pick = plan.subtasks.iter().find(|s| s.subtask_id == 5).expect("subtask 5").clone();
+        pick.max_retry = 2;
+        let mut retries = BTreeMap::new();
+        let n = plan.subtasks.len();
+        assert!(insert_reposition(&mut plan, &pick, &mut retries));
+        assert!(insert_reposition(&mut plan, &pick, &mut retries));
+        assert!(!insert_reposition(&mut plan, &pick, &mut retries), "the third is one too many");
+        assert_eq!(plan.subtasks.len(), n + 2);
+        assert_eq!(retries.get(&5), Some(&2));
+        // each goes right before the pick, under a fresh id
+        let at = plan.subtasks.iter().position(|s| s.subtask_id == 5).expect("the pick");
+        let before: Vec<&str> = plan.subtasks[at - 2..at].iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(before, ["reposition_for_5", "reposition_for_5"]);
+        let mut ids: Vec<u32> = plan.subtasks.iter().map(|s| s.subtask_id).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        assert_eq!(ids.len(), plan.subtasks.len());
+        // a subtask not in the plan gets none, and uses no retry
+        let mut gone = pick.clone();
+        gone.subtask_id = 99;
+        assert!(!insert_reposition(&mut plan, &gone, &mut retries));
+        assert_eq!(retries.get(&99).copied().unwrap_or(0), 0);
     }
 
     #[test]
