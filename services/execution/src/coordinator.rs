@@ -1582,7 +1582,16 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
         .min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0)))
         .or_else(|| points.iter().max_by(|a, b| a.1.total_cmp(&b.1)))
         .map(|(p, _)| *p);
-    tracing::debug!(from = ?here, to = ?best, others = ?others, carried_radius = r, "free spot in the container");
+    tracing::debug!(
+        from = ?here,
+        to = ?best,
+        others = ?others,
+        carried_radius = r,
+        container = ?dest.centroid,
+        container_extent = ?dest.extent,
+        container_yaw = dest.yaw,
+        "free spot in the container"
+    );
     best
 }
 

@@ -561,6 +561,18 @@ impl Grounder {
                     eye: Some(frame.camera_pose.translation.vector),
                 })
             });
+            // (this frame's measurement, for the trace: box, median depth,
+            // occluded boundary fraction, cut)
+            let seen = m.as_ref().filter(|_| tracing::enabled!(tracing::Level::TRACE)).map(|m| {
+                let l = &m.lifted;
+                (
+                    l.aabb.min.as_slice().to_vec(),
+                    l.aabb.max.as_slice().to_vec(),
+                    l.median_depth_m,
+                    l.occluded_fraction,
+                    l.truncated,
+                )
+            });
             match session.tracks.get_mut(key) {
                 Some(t) => {
                     let outcome = t.step(m, stamp, trk);
@@ -592,6 +604,8 @@ impl Grounder {
                         seen_truncated = t.last.lifted.truncated,
                         half = ?t.half_extents.as_slice(),
                         yaw_deg = t.last.lifted.obb.rotation.euler_angles().2.to_degrees(),
+                        outcome = ?outcome,
+                        seen = ?seen,
                         "track box"
                     );
                     if t.missed_in_view > trk.max_stale_frames && t.attached.is_none() {
