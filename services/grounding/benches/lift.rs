@@ -1,8 +1,13 @@
 //! The lift hot path: one entity from a 640×480 frame (after segmentation),
 //! budget ≤ 1 ms on one core; and the sim segmenter on a tabletop frame of
 //! ten instances (the table ≈ 60 % of the image) asked ten phrases.
+//! And a whole grounding tick's segmentation and lifting (`tick_`): the sim
+//! segmenter asked the phrases of a scene, then every candidate lifted, on
+//! the tabletop above and on a desk seen from farther (≈ 70k pixels) with
+//! small things on it.
 //! `cargo bench -p cybo-grounding --bench lift` (`-- segment` for the
-//! segmenter alone, `-- mask_` for the mask morphology).
+//! segmenter alone, `-- mask_` for the mask morphology, `-- tick_` for the
+//! ticks).
 
 #[path = "../tests/support/raycast.rs"]
 mod raycast;
@@ -101,5 +106,68 @@ fn bench_segment(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench, bench_segment);
+/// A desk 2 m ahead (top at 0.75 m) with small things on it, and a box
+/// beside it, seen from the head camera.
+fn desk() -> Vec<Object> {
+    vec![
+        Object::boxed(1, "desk", &["desk", "table"], [150, 110, 70], [2.1, 0.0, 0.375], [0.4, 0.7, 0.375]),
+        Object::cylinder(2, "cup", &["red cup", "cup"], [200, 30, 30], [1.9, -0.2, 0.80], 0.04, 0.05),
+        Object::cylinder(3, "mug", &["mug"], [240, 240, 240], [2.0, 0.25, 0.80], 0.045, 0.05),
+        Object::cylinder(4, "bottle", &["water bottle", "bottle"], [40, 120, 220], [2.2, -0.4, 0.87], 0.035, 0.12),
+        Object::boxed(5, "book", &["book"], [90, 30, 120], [2.15, 0.05, 0.765], [0.10, 0.14, 0.015]),
+        Object::boxed(6, "tray", &["tray"], [60, 60, 60], [2.3, 0.45, 0.76], [0.18, 0.12, 0.01]),
+        Object::boxed(7, "basket", &["basket"], [150, 100, 40], [1.6, -0.9, 0.15], [0.15, 0.12, 0.15]),
+    ]
+}
+
+fn bench_tick(c: &mut Criterion) {
+    let rays = RayTable::new(&Intrinsics { width: W, height: H, fx: FX, fy: FY, cx: CX, cy: CY });
+    let params = LiftParams::default();
+    let tabletop_phrases = ["desk", "red cup", "blue cup", "mug", "bottle", "can", "bowl", "tray", "basket", "box"];
+    let desk_phrases = ["desk", "red cup", "mug", "bottle", "book", "tray", "basket"];
+    let cases = [
+        ("tabletop", tabletop(), raycast::head([1.0, 0.0, 0.75]), &tabletop_phrases[..]),
+        ("desk", desk(), raycast::head([2.0, 0.0, 0.6]), &desk_phrases[..]),
+    ];
+    for (name, scene, pose, phrases) in cases {
+        let r = raycast::render(&scene, &pose, Noise::d435(1));
+        let ids = U16Image { width: W, height: H, data: r.ids };
+        let depth = U16Image { width: W, height: H, data: r.depth };
+        let labels: Vec<Label> = scene
+            .iter()
+            .map(|o| Label { id: o.id, category: o.category.clone(), phrases: o.phrases.clone() })
+            .collect();
+        let areas: Vec<usize> = scene.iter().map(|o| ids.data.iter().filter(|&&i| i == o.id).count()).collect();
+        eprintln!("tick {name}: instance areas {areas:?}");
+        let phrases: Vec<String> = phrases.iter().map(|s| (*s).to_owned()).collect();
+        let seg = SimSegmenter::new(SimNoise::default(), 0.3);
+        let mut scratch = LiftScratch::default();
+        let mut stamp = 0i64;
+        c.bench_function(&format!("tick_640x480_{name}_segment_lift"), |b| {
+            b.iter(|| {
+                stamp += 33_000_000;
+                let input = SegmentInput {
+                    size: (W, H),
+                    image: None,
+                    phrases: &phrases,
+                    score_threshold: 0.0,
+                    instance_ids: Some(black_box(&ids)),
+                    labels: &labels,
+                    stamp_nanos: stamp,
+                    depth: Some(&depth),
+                };
+                let mut lifted = 0usize;
+                for pc in seg.segment_sync(&input).into_iter().flatten() {
+                    for cand in &pc.candidates {
+                        let l = lift(black_box(&depth), &rays, &pose, &cand.mask, cand.score, &params, &mut scratch);
+                        lifted += usize::from(l.is_ok());
+                    }
+                }
+                lifted
+            })
+        });
+    }
+}
+
+criterion_group!(benches, bench, bench_segment, bench_tick);
 criterion_main!(benches);

@@ -216,16 +216,21 @@ pub struct LiftScratch {
     tmp: Vec<f32>,
     pts: Vec<[f32; 3]>,
     /// The organised cloud: per lattice cell (with a frame of empty cells
-    /// around the lattice), its point's index or -1.
-    grid: Vec<i32>,
+    /// around the lattice), its point, or zeros (all zeros between calls).
+    grid: Vec<[f32; 3]>,
     /// Per point, its cell in `grid`.
     cell: Vec<u32>,
     md: Vec<f32>,
     /// The inlier points (`md ≤ thr`), in cloud order.
     inl: Vec<[f32; 3]>,
-    proj: [Vec<f32>; 3],
     /// [`occluded_boundary`]'s lattice of mask cells, framed like `grid`.
     inside: Vec<u8>,
+    /// The eroded mask, and its horizontal pass.
+    eroded: Option<Mask>,
+    horiz: Vec<u8>,
+    /// The values [`kth`] and [`ExtentBounds::along`] select from.
+    lo: Vec<f32>,
+    hi: Vec<f32>,
 }
 
 /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
@@ -245,10 +250,29 @@ pub fn lift(
     if rays.rx.len() != depth.width as usize || rays.ry.len() != depth.height as usize {
         return Err(LiftError::SizeMismatch(rays.rx.len() as u32, rays.ry.len() as u32, depth.width, depth.height));
     }
-    let eroded = mask.eroded(p.erode_px);
+    let mut eroded = s.eroded.take().unwrap_or_else(|| Mask::empty(0, 0));
+    let out = lift_eroded(depth, rays, camera_pose, mask, &mut eroded, score, p, s);
+    s.eroded = Some(eroded);
+    out
+}
+
+/// [`lift`] with the buffer of the eroded mask taken out of the scratch.
+#[allow(clippy::too_many_arguments)]
+fn lift_eroded(
+    depth: &U16Image,
+    rays: &RayTable,
+    camera_pose: &Isometry3<f64>,
+    mask: &Mask,
+    eroded: &mut Mask,
+    score: f64,
+    p: &LiftParams,
+    s: &mut LiftScratch,
+) -> Result<Lifted, LiftError> {
+    mask.erode_into(p.erode_px, &mut s.horiz, eroded);
+    let eroded = &*eroded;
     let area = eroded.area();
     let used_erosion = area >= p.min_points.max(1) && p.erode_px > 0;
-    let (m, area) = if used_erosion { (&eroded, area) } else { (mask, mask.area()) };
+    let (m, area) = if used_erosion { (eroded, area) } else { (mask, mask.area()) };
     if area == 0 {
         return Err(LiftError::EmptyMask);
     }
@@ -297,22 +321,20 @@ pub fn lift(
     let valid_fraction = n_valid as f64 / looked.max(1) as f64;
 
     // 3. median-depth gate (MAD-scaled)
-    s.tmp.clear();
-    s.tmp.extend_from_slice(&s.zs);
-    let med = select(&mut s.tmp, n_valid / 2);
-    for (t, z) in s.tmp.iter_mut().zip(&s.zs) {
-        *t = (z - med).abs();
-    }
-    let mad = select(&mut s.tmp, n_valid / 2);
+    let zs = &s.zs;
+    let med = kth(n_valid, n_valid / 2, |i| zs[i], &mut s.tmp);
+    let mad = kth(n_valid, n_valid / 2, |i| (zs[i] - med).abs(), &mut s.tmp);
     let fx = rays.intrinsics().fx;
     let sigma_med = p.depth_sigma(f64::from(med), fx);
     let gate = (p.median_gate_min_m.max(p.median_gate_mad_k * 1.4826 * f64::from(mad)) + 3.0 * sigma_med) as f32;
 
     // 4. back-projection into the organised lattice (framed by empty cells:
-    // every cell's 8 neighbours are in the grid)
+    // every cell's 8 neighbours are in the grid; the grid is all empty
+    // between calls, so only its growth is cleared)
     let gp = gw + 2;
-    s.grid.clear();
-    s.grid.resize(gp * (gh + 2), -1);
+    if s.grid.len() < gp * (gh + 2) {
+        s.grid.resize(gp * (gh + 2), [0.0; 3]);
+    }
     s.pts.clear();
     s.cell.clear();
     for i in 0..n_valid {
@@ -324,8 +346,9 @@ pub fn lift(
         let u = u0 as usize + gx * stride;
         let v = v0 as usize + gy * stride;
         let cell = (gy + 1) * gp + gx + 1;
-        s.grid[cell] = s.pts.len() as i32;
-        s.pts.push([rays.rx[u] * z, rays.ry[v] * z, z]);
+        let q = [rays.rx[u] * z, rays.ry[v] * z, z];
+        s.grid[cell] = q;
+        s.pts.push(q);
         s.cell.push(cell as u32);
     }
 
@@ -337,18 +360,18 @@ pub fn lift(
     let gpi = gp as isize;
     let around = [-gpi - 1, -gpi, -gpi + 1, -1, 1, gpi - 1, gpi, gpi + 1];
     for (&cell, &pi) in s.cell.iter().zip(&s.pts) {
-        let mut d2s = [0f32; 8];
+        let mut d2s = [f32::INFINITY; 8];
         let mut found = 0usize;
         for off in around {
-            let j = s.grid[(cell as usize).wrapping_add_signed(off)];
-            if j < 0 {
+            let q = s.grid[(cell as usize).wrapping_add_signed(off)];
+            // (z > 0 for every point: an empty cell)
+            if q[2] == 0.0 {
                 continue;
             }
-            let q = s.pts[j as usize];
             d2s[found] = (pi[0] - q[0]).powi(2) + (pi[1] - q[1]).powi(2) + (pi[2] - q[2]).powi(2);
             found += 1;
         }
-        let best = if k == 2 { smallest_2(&d2s[..found]) } else { smallest_k(&d2s[..found], k) };
+        let best = if k == 2 { two_smallest(&d2s, found) } else { smallest_k(&d2s[..found], k) };
         let used = found.min(k);
         let m =
             if used == 0 { f32::INFINITY } else { best[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32 };
@@ -358,6 +381,9 @@ pub fn lift(
             cnt += 1;
         }
         s.md.push(m);
+    }
+    for &cell in &s.cell {
+        s.grid[cell as usize] = [0.0; 3];
     }
     let mean = sum / cnt.max(1) as f64;
     let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
@@ -563,6 +589,26 @@ fn smallest_2(d2s: &[f32]) -> [f32; 8] {
     best
 }
 
+/// [`smallest_2`] of the first `found` of `d2s` (the others +∞) by a
+/// branch-free min/max tree: the same two values when none is NaN (sums of
+/// squares, never −0: the two
+/// smallest are then the same whatever the order), else [`smallest_2`].
+fn two_smallest(d2s: &[f32; 8], found: usize) -> [f32; 8] {
+    if d2s.iter().any(|d| d.is_nan()) {
+        return smallest_2(&d2s[..found]);
+    }
+    // per pair (smallest, second), then pairs of pairs
+    let pair = |a: f32, b: f32| (a.min(b), a.max(b));
+    let merge = |(x0, x1): (f32, f32), (y0, y1): (f32, f32)| (x0.min(y0), x0.max(y0).min(x1.min(y1)));
+    let (a, b) = (pair(d2s[0], d2s[1]), pair(d2s[2], d2s[3]));
+    let (c, d) = (pair(d2s[4], d2s[5]), pair(d2s[6], d2s[7]));
+    let (b0, b1) = merge(merge(a, b), merge(c, d));
+    let mut best = [f32::INFINITY; 8];
+    best[0] = b0;
+    best[1] = b1;
+    best
+}
+
 /// How the box bounds are taken from the inlier projections.
 struct ExtentBounds {
     percentile: f64,
@@ -584,37 +630,183 @@ impl ExtentBounds {
         s: &mut LiftScratch,
         inliers: usize,
     ) -> (Vector3<f64>, Vector3<f64>) {
-        // proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w): no per-point world transform
-        for (kax, proj) in s.proj.iter_mut().enumerate() {
-            let a = axes.column(kax).into_owned();
-            let b = rm.transpose() * a;
-            let c = a.dot(&(t - mean_w));
-            let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
-            proj.clear();
-            proj.extend(s.inl.iter().map(|q| bx * q[0] + by * q[1] + bz * q[2] + c));
-        }
         let i_lo = (self.percentile * (inliers - 1) as f64).floor() as usize;
         let i_hi = (((1.0 - self.percentile) * (inliers - 1) as f64).ceil() as usize).min(inliers - 1);
         let grow = erosion_growth(axes, &(mean_w - t), self.erosion, self.gravity_aligned);
         let (mut lo, mut hi) = (Vector3::zeros(), Vector3::zeros());
         for kax in 0..3 {
-            let proj = &mut s.proj[kax];
-            let plo = select(proj, i_lo);
-            let phi = select(proj, i_hi);
-            let (mut elo, mut ehi) = (plo, phi);
-            for &x in proj.iter() {
-                if x < elo && x >= plo - self.margin {
-                    elo = x;
-                }
-                if x > ehi && x <= phi + self.margin {
-                    ehi = x;
-                }
-            }
+            // proj = (Rᵀ a)·p_c + a·(t − mean_w): no per-point world transform
+            let a = axes.column(kax).into_owned();
+            let b = rm.transpose() * a;
+            let c = a.dot(&(t - mean_w));
+            let (bx, by, bz, c) = (b.x as f32, b.y as f32, b.z as f32, c as f32);
+            let inl = &s.inl;
+            let proj = |i: usize| {
+                let q = inl[i];
+                bx * q[0] + by * q[1] + bz * q[2] + c
+            };
+            let (elo, ehi) = self
+                .bounds_by_sample(inliers, i_lo, i_hi, proj, &mut s.lo, &mut s.hi)
+                .unwrap_or_else(|| self.bounds_of_all(i_lo, i_hi, proj, inliers, &mut s.lo));
             lo[kax] = f64::from(elo) - grow[kax].0;
             hi[kax] = f64::from(ehi) + grow[kax].1;
         }
         (lo, hi)
     }
+
+    /// The bounds along one axis from all `n` projections `proj(i)`: the
+    /// `i_lo`-th and `i_hi`-th smallest, each extended to the farthest value
+    /// within the margin; the first of equal farthest ones (+0 and −0) in the
+    /// order two selects leave `buf` in.
+    fn bounds_of_all(
+        &self,
+        i_lo: usize,
+        i_hi: usize,
+        proj: impl Fn(usize) -> f32,
+        n: usize,
+        buf: &mut Vec<f32>,
+    ) -> (f32, f32) {
+        buf.clear();
+        buf.extend((0..n).map(proj));
+        let plo = select(buf, i_lo);
+        let phi = select(buf, i_hi);
+        let (mut elo, mut ehi) = (plo, phi);
+        for &x in buf.iter() {
+            if x < elo && x >= plo - self.margin {
+                elo = x;
+            }
+            if x > ehi && x <= phi + self.margin {
+                ehi = x;
+            }
+        }
+        (elo, ehi)
+    }
+
+    /// [`ExtentBounds::bounds_of_all`] from the two tails only: pivots from
+    /// an evenly spaced sample split off the values at or below one just
+    /// above the `i_lo`-th (into `lo`) and at or above one just below the
+    /// `i_hi`-th (into `hi`); both order statistics and everything within the
+    /// margin beyond them lie in those. None where a pivot missed, or where
+    /// the farthest value is a zero (+0 and −0 compare equal, and which one
+    /// comes first depends on the order the selects leave): the caller takes
+    /// them all then.
+    fn bounds_by_sample(
+        &self,
+        n: usize,
+        i_lo: usize,
+        i_hi: usize,
+        proj: impl Fn(usize) -> f32,
+        lo: &mut Vec<f32>,
+        hi: &mut Vec<f32>,
+    ) -> Option<(f32, f32)> {
+        if n < SAMPLE_MIN_N {
+            return None;
+        }
+        let mut sample = sample_of(n, &proj);
+        let (_, b_lo) = pivots(&mut sample, n, i_lo);
+        let (a_hi, _) = pivots(&mut sample, n, i_hi);
+        let (b_lo, a_hi) = (total_key(b_lo?), total_key(a_hi?));
+        lo.clear();
+        hi.clear();
+        for i in 0..n {
+            let x = proj(i);
+            let key = total_key(x);
+            if key <= b_lo {
+                lo.push(x);
+            }
+            if key >= a_hi {
+                hi.push(x);
+            }
+        }
+        let below_hi = n - hi.len();
+        if lo.len() <= i_lo || below_hi > i_hi {
+            return None;
+        }
+        let plo = select(lo, i_lo);
+        let phi = select(hi, i_hi - below_hi);
+        // every value below plo is in lo, every one above phi in hi
+        let mut elo = plo;
+        for &x in lo.iter() {
+            if x < elo && x >= plo - self.margin {
+                elo = x;
+            }
+        }
+        let mut ehi = phi;
+        for &x in hi.iter() {
+            if x > ehi && x <= phi + self.margin {
+                ehi = x;
+            }
+        }
+        let zero_tie = |e: f32, p: f32| e == 0.0 && p != 0.0;
+        (!zero_tie(elo, plo) && !zero_tie(ehi, phi)).then_some((elo, ehi))
+    }
+}
+
+/// Sample size of [`kth`] and [`ExtentBounds::bounds_by_sample`].
+const SAMPLE: usize = 256;
+/// Fewer values than this are selected from as they are.
+const SAMPLE_MIN_N: usize = 8 * SAMPLE;
+
+/// The key `f32::total_cmp` orders by, as an integer.
+fn total_key(x: f32) -> i32 {
+    let k = x.to_bits() as i32;
+    k ^ (((k >> 31) as u32) >> 1) as i32
+}
+
+/// `SAMPLE` of the `n` values `at(i)`, evenly spaced.
+fn sample_of(n: usize, at: impl Fn(usize) -> f32) -> [f32; SAMPLE] {
+    let mut sample = [0f32; SAMPLE];
+    for (j, x) in sample.iter_mut().enumerate() {
+        *x = at(j * n / SAMPLE);
+    }
+    sample
+}
+
+/// Sample values bracketing the `k`-th smallest of `n` (by rank in the
+/// sample, ±3.5 binomial σ + 2; the sample is reordered): None at an end
+/// the sample does not reach.
+fn pivots(sample: &mut [f32; SAMPLE], n: usize, k: usize) -> (Option<f32>, Option<f32>) {
+    let m = SAMPLE as f64;
+    let p = (k as f64 + 0.5) / n as f64;
+    let e = p * m;
+    let d = 3.5 * (m * p * (1.0 - p)).sqrt() + 2.0;
+    let (r0, r1) = ((e - d).floor(), (e + d).ceil());
+    // the upper one first: the lower one is then selected below it
+    let b = (r1 < m).then(|| select(sample, r1 as usize));
+    let a = (r0 >= 0.0).then(|| {
+        let r0 = r0 as usize;
+        if r1 < m { select(&mut sample[..r1 as usize], r0) } else { select(sample, r0) }
+    });
+    (a, b)
+}
+
+/// The `k`-th smallest (by `f32::total_cmp`, as [`select`]) of the `n`
+/// values `at(i)`: those between two pivots from an evenly spaced sample
+/// are gathered into `buf` and selected from, the ones below counted; all of
+/// them where the pivots missed (or there are few).
+fn kth(n: usize, k: usize, at: impl Fn(usize) -> f32, buf: &mut Vec<f32>) -> f32 {
+    let k = k.min(n.saturating_sub(1));
+    buf.clear();
+    if n >= SAMPLE_MIN_N {
+        let mut sample = sample_of(n, &at);
+        let (a, b) = pivots(&mut sample, n, k);
+        let (a, b) = (a.map_or(i32::MIN, total_key), b.map_or(i32::MAX, total_key));
+        let mut below = 0usize;
+        for i in 0..n {
+            let x = at(i);
+            let key = total_key(x);
+            below += usize::from(key < a);
+            if key >= a && key <= b {
+                buf.push(x);
+            }
+        }
+        if below <= k && k < below + buf.len() {
+            return select(buf, k - below);
+        }
+        buf.clear();
+    }
+    buf.extend((0..n).map(at));
+    select(buf, k)
 }
 
 /// How much the erosion (a band `w` m wide across the line of sight) took
@@ -683,11 +875,8 @@ fn top_layer_cov(inl: &[[f32; 3]], rm: &Matrix3<f64>, band: f64, heights: &mut V
     let row = |i: usize| (rm[(i, 0)] as f32, rm[(i, 1)] as f32, rm[(i, 2)] as f32);
     let (rx, ry, rz) = (row(0), row(1), row(2));
     let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
-    heights.clear();
-    heights.extend(inl.iter().map(|q| dot(rz, q)));
     let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
-    // (select reorders the heights: they are computed again below)
-    let top = select(heights, k);
+    let top = kth(inl.len(), k, |i| dot(rz, &inl[i]), heights);
     let (lo, hi) = (top - band as f32, top + band as f32);
     // xy moments in the camera-centred world frame (a shift changes no
     // covariance), f64 sums
@@ -763,11 +952,26 @@ mod tests {
     use crate::frame::Intrinsics;
     use crate::mask::tests::random_mask_of;
 
-    /// The lift before the framed lattices and the inliers gathered once,
-    /// kept to check that those give bit-identical results.
+    /// The lift before the framed lattices, the inliers gathered once, the
+    /// erosion into the scratch, the point grid and the sampled selects
+    /// ([`kth`], [`ExtentBounds::bounds_by_sample`]), kept to check that
+    /// those give bit-identical results.
     mod old {
         use super::super::*;
         use crate::mask::tests::reference;
+
+        /// The buffers of the old lift.
+        #[derive(Default)]
+        pub(super) struct Scratch {
+            gx: Vec<u16>,
+            gy: Vec<u16>,
+            zs: Vec<f32>,
+            tmp: Vec<f32>,
+            pts: Vec<[f32; 3]>,
+            grid: Vec<i32>,
+            md: Vec<f32>,
+            proj: [Vec<f32>; 3],
+        }
 
         /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
         /// camera at `camera_pose` (optical frame in the world).
@@ -778,7 +982,7 @@ mod tests {
             mask: &Mask,
             score: f64,
             p: &LiftParams,
-            s: &mut LiftScratch,
+            s: &mut Scratch,
         ) -> Result<Lifted, LiftError> {
             if (mask.width(), mask.height()) != (depth.width, depth.height) {
                 return Err(LiftError::SizeMismatch(mask.width(), mask.height(), depth.width, depth.height));
@@ -1029,6 +1233,51 @@ mod tests {
             })
         }
 
+        /// The top layer's xy covariance by a full select of the heights.
+        fn top_layer_cov(
+            inl: &[[f32; 3]],
+            rm: &Matrix3<f64>,
+            band: f64,
+            heights: &mut Vec<f32>,
+        ) -> Option<Matrix3<f64>> {
+            if inl.is_empty() {
+                return None;
+            }
+            let row = |i: usize| (rm[(i, 0)] as f32, rm[(i, 1)] as f32, rm[(i, 2)] as f32);
+            let (rx, ry, rz) = (row(0), row(1), row(2));
+            let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
+            heights.clear();
+            heights.extend(inl.iter().map(|q| dot(rz, q)));
+            let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
+            // (select reorders the heights: they are computed again below)
+            let top = select(heights, k);
+            let (lo, hi) = (top - band as f32, top + band as f32);
+            // xy moments in the camera-centred world frame (a shift changes no
+            // covariance), f64 sums
+            let (mut w_sum, mut sx, mut sy, mut sxx, mut syy, mut sxy, mut n) =
+                (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0usize);
+            for q in inl {
+                if !(lo..=hi).contains(&dot(rz, q)) {
+                    continue;
+                }
+                let w = f64::from(q[2]) * f64::from(q[2]);
+                let (x, y) = (f64::from(dot(rx, q)), f64::from(dot(ry, q)));
+                w_sum += w;
+                sx += w * x;
+                sy += w * y;
+                sxx += w * x * x;
+                syy += w * y * y;
+                sxy += w * x * y;
+                n += 1;
+            }
+            if n < TOP_LAYER_MIN_POINTS || w_sum <= 0.0 {
+                return None;
+            }
+            let (mx, my) = (sx / w_sum, sy / w_sum);
+            let (cxx, cyy, cxy) = (sxx / w_sum - mx * mx, syy / w_sum - my * my, sxy / w_sum - mx * my);
+            Some(Matrix3::new(cxx, cxy, 0.0, cxy, cyy, 0.0, 0.0, 0.0, 0.0))
+        }
+
         /// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
         /// valid depth) that have something nearer the camera just outside: the
         /// pixel `erode_px + 3 + stride` beyond the cell, toward the outside, is
@@ -1092,7 +1341,7 @@ mod tests {
             rm: &Matrix3<f64>,
             t: &Vector3<f64>,
             mean_w: &Vector3<f64>,
-            s: &mut LiftScratch,
+            s: &mut Scratch,
             thr: f32,
             inliers: usize,
         ) -> (Vector3<f64>, Vector3<f64>) {
@@ -1209,6 +1458,92 @@ mod tests {
         p
     }
 
+    /// Random values for the selects: spread, clustered, sorted, constant,
+    /// with many ties, zeros of both signs, infinities and NaNs.
+    fn random_values(rng: &mut ChaCha8Rng, case: usize) -> Vec<f32> {
+        let n = [rng.random_range(0..SAMPLE_MIN_N), rng.random_range(SAMPLE_MIN_N..12_000)][case % 2].max(1);
+        let special = [f32::NAN, -f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, f32::MIN_POSITIVE];
+        let mut v: Vec<f32> = (0..n)
+            .map(|i| match case % 6 {
+                0 => rng.random_range(-1.0..1.0),
+                1 => f32::from(rng.random_range(0..5u8)) - 2.0,
+                2 => [-0.0, 0.0, 0.5, -0.5][rng.random_range(0..4)],
+                3 => i as f32 * 0.01,
+                4 => 0.25,
+                _ => {
+                    if rng.random_bool(0.05) {
+                        special[rng.random_range(0..special.len())]
+                    } else {
+                        rng.random_range(-1.0..1.0f32).powi(3)
+                    }
+                }
+            })
+            .collect();
+        if case.is_multiple_of(7) {
+            v.reverse();
+        }
+        v
+    }
+
+    #[test]
+    fn kth_is_select() {
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        let mut buf = Vec::new();
+        for case in 0..600 {
+            let v = random_values(&mut rng, case);
+            let n = v.len();
+            for k in [0, n / 2, n - 1, rng.random_range(0..n), (n as f64 * 0.95) as usize, n + 3] {
+                let got = kth(n, k, |i| v[i], &mut buf);
+                let want = select(&mut v.clone(), k);
+                assert_eq!(got.to_bits(), want.to_bits(), "case {case}, n {n}, k {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_bounds_are_the_bounds_of_all() {
+        let mut rng = ChaCha8Rng::seed_from_u64(34);
+        let (mut lo, mut hi, mut all) = (Vec::new(), Vec::new(), Vec::new());
+        let mut sampled = 0usize;
+        for case in 0..600 {
+            let v = random_values(&mut rng, case);
+            let n = v.len();
+            let b = ExtentBounds {
+                percentile: [0.0, 0.02, rng.random_range(0.0..0.49)][case % 3],
+                margin: [0.0, 0.01, rng.random_range(0.0..0.5), f32::NAN][case % 4],
+                erosion: 0.0,
+                gravity_aligned: true,
+            };
+            let i_lo = (b.percentile * (n - 1) as f64).floor() as usize;
+            let i_hi = (((1.0 - b.percentile) * (n - 1) as f64).ceil() as usize).min(n - 1);
+            let want = b.bounds_of_all(i_lo, i_hi, |i| v[i], n, &mut all);
+            if let Some(got) = b.bounds_by_sample(n, i_lo, i_hi, |i| v[i], &mut lo, &mut hi) {
+                sampled += 1;
+                assert_eq!((got.0.to_bits(), got.1.to_bits()), (want.0.to_bits(), want.1.to_bits()), "case {case}");
+            }
+        }
+        assert!(sampled > 200, "only {sampled} sampled");
+    }
+
+    #[test]
+    fn two_smallest_is_smallest_2() {
+        let mut rng = ChaCha8Rng::seed_from_u64(35);
+        let special = [f32::NAN, f32::INFINITY, 0.0, 1.0, f32::MIN_POSITIVE];
+        for case in 0..20000usize {
+            let found = rng.random_range(0..=8usize);
+            let mut d2s = [f32::INFINITY; 8];
+            for d in &mut d2s[..found] {
+                *d = match rng.random_range(0..5) {
+                    0 if case.is_multiple_of(3) => special[rng.random_range(0..special.len())],
+                    1 => f32::from(rng.random_range(0..4u8)),
+                    _ => rng.random_range(0.0..1.0),
+                };
+            }
+            let (a, b) = (two_smallest(&d2s, found), smallest_2(&d2s[..found]));
+            assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "case {case}: {d2s:?}");
+        }
+    }
+
     #[test]
     fn smallest_2_is_smallest_k() {
         let mut rng = ChaCha8Rng::seed_from_u64(32);
@@ -1230,11 +1565,10 @@ mod tests {
     #[test]
     fn lift_matches_the_reference_bit_for_bit() {
         let mut rng = ChaCha8Rng::seed_from_u64(31);
-        let (mut s_new, mut s_old) = (LiftScratch::default(), LiftScratch::default());
+        let (mut s_new, mut s_old) = (LiftScratch::default(), old::Scratch::default());
         let (mut lifted, mut truncated, mut strided) = (0usize, 0usize, 0usize);
         for case in 0..600 {
-            let (w, h) =
-                if case % 100 == 0 { (640, 480) } else { (rng.random_range(8..160), rng.random_range(8..120)) };
+            let (w, h) = if case % 20 == 0 { (640, 480) } else { (rng.random_range(8..160), rng.random_range(8..120)) };
             let (depth, masks) = random_case(&mut rng, w, h);
             let f = rng.random_range(0.5..1.5) * f64::from(w);
             let k = Intrinsics {

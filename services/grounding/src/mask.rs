@@ -233,33 +233,50 @@ impl Mask {
     /// Separable: the horizontal pass keeps the middle of every run of at
     /// least 2r+1 ones, the vertical one ANDs 2r+1 rows.
     pub fn eroded(&self, r: u32) -> Mask {
+        let mut out = Mask::empty(self.width, self.height);
+        self.erode_into(r, &mut Vec::new(), &mut out);
+        out
+    }
+
+    /// [`Mask::eroded`] written into `out`, reusing its buffer and `horiz`
+    /// (scratch of the horizontal pass): no allocation once they are big
+    /// enough.
+    pub fn erode_into(&self, r: u32, horiz: &mut Vec<u8>, out: &mut Mask) {
+        (out.width, out.height) = (self.width, self.height);
+        out.bits.clear();
         if r == 0 || self.bits.is_empty() {
-            return self.clone();
+            (out.u0, out.v0, out.bw, out.bh) = (self.u0, self.v0, self.bw, self.bh);
+            out.bits.extend_from_slice(&self.bits);
+            return;
         }
         let (bw, bh, r) = (self.bw as usize, self.bh as usize, r as usize);
         let win = 2 * r + 1;
         if bw < win || bh < win {
-            return Mask::empty(self.width, self.height);
+            (out.u0, out.v0, out.bw, out.bh) = (0, 0, 0, 0);
+            return;
         }
-        let mut horiz = vec![0u8; bw * bh];
-        for (row, out) in self.bits.chunks_exact(bw).zip(horiz.chunks_exact_mut(bw)) {
+        horiz.clear();
+        horiz.resize(bw * bh, 0);
+        for (row, o) in self.bits.chunks_exact(bw).zip(horiz.chunks_exact_mut(bw)) {
             for_each_run(row, |s, e| {
                 if e - s >= win {
-                    out[s + r..e - r].fill(1);
+                    o[s + r..e - r].fill(1);
                 }
             });
         }
-        let mut bits = vec![0u8; bw * bh];
+        // rows r..bh − r (the others are empty), each the AND of its window
         for c in r..bh - r {
-            let out = &mut bits[c * bw..][..bw];
-            out.copy_from_slice(&horiz[(c - r) * bw..][..bw]);
+            let at = out.bits.len();
+            out.bits.extend_from_slice(&horiz[(c - r) * bw..][..bw]);
+            let o = &mut out.bits[at..];
             for k in c - r + 1..=c + r {
-                for (o, &x) in out.iter_mut().zip(&horiz[k * bw..][..bw]) {
+                for (o, &x) in o.iter_mut().zip(&horiz[k * bw..][..bw]) {
                     *o &= x;
                 }
             }
         }
-        Self { bits, ..self.clone() }.tightened()
+        (out.u0, out.v0, out.bw, out.bh) = (self.u0, self.v0 + r as u32, self.bw, (bh - 2 * r) as u32);
+        out.tighten();
     }
 
     /// Dilation by a (2r+1)×(2r+1) square, clipped to the image. Separable:
@@ -373,14 +390,25 @@ impl Mask {
     }
 
     /// Shrinks the bounding box to the ones.
-    fn tightened(self) -> Mask {
+    fn tightened(mut self) -> Mask {
+        self.tighten();
+        self
+    }
+
+    /// Shrinks the bounding box to the ones, in place (the rows are moved
+    /// to the front of the buffer).
+    fn tighten(&mut self) {
         let (bw, bh) = (self.bw as usize, self.bh as usize);
+        let empty = |m: &mut Mask| {
+            (m.u0, m.v0, m.bw, m.bh) = (0, 0, 0, 0);
+            m.bits.clear();
+        };
         if bw == 0 || bh == 0 {
-            return Mask::empty(self.width, self.height);
+            return empty(self);
         }
         let rows = || self.bits.chunks_exact(bw);
         let Some(vmin) = rows().position(|row| first_nonzero(row).is_some()) else {
-            return Mask::empty(self.width, self.height);
+            return empty(self);
         };
         let vmax = bh - 1 - rows().rev().position(|row| first_nonzero(row).is_some()).unwrap_or(0);
         // umin: the first one so far; uend: one past the last one so far.
@@ -399,22 +427,19 @@ impl Mask {
         }
         let umax = uend - 1;
         if umin == 0 && vmin == 0 && umax + 1 == bw && vmax + 1 == bh {
-            return self;
+            return;
         }
         let (nw, nh) = (umax - umin + 1, vmax - vmin + 1);
-        let mut bits = vec![0u8; nw * nh];
+        // row v moves from (v + vmin)·bw + umin to v·nw, never past where it was
         for v in 0..nh {
-            bits[v * nw..][..nw].copy_from_slice(&self.bits[(v + vmin) * bw + umin..][..nw]);
+            let from = (v + vmin) * bw + umin;
+            self.bits.copy_within(from..from + nw, v * nw);
         }
-        Mask {
-            width: self.width,
-            height: self.height,
-            u0: self.u0 + umin as u32,
-            v0: self.v0 + vmin as u32,
-            bw: nw as u32,
-            bh: nh as u32,
-            bits,
-        }
+        self.bits.truncate(nw * nh);
+        self.u0 += umin as u32;
+        self.v0 += vmin as u32;
+        self.bw = nw as u32;
+        self.bh = nh as u32;
     }
 }
 
