@@ -61,6 +61,27 @@ fn tabletop() -> Vec<Object> {
     ]
 }
 
+/// The simulated segmenter's input for one frame (instance ids, labels and
+/// depth of a rendered view).
+fn sim_input<'a>(
+    phrases: &'a [String],
+    ids: &'a U16Image,
+    labels: &'a [Label],
+    depth: &'a U16Image,
+    stamp_nanos: i64,
+) -> SegmentInput<'a> {
+    SegmentInput {
+        size: (W, H),
+        image: None,
+        phrases,
+        score_threshold: 0.0,
+        instance_ids: Some(black_box(ids)),
+        labels,
+        stamp_nanos,
+        depth: Some(depth),
+    }
+}
+
 fn bench_segment(c: &mut Criterion) {
     let scene = tabletop();
     let pose = raycast::head([1.0, 0.0, 0.75]);
@@ -79,17 +100,7 @@ fn bench_segment(c: &mut Criterion) {
     c.bench_function("segment_sync_640x480_10x10", |b| {
         b.iter(|| {
             stamp += 33_000_000; // a fresh noise draw each frame, as in an episode
-            let input = SegmentInput {
-                size: (W, H),
-                image: None,
-                phrases: &phrases,
-                score_threshold: 0.0,
-                instance_ids: Some(black_box(&ids)),
-                labels: &labels,
-                stamp_nanos: stamp,
-                depth: Some(&depth),
-            };
-            seg.segment_sync(&input)
+            seg.segment_sync(&sim_input(&phrases, &ids, &labels, &depth, stamp))
         })
     });
     let table = Mask::from_fn(W, H, (0, 0, W, H), |u, v| ids.data[(v * W + u) as usize] == 1);
@@ -146,16 +157,7 @@ fn bench_tick(c: &mut Criterion) {
         c.bench_function(&format!("tick_640x480_{name}_segment_lift"), |b| {
             b.iter(|| {
                 stamp += 33_000_000;
-                let input = SegmentInput {
-                    size: (W, H),
-                    image: None,
-                    phrases: &phrases,
-                    score_threshold: 0.0,
-                    instance_ids: Some(black_box(&ids)),
-                    labels: &labels,
-                    stamp_nanos: stamp,
-                    depth: Some(&depth),
-                };
+                let input = sim_input(&phrases, &ids, &labels, &depth, stamp);
                 let mut lifted = 0usize;
                 for pc in seg.segment_sync(&input).into_iter().flatten() {
                     for cand in &pc.candidates {
