@@ -519,9 +519,9 @@ impl Renderer {
     /// faces' table first (a curved tag's entry is a placeholder), then the
     /// pixels curved surfaces won, shaded one by one within their
     /// primitives' rectangles. The table is read once per run of equal tags
-    /// (rows are long runs of one face, like the id runs `Sim::render`
-    /// counts): a run's end is found 16 tags at a time (a compare that
-    /// vectorises) and the run is filled with wide stores ([`fill_run`]).
+    /// (rows are long runs of one face; [`run_end`], which `Sim::render`'s
+    /// id counts use too) and the run is filled with wide stores
+    /// ([`fill_run`]).
     #[inline(always)]
     fn shading_pass(&self, out: &mut Frame) {
         let w = self.intr.width as usize;
@@ -532,16 +532,7 @@ impl Renderer {
         let tags = &self.tag[..];
         let mut i = 0;
         while let Some(&cur) = tags.get(i) {
-            let mut j = i + 1;
-            while let Some(block) = tags.get(j..j + 16) {
-                if block.iter().fold(0, |acc, &t| acc | (t ^ cur)) != 0 {
-                    break;
-                }
-                j += 16;
-            }
-            while tags.get(j) == Some(&cur) {
-                j += 1;
-            }
+            let j = run_end(tags, i);
             let f = &flat[cur as usize];
             fill_run(&mut out.rgb[i * 3..j * 3], &mut out.ids[i..j], f);
             i = j;
@@ -655,6 +646,29 @@ impl Renderer {
             }
         }
     }
+}
+
+/// One past the end of the run of values equal to `xs[i]` that starts at
+/// `i` (`i` < `xs.len()`; rows of tags and ids are long runs of one value):
+/// measured 16 values at a time, by a compare that vectorises, then one by
+/// one.
+#[inline(always)]
+pub(crate) fn run_end<T>(xs: &[T], i: usize) -> usize
+where
+    T: Copy + PartialEq + Default + std::ops::BitXor<Output = T> + std::ops::BitOr<Output = T>,
+{
+    let cur = xs[i];
+    let mut j = i + 1;
+    while let Some(block) = xs.get(j..j + 16) {
+        if block.iter().fold(T::default(), |acc, &x| acc | (x ^ cur)) != T::default() {
+            break;
+        }
+        j += 16;
+    }
+    while xs.get(j) == Some(&cur) {
+        j += 1;
+    }
+    j
 }
 
 /// Every pixel of a run gets one flat face's colour and id: the colour
@@ -1307,6 +1321,22 @@ mod tests {
         prims
     }
 
+    /// A camera pose near `cam`: turned by up to `turn` rad about each axis,
+    /// moved by up to `reach` m sideways and forward and by `dz` up.
+    fn near_view(
+        rng: &mut ChaCha8Rng,
+        cam: &Isometry3<f64>,
+        turn: f64,
+        reach: f64,
+        dz: std::ops::Range<f64>,
+    ) -> (UnitQuaternion<f64>, Vector3<f64>) {
+        let mut angle = || rng.random_range(-turn..turn);
+        let r = cam.rotation * UnitQuaternion::from_scaled_axis(Vector3::new(angle(), angle(), angle()));
+        let t = cam.translation.vector
+            + Vector3::new(rng.random_range(-reach..reach), rng.random_range(-reach..reach), rng.random_range(dz));
+        (r, t)
+    }
+
     fn random_rotation(rng: &mut ChaCha8Rng) -> UnitQuaternion<f64> {
         let q = nalgebra::Quaternion::new(
             rng.random_range(-1.0..1.0),
@@ -1424,19 +1454,7 @@ mod tests {
                     let (rot, pos): (Matrix3<f64>, Vector3<f64>) = match k {
                         0 => (*robot_cam.rotation.to_rotation_matrix().matrix(), robot_cam.translation.vector),
                         1..=4 => {
-                            // Near the robot's view.
-                            let r = robot_cam.rotation
-                                * UnitQuaternion::from_scaled_axis(Vector3::new(
-                                    rng.random_range(-0.4..0.4),
-                                    rng.random_range(-0.4..0.4),
-                                    rng.random_range(-0.4..0.4),
-                                ));
-                            let t = robot_cam.translation.vector
-                                + Vector3::new(
-                                    rng.random_range(-1.0..1.0),
-                                    rng.random_range(-1.0..1.0),
-                                    rng.random_range(-0.6..0.3),
-                                );
+                            let (r, t) = near_view(&mut rng, &robot_cam, 0.4, 1.0, -0.6..0.3);
                             (*r.to_rotation_matrix().matrix(), t)
                         }
                         5..=8 => {
@@ -1521,18 +1539,7 @@ mod tests {
                 let mut portable = Renderer::new(intr, 0x0DD, 2);
                 let (mut fa, mut fb, mut fc) = (Frame::default(), Frame::default(), Frame::default());
                 for k in 0..6 {
-                    let r = robot_cam.rotation
-                        * UnitQuaternion::from_scaled_axis(Vector3::new(
-                            rng.random_range(-0.3..0.3),
-                            rng.random_range(-0.3..0.3),
-                            rng.random_range(-0.3..0.3),
-                        ));
-                    let pos = robot_cam.translation.vector
-                        + Vector3::new(
-                            rng.random_range(-0.5..0.5),
-                            rng.random_range(-0.5..0.5),
-                            rng.random_range(-0.3..0.2),
-                        );
+                    let (r, pos) = near_view(&mut rng, &robot_cam, 0.3, 0.5, -0.3..0.2);
                     let rot = *r.to_rotation_matrix().matrix();
                     let mut world = scene.clone();
                     if k > 0 {

@@ -814,21 +814,11 @@ impl Sim {
         self.renderer.render(&rot, &pose.translation.vector, &self.prims, &self.noise, key, &mut self.frame);
         self.pixel_counts.fill(0);
         // Count runs of equal ids (rows are long runs of one id): one counter
-        // update per run instead of a read-modify-write per pixel, and runs
-        // are measured 16 ids at a time (a compare that vectorises).
+        // update per run instead of a read-modify-write per pixel.
         let ids = &self.frame.ids;
         let mut i = 0;
         while let Some(&cur) = ids.get(i) {
-            let mut j = i + 1;
-            while let Some(block) = ids.get(j..j + 16) {
-                if block.iter().fold(0, |acc, &x| acc | (x ^ cur)) != 0 {
-                    break;
-                }
-                j += 16;
-            }
-            while ids.get(j) == Some(&cur) {
-                j += 1;
-            }
+            let j = crate::render::run_end(ids, i);
             if let Some(c) = self.pixel_counts.get_mut(cur as usize) {
                 *c += (j - i) as u32;
             }

@@ -1564,9 +1564,9 @@ pub fn add_neighbours(queries: &mut Vec<pb::EntityQuery>, scene: &pb::SceneSumma
 /// Furniture names of the survey vocabulary: things that stand on the floor.
 const FURNITURE: &[&str] = &["desk", "coffee table", "counter", "shelf", "table"];
 
-/// Inserts a LOCOMOTION subtask that approaches `st`'s target right before it.
-/// Inserts a locomotion subtask to a new stance before `st`, using one of
-/// `st`'s retries; `false` (and nothing inserted) when they are used up.
+/// Inserts a LOCOMOTION subtask that approaches `st`'s target right before
+/// it, using one of `st`'s retries; `false` (and nothing inserted) when they
+/// are used up.
 /// (Unbounded, a target nowhere to be seen had the body walk to a new
 /// stance and back until the task timed out: tabletop-sorting seed 5, 15
 /// repositions in 500 s.)

@@ -566,8 +566,8 @@ impl Grounder {
             let seen = m.as_ref().filter(|_| tracing::enabled!(tracing::Level::TRACE)).map(|m| {
                 let l = &m.lifted;
                 (
-                    l.aabb.min.as_slice().to_vec(),
-                    l.aabb.max.as_slice().to_vec(),
+                    <[f64; 3]>::from(l.aabb.min),
+                    <[f64; 3]>::from(l.aabb.max),
                     l.median_depth_m,
                     l.occluded_fraction,
                     l.truncated,

@@ -27,8 +27,9 @@
 //! 5. `in_progress` otherwise.
 //!
 //! Uncertainty: an entity argument whose confidence is below
-//! [`EvalConfig::min_confidence`] (once it has been at or above it in the
-//! attempt, below `min_confidence − confidence_hysteresis`), whose track is stale for more than
+//! [`EvalConfig::min_confidence`] (below `min_confidence −
+//! confidence_hysteresis` when it was confident in the attempt's previous
+//! frame), whose track is stale for more than
 //! [`EvalConfig::max_stale_frames`], which the grounding marked
 //! inconsistent, or whose centroid jumped faster than physics allows
 //! between two frames, makes its predicate uncertain; so does a φ that
@@ -238,10 +239,15 @@ struct ArgInfo<'a> {
     r#ref: &'a str,
     object: Option<&'a ObjectState>,
     jumped: bool,
-    /// Confidence under `min_q`.
-    weak: bool,
     /// The confidence threshold in force for it (with the hysteresis).
     min_q: f64,
+}
+
+impl ArgInfo<'_> {
+    /// Seen, with a confidence under `min_q`.
+    fn weak(&self) -> bool {
+        self.object.is_some_and(|o| o.confidence < self.min_q)
+    }
 }
 
 /// How many of its position σ a faded object must lie beyond its place …
@@ -439,7 +445,6 @@ impl Evaluator {
                     Some(m) if !m.weak => cfg.min_confidence - cfg.confidence_hysteresis,
                     _ => cfg.min_confidence,
                 };
-                let weak = object.is_some_and(|o| o.confidence < min_q);
                 let jumped = match (object, history.state.last, memo) {
                     (Some(o), Some(last), Some(m)) => {
                         let dt = stamp.secs_since(last).max(0.0);
@@ -449,7 +454,7 @@ impl Evaluator {
                     }
                     _ => false,
                 };
-                args.push(ArgInfo { r#ref: r, object, jumped, weak, min_q });
+                args.push(ArgInfo { r#ref: r, object, jumped, min_q });
             }
         }
 
@@ -488,7 +493,7 @@ impl Evaluator {
                 };
                 // VISIBLE measures confidence and staleness itself.
                 if p.key != PredicateKey::Visible {
-                    let weak = info.weak;
+                    let weak = info.weak();
                     if weak {
                         note(format!("`{r}` confidence {:.2} < {:.2}", o.confidence, info.min_q));
                     }
@@ -585,13 +590,13 @@ impl Evaluator {
                         }
                         m.centroid = o.centroid;
                         m.sigma = o.position_sigma;
-                        m.weak = a.weak;
+                        m.weak = a.weak();
                     }
                     None => memos.push(Memo {
                         r#ref: a.r#ref.to_owned(),
                         centroid: o.centroid,
                         sigma: o.position_sigma,
-                        weak: a.weak,
+                        weak: a.weak(),
                     }),
                 }
                 k += 1;
