@@ -503,7 +503,13 @@ impl Executor {
                     && m.action == Action::Place
                     && let Some(d) = destination
                 {
-                    active.free_point = free_spot(&mut active.stages, t, d, world, None);
+                    // the arm comes down to it from the stance for the container's
+                    // centre, where the walk there goes (from where the base
+                    // stands now when there is none)
+                    let base = self
+                        .stance_for(&Vector3::from(d.centroid), sides[0], world, state, t)
+                        .map_or([state.base_position[0], state.base_position[1]], |s| [s.x, s.y]);
+                    active.free_point = free_spot(&mut active.stages, t, d, world, base, None);
                 }
                 // reposition first when the first goal is out of reach
                 // (the free point's, where a stance reaches it)
@@ -810,7 +816,8 @@ impl Executor {
         {
             if a.staged_holding || a.holding {
                 if let Some(d) = a.destination.as_ref() {
-                    a.free_point = free_spot(&mut fresh, t, d, input.world, a.free_point);
+                    let base = [input.state.base_position[0], input.state.base_position[1]];
+                    a.free_point = free_spot(&mut fresh, t, d, input.world, base, a.free_point);
                 }
                 clear_the_way(&mut fresh, a.stage, t, input.world);
                 lift_over_neighbours(&mut fresh, a.stage, t, input.world);
@@ -1466,12 +1473,25 @@ const FREE_SPOT_WALL_M: f64 = 0.03;
 /// hangs tilted in the hand, and the lowering wanders by as much (a can
 /// lowered 2 cm from a bottle knocked it off the table).
 const FREE_SPOT_GAP_M: f64 = 0.05;
+/// How far (m) back from a put-down spot, towards the robot's base, the
+/// forearm comes down with the hand: what stands in a container within
+/// [`FREE_SPOT_ARM_M`] of that way is in the arm's way.
+const FREE_SPOT_REACH_M: f64 = 0.25;
+/// Half width (m) of the forearm's way down to a put-down spot.
+const FREE_SPOT_ARM_M: f64 = 0.04;
+/// The least gap (m) to the others of a spot taken when every spot with
+/// [`FREE_SPOT_GAP_M`] is behind one of them.
+const FREE_SPOT_TIGHT_GAP_M: f64 = 0.015;
 
 /// Moves the place point inside a low destination (a tray, a basket) off
 /// what already stands in it: among points of its floor that keep the
 /// carried object inside and clear of the objects in it, the one nearest
 /// the planned point (the centre, where a cup already stood, toppled the
-/// bottle put onto it).
+/// bottle put onto it), and, where there is one, of those that the arm
+/// reaches from the base at `base` (world xy) without coming down over
+/// something standing in it (a can put down behind a bottle, from the
+/// robot, was lowered with the forearm through the bottle, which fell off
+/// the desk).
 /// `OverDestination` and `Lower` move together; nothing moves when the
 /// destination is empty or nowhere is freer.
 fn free_spot(
@@ -1479,6 +1499,7 @@ fn free_spot(
     carried: &TargetHandle,
     dest: &TargetHandle,
     world: &Workspace,
+    base: [f64; 2],
     chosen: Option<[f64; 2]>,
 ) -> Option<[f64; 2]> {
     if dest.extent[2] > crate::primitives::LOW_DESTINATION_M {
@@ -1499,7 +1520,7 @@ fn free_spot(
     // chosen afresh.)
     let kept = chosen.filter(|p| within_floor(carried, dest, *p));
     let from = kept.unwrap_or([over.x, over.y]);
-    let best = free_point(carried, dest, world, from).or(kept)?;
+    let best = free_point(carried, dest, world, base, from).or(kept)?;
     let (dx, dy) = (best[0] - over.x, best[1] - over.y);
     for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
         if let Goal::HandTo { position, .. } = &mut st.goal {
@@ -1533,9 +1554,16 @@ fn floor_half(carried: &TargetHandle, dest: &TargetHandle) -> [f64; 2] {
 }
 
 /// The point of `dest`'s floor (world xy) nearest `here` where `carried`
-/// stands clear of what already stands in it; `None` when nothing is in the
-/// way at `here` (or nothing stands in it).
-fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, here: [f64; 2]) -> Option<[f64; 2]> {
+/// stands clear of what already stands in it, preferring those the arm
+/// reaches from `base` without coming down over any of it; `None` when
+/// nothing is in the way at `here` (or nothing stands in it).
+fn free_point(
+    carried: &TargetHandle,
+    dest: &TargetHandle,
+    world: &Workspace,
+    base: [f64; 2],
+    here: [f64; 2],
+) -> Option<[f64; 2]> {
     let (s, c) = dest.yaw.sin_cos();
     let inside = |p: [f64; 2]| {
         let l = container_local(dest, p);
@@ -1563,11 +1591,28 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
     let [hx, hy] = floor_half(carried, dest);
     let need = r + FREE_SPOT_GAP_M;
-    if clearance(here) >= need {
+    // whether the forearm, coming down to `p` from the base's side, passes
+    // over one of the others
+    let behind = |p: [f64; 2]| {
+        let (dx, dy) = (base[0] - p[0], base[1] - p[1]);
+        let len = dx.hypot(dy);
+        if len < 1e-6 {
+            return false;
+        }
+        let (ux, uy) = (dx / len, dy / len);
+        others.iter().any(|(q, rq)| {
+            let (qx, qy) = (q[0] - p[0], q[1] - p[1]);
+            let t = (qx * ux + qy * uy).clamp(0.0, FREE_SPOT_REACH_M.min(len));
+            (qx - t * ux).hypot(qy - t * uy) < rq + FREE_SPOT_ARM_M
+        })
+    };
+    if clearance(here) >= need && !behind(here) {
         return None;
     }
     // the free point nearest the planned one (the far corner of a tray can
-    // be out of reach), else the freest
+    // be out of reach) that the arm comes down to clear of the others, else
+    // the freest of those at least `FREE_SPOT_TIGHT_GAP_M` clear, else the
+    // nearest free one, else the freest
     let n = FREE_SPOT_GRID;
     let grid = (0..n * n).map(|k| {
         let lx = hx * (2.0 * (k / n) as f64 / (n - 1) as f64 - 1.0);
@@ -1576,12 +1621,19 @@ fn free_point(carried: &TargetHandle, dest: &TargetHandle, world: &Workspace, he
     });
     let dist = |p: &[f64; 2]| (p[0] - here[0]).hypot(p[1] - here[1]);
     let points: Vec<([f64; 2], f64)> = grid.map(|p| (p, clearance(p))).collect();
-    let best = points
-        .iter()
-        .filter(|(_, cl)| *cl >= need)
-        .min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0)))
-        .or_else(|| points.iter().max_by(|a, b| a.1.total_cmp(&b.1)))
-        .map(|(p, _)| *p);
+    let nearest = |ok: &dyn Fn(&([f64; 2], f64)) -> bool| {
+        points.iter().filter(|q| ok(q)).min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0))).map(|(p, _)| *p)
+    };
+    let freest = |ok: &dyn Fn(&([f64; 2], f64)) -> bool| {
+        points.iter().filter(|q| ok(q)).max_by(|a, b| a.1.total_cmp(&b.1)).map(|(p, _)| *p)
+    };
+    // the hand is kept on its side of the nearest other object (see
+    // `halfspaces_world`), so a spot behind one is out of reach: nearer
+    // than the gap to something is better than behind it
+    let best = nearest(&|(p, cl)| *cl >= need && !behind(*p))
+        .or_else(|| freest(&|(p, cl)| *cl >= r + FREE_SPOT_TIGHT_GAP_M && !behind(*p)))
+        .or_else(|| nearest(&|(_, cl)| *cl >= need))
+        .or_else(|| freest(&|_| true));
     tracing::debug!(
         from = ?here,
         to = ?best,
@@ -1846,12 +1898,12 @@ mod tests {
         // an empty tray (on a desk whose centre is under it): its centre
         let mut st = fresh.clone();
         let desk = obstacle("desk_1", [0.45, -0.35, 0.375], [0.3, 0.7, 0.375]);
-        assert_eq!(free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![desk] }, None), None);
+        assert_eq!(free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![desk] }, BASE, None), None);
         assert_eq!(goals(&st), goals(&fresh));
         // a cup at its centre: the bottle goes beside it, inside the tray
         let cup = obstacle("cup_1", [0.40, -0.40, 0.83], [0.04, 0.04, 0.05]);
         let mut st = fresh.clone();
-        let chosen = free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![cup.clone()] }, None);
+        let chosen = free_spot(&mut st, &bottle, &tray, &Workspace { obstacles: vec![cup.clone()] }, BASE, None);
         let g = goals(&st);
         assert_eq!(g.len(), 2, "over and lower");
         for p in &g {
@@ -1871,21 +1923,22 @@ mod tests {
         // a later refresh that no longer sees the cup (hidden by the bottle
         // held over it) keeps the point chosen
         let mut later = fresh.clone();
-        assert_eq!(free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![] }, chosen), chosen);
+        assert_eq!(free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![] }, BASE, chosen), chosen);
         assert_eq!(goals(&later), g);
         // the cup seen 2 cm off where it was: the chosen point is still free
         // and stays (re-choosing around the tray's centre would move it)
         let moved = obstacle("cup_1", [0.42, -0.41, 0.83], [0.04, 0.04, 0.05]);
         let mut later = fresh.clone();
-        let again = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![moved.clone()] }, chosen);
+        let again = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![moved.clone()] }, BASE, chosen);
         assert_eq!(again, chosen);
-        let fresh_choice = free_spot(&mut fresh.clone(), &bottle, &tray, &Workspace { obstacles: vec![moved] }, None);
+        let fresh_choice =
+            free_spot(&mut fresh.clone(), &bottle, &tray, &Workspace { obstacles: vec![moved] }, BASE, None);
         assert_ne!(fresh_choice, chosen, "the test's cup shift changes the choice made afresh");
         // a cup standing on the chosen point: the nearest free point to it
         let c = chosen.unwrap_or_default();
         let on_it = obstacle("cup_1", [c[0], c[1], 0.83], [0.04, 0.04, 0.05]);
         let mut later = fresh.clone();
-        let moved_to = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![on_it] }, chosen);
+        let moved_to = free_spot(&mut later, &bottle, &tray, &Workspace { obstacles: vec![on_it] }, BASE, chosen);
         let m = moved_to.unwrap_or_default();
         assert!((m[0] - c[0]).hypot(m[1] - c[1]) >= 0.04 + 0.0325 + FREE_SPOT_GAP_M - 1e-9, "{m:?} off the cup");
         // the tray pushed 25 cm: the old spot is no longer over its floor,
@@ -1897,10 +1950,43 @@ mod tests {
             &bottle,
             &pushed,
             &Workspace { obstacles: vec![cup] },
+            BASE,
             chosen,
         )
         .unwrap_or_default();
         assert!(within_floor(&bottle, &pushed, p) && !within_floor(&bottle, &pushed, c), "{p:?} (was {c:?})");
+    }
+
+    /// Where the tests' robot stands (world xy): in front of the desk, on
+    /// the tray's −x side.
+    const BASE: [f64; 2] = [0.0, -0.40];
+
+    #[test]
+    fn a_free_spot_is_not_behind_what_stands_in_the_tray() {
+        let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
+        let can = handle("can_1", [0.0, 0.0, 1.0], [0.066, 0.066, 0.12]);
+        // a bottle just short of the tray's centre, where the can was to go:
+        // the nearest free spot is behind it, seen from the base
+        let bottle = obstacle("bottle_1", [0.39, -0.40, 0.88], [0.032, 0.032, 0.10]);
+        let world = Workspace { obstacles: vec![bottle.clone()] };
+        let way_clear = |p: [f64; 2], base: [f64; 2]| {
+            let len = (base[0] - p[0]).hypot(base[1] - p[1]);
+            let (ux, uy) = ((base[0] - p[0]) / len, (base[1] - p[1]) / len);
+            let (qx, qy) = (bottle.center[0] - p[0], bottle.center[1] - p[1]);
+            let (along, across) = (qx * ux + qy * uy, (qx * uy - qy * ux).abs());
+            along <= 0.0 || along > FREE_SPOT_REACH_M || across >= 0.032 + FREE_SPOT_ARM_M
+        };
+        let off_bottle = |p: [f64; 2]| {
+            (p[0] - 0.39).hypot(p[1] + 0.40) >= 0.032 + 0.033 + FREE_SPOT_GAP_M - 1e-9 && within_floor(&can, &tray, p)
+        };
+        let near = free_spot(&mut carried_place(&can, &tray), &can, &tray, &world, BASE, None).unwrap_or_default();
+        assert!(off_bottle(near) && way_clear(near, BASE), "{near:?}");
+        assert!(near[0] < 0.39, "{near:?}: on the base's side of the bottle");
+        // from the desk's other side, the spot is on that side
+        let other = [0.9, -0.40];
+        let far = free_spot(&mut carried_place(&can, &tray), &can, &tray, &world, other, None).unwrap_or_default();
+        assert!(off_bottle(far) && way_clear(far, other), "{far:?}");
+        assert!(far[0] > 0.39, "{far:?}: on the far side of the bottle");
     }
 
     #[test]

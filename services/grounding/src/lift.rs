@@ -18,9 +18,10 @@
 //!    `sor_min_ratio`·μ), or it has no neighbour;
 //! 6. centroid and covariance weighted by 1/σ_z² (σ_z = k·z²), in the camera
 //!    frame, then rotated to the world once;
-//! 7. axes: gravity-aligned (world z, yaw from the xy covariance of the
-//!    cloud's top layer, see `top_layer_cov`, snapped to 0 when the whole
-//!    footprint is isotropic) for tabletop objects, or full PCA;
+//! 7. axes: gravity-aligned (world z, yaw from the smallest rectangle
+//!    around the footprint of the cloud's top layer, see `top_layer_yaw`,
+//!    snapped to 0 when the whole footprint is isotropic) for tabletop
+//!    objects, or full PCA;
 //!    deterministic order (major first) and signs (right-handed, first axis
 //!    with x ≥ 0);
 //! 8. extents as `extent_percentile`…`1 − extent_percentile` percentiles along
@@ -230,6 +231,9 @@ pub struct LiftScratch {
     horiz: Vec<u8>,
     /// The values [`kth`] and [`ExtentBounds::along`] select from.
     lo: Vec<f32>,
+    /// The top layer's footprint and its convex hull ([`top_layer_yaw`]).
+    xy: Vec<[f64; 2]>,
+    hull: Vec<[f64; 2]>,
     hi: Vec<f32>,
 }
 
@@ -423,7 +427,7 @@ fn lift_eroded(
     s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
     let axes = if p.gravity_aligned {
         let band = TOP_BAND_MIN_M.max(sigma_med);
-        gravity_axes(&cov_w, top_layer_cov(&s.inl, &rm, band, &mut s.tmp), p.isotropy_ratio)
+        gravity_axes(&cov_w, top_layer_yaw(&s.inl, &rm, band, &mut s.tmp, &mut s.xy, &mut s.hull), p.isotropy_ratio)
     } else {
         pca_axes(&cov_w)
     };
@@ -856,10 +860,10 @@ const TOP_LAYER_MIN_POINTS: usize = 16;
 /// may be an outlier).
 const TOP_PERCENTILE: f64 = 0.95;
 
-/// The world-frame xy covariance of the cloud's top layer (the points of
-/// `inl`, camera frame, within `band` of the top level), each weighted by
-/// the surface it stands for (∝ z², the pixel's footprint), or None when the
-/// layer holds too few points.
+/// The yaw of the cloud's top layer (the points of `inl`, camera frame,
+/// within `band` of the top level): that of the smallest-area rectangle
+/// around its footprint in the world's xy (see [`min_area_yaw`]), or None
+/// when the layer holds too few points. `xy` and `hull` are scratch.
 ///
 /// The yaw of a gravity-aligned box comes from this rather than from the
 /// whole cloud: the side faces seen with a table's top fall, in xy, on its
@@ -867,8 +871,22 @@ const TOP_PERCENTILE: f64 = 0.95;
 /// 0.6 × 1.0 m coffee table at yaw 0, seen from 3 m across a corner, came out
 /// 16–20° off, its near corner 14 cm beyond the true one, and a cup put down
 /// there fell to the floor). The top layer of a table, a box or a tray is its
-/// whole footprint (3–4° off in that view).
-fn top_layer_cov(inl: &[[f32; 3]], rm: &Matrix3<f64>, band: f64, heights: &mut Vec<f32>) -> Option<Matrix3<f64>> {
+/// whole footprint. The rectangle rather than the layer's covariance: the
+/// top layer of a tray or a basket is its rim, a ring whose covariance is
+/// nearly isotropic (a 0.26 × 0.22 m basket's: λ ratio 1.3), and the things
+/// standing in it hide parts of the ring; the covariance's axes then came
+/// out 12–16° off from one view to the next, and the box around the turned
+/// axes was 3–4 cm too wide each side (a can put down beside the basket was
+/// judged inside it). The smallest rectangle is set by the footprint's
+/// outline, whatever hides its inside or how densely each part is sampled.
+fn top_layer_yaw(
+    inl: &[[f32; 3]],
+    rm: &Matrix3<f64>,
+    band: f64,
+    heights: &mut Vec<f32>,
+    xy: &mut Vec<[f64; 2]>,
+    hull: &mut Vec<[f64; 2]>,
+) -> Option<f64> {
     if inl.is_empty() {
         return None;
     }
@@ -877,42 +895,143 @@ fn top_layer_cov(inl: &[[f32; 3]], rm: &Matrix3<f64>, band: f64, heights: &mut V
     let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
     let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
     let top = kth(inl.len(), k, |i| dot(rz, &inl[i]), heights);
-    let (lo, hi) = (top - band as f32, top + band as f32);
-    // xy moments in the camera-centred world frame (a shift changes no
-    // covariance), f64 sums
-    let (mut w_sum, mut sx, mut sy, mut sxx, mut syy, mut sxy, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0usize);
-    for q in inl {
-        if !(lo..=hi).contains(&dot(rz, q)) {
-            continue;
-        }
-        let w = f64::from(q[2]) * f64::from(q[2]);
-        let (x, y) = (f64::from(dot(rx, q)), f64::from(dot(ry, q)));
-        w_sum += w;
-        sx += w * x;
-        sy += w * y;
-        sxx += w * x * x;
-        syy += w * y * y;
-        sxy += w * x * y;
-        n += 1;
-    }
-    if n < TOP_LAYER_MIN_POINTS || w_sum <= 0.0 {
-        return None;
-    }
-    let (mx, my) = (sx / w_sum, sy / w_sum);
-    let (cxx, cyy, cxy) = (sxx / w_sum - mx * mx, syy / w_sum - my * my, sxy / w_sum - mx * my);
-    Some(Matrix3::new(cxx, cxy, 0.0, cxy, cyy, 0.0, 0.0, 0.0, 0.0))
+    top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), xy, hull)
 }
 
-/// Gravity-aligned axes: yaw from the xy covariance of the top layer when
-/// there is one (see [`top_layer_cov`]), else of the whole cloud, z up. The
-/// whole cloud's footprint decides whether there is a yaw at all.
-fn gravity_axes(cov: &Matrix3<f64>, top: Option<Matrix3<f64>>, isotropy_ratio: f64) -> Matrix3<f64> {
+/// [`top_layer_yaw`] from the top level `top`: the layer's points (their xy
+/// in the camera-centred world frame: a shift turns no rectangle) into `xy`,
+/// then [`min_area_yaw`].
+fn top_layer_footprint_yaw(
+    inl: &[[f32; 3]],
+    top: f32,
+    band: f64,
+    (rx, ry, rz): ((f32, f32, f32), (f32, f32, f32), (f32, f32, f32)),
+    xy: &mut Vec<[f64; 2]>,
+    hull: &mut Vec<[f64; 2]>,
+) -> Option<f64> {
+    let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
+    let (lo, hi) = (top - band as f32, top + band as f32);
+    xy.clear();
+    xy.extend(
+        inl.iter().filter(|q| (lo..=hi).contains(&dot(rz, q))).map(|q| [f64::from(dot(rx, q)), f64::from(dot(ry, q))]),
+    );
+    if xy.len() < TOP_LAYER_MIN_POINTS {
+        return None;
+    }
+    min_area_yaw(xy, hull)
+}
+
+/// z of the cross product (a − o) × (b − o): > 0 when o → a → b turns left.
+fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+}
+
+/// The convex hull of `pts` into `hull`, counter-clockwise, without
+/// collinear points (Andrew's monotone chain). Points strictly inside the
+/// octagon of the eight extreme points (along ±x, ±y and the diagonals)
+/// cannot be on it and are dropped first (Akl–Toussaint), so only the
+/// outline's few are sorted. Reorders `pts`.
+fn convex_hull(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>) {
+    hull.clear();
+    if pts.len() < 3 {
+        hull.extend_from_slice(pts);
+        return;
+    }
+    let dirs: [[f64; 2]; 8] =
+        [[1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [-1.0, 1.0], [-1.0, 0.0], [-1.0, -1.0], [0.0, -1.0], [1.0, -1.0]];
+    let mut oct = [pts[0]; 8];
+    let mut best = [f64::NEG_INFINITY; 8];
+    for &q in pts.iter() {
+        for (k, d) in dirs.iter().enumerate() {
+            let v = d[0] * q[0] + d[1] * q[1];
+            if v > best[k] {
+                best[k] = v;
+                oct[k] = q;
+            }
+        }
+    }
+    // (the octagon is counter-clockwise; a repeated vertex gives an edge of
+    // length 0, whose cross product 0 keeps every point)
+    pts.retain(|&q| (0..8).any(|k| cross(oct[k], oct[(k + 1) % 8], q) <= 0.0));
+    pts.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    for pass in 0..2 {
+        let start = hull.len();
+        let push = |q: [f64; 2], hull: &mut Vec<[f64; 2]>| {
+            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0 {
+                hull.pop();
+            }
+            hull.push(q);
+        };
+        if pass == 0 {
+            pts.iter().for_each(|&q| push(q, hull));
+        } else {
+            pts.iter().rev().for_each(|&q| push(q, hull));
+        }
+        // the chain's last point is the next chain's first
+        hull.pop();
+    }
+}
+
+/// The yaw (in (−π/2, π/2]) of the long side of the smallest-area
+/// rectangle containing `pts` (xy), or None when they span no area. One of
+/// its sides lies on an edge of the convex hull (Freeman and Shapira, 1975),
+/// so each hull edge is tried. Reorders `pts`.
+fn min_area_yaw(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>) -> Option<f64> {
+    convex_hull(pts, hull);
+    if hull.len() < 3 {
+        return None;
+    }
+    let mut best: Option<(f64, f64)> = None;
+    for i in 0..hull.len() {
+        let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len = dx.hypot(dy);
+        if len <= 0.0 {
+            continue;
+        }
+        let (ex, ey) = (dx / len, dy / len);
+        let (mut lo_e, mut hi_e, mut lo_n, mut hi_n) = (0f64, 0f64, 0f64, 0f64);
+        for q in hull.iter() {
+            let (rx, ry) = (q[0] - a[0], q[1] - a[1]);
+            let (pe, pn) = (rx * ex + ry * ey, ry * ex - rx * ey);
+            lo_e = lo_e.min(pe);
+            hi_e = hi_e.max(pe);
+            lo_n = lo_n.min(pn);
+            hi_n = hi_n.max(pn);
+        }
+        let (we, wn) = (hi_e - lo_e, hi_n - lo_n);
+        let area = we * wn;
+        if best.is_none_or(|(a, _)| area < a) {
+            let theta = if we >= wn { ey.atan2(ex) } else { ex.atan2(-ey) };
+            best = Some((area, theta));
+        }
+    }
+    let (area, theta) = best?;
+    if area <= 0.0 {
+        return None;
+    }
+    // the same line, pointing to x ≥ 0
+    let half = std::f64::consts::FRAC_PI_2;
+    let theta = if theta > half {
+        theta - std::f64::consts::PI
+    } else if theta <= -half {
+        theta + std::f64::consts::PI
+    } else {
+        theta
+    };
+    Some(theta)
+}
+
+/// Gravity-aligned axes: yaw from the top layer when there is one (see
+/// [`top_layer_yaw`]), else from the xy covariance of the whole cloud, z up.
+/// The whole cloud's footprint decides whether there is a yaw at all.
+fn gravity_axes(cov: &Matrix3<f64>, top_yaw: Option<f64>, isotropy_ratio: f64) -> Matrix3<f64> {
     let (cxx, cyy, cxy) = (cov[(0, 0)], cov[(1, 1)], cov[(0, 1)]);
     let spread = ((cxx - cyy).powi(2) + 4.0 * cxy * cxy).sqrt();
     let anisotropy = spread / (cxx + cyy).max(1e-18);
-    let (cxx, cyy, cxy) = top.map_or((cxx, cyy, cxy), |c| (c[(0, 0)], c[(1, 1)], c[(0, 1)]));
     // θ ∈ (−π/2, π/2]: the major axis with x ≥ 0
-    let theta = if anisotropy < isotropy_ratio { 0.0 } else { 0.5 * (2.0 * cxy).atan2(cxx - cyy) };
+    let theta =
+        if anisotropy < isotropy_ratio { 0.0 } else { top_yaw.unwrap_or_else(|| 0.5 * (2.0 * cxy).atan2(cxx - cyy)) };
     let (s, c) = theta.sin_cos();
     Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
@@ -1166,7 +1285,7 @@ mod tests {
             let axes = if p.gravity_aligned {
                 let inl: Vec<[f32; 3]> = s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q).collect();
                 let band = TOP_BAND_MIN_M.max(sigma_med);
-                gravity_axes(&cov_w, top_layer_cov(&inl, &rm, band, &mut Vec::new()), p.isotropy_ratio)
+                gravity_axes(&cov_w, top_layer_yaw(&inl, &rm, band), p.isotropy_ratio)
             } else {
                 pca_axes(&cov_w)
             };
@@ -1233,49 +1352,18 @@ mod tests {
             })
         }
 
-        /// The top layer's xy covariance by a full select of the heights.
-        fn top_layer_cov(
-            inl: &[[f32; 3]],
-            rm: &Matrix3<f64>,
-            band: f64,
-            heights: &mut Vec<f32>,
-        ) -> Option<Matrix3<f64>> {
+        /// The top layer's yaw by a full select of the heights.
+        fn top_layer_yaw(inl: &[[f32; 3]], rm: &Matrix3<f64>, band: f64) -> Option<f64> {
             if inl.is_empty() {
                 return None;
             }
             let row = |i: usize| (rm[(i, 0)] as f32, rm[(i, 1)] as f32, rm[(i, 2)] as f32);
             let (rx, ry, rz) = (row(0), row(1), row(2));
             let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
-            heights.clear();
-            heights.extend(inl.iter().map(|q| dot(rz, q)));
+            let mut heights: Vec<f32> = inl.iter().map(|q| dot(rz, q)).collect();
             let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
-            // (select reorders the heights: they are computed again below)
-            let top = select(heights, k);
-            let (lo, hi) = (top - band as f32, top + band as f32);
-            // xy moments in the camera-centred world frame (a shift changes no
-            // covariance), f64 sums
-            let (mut w_sum, mut sx, mut sy, mut sxx, mut syy, mut sxy, mut n) =
-                (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0usize);
-            for q in inl {
-                if !(lo..=hi).contains(&dot(rz, q)) {
-                    continue;
-                }
-                let w = f64::from(q[2]) * f64::from(q[2]);
-                let (x, y) = (f64::from(dot(rx, q)), f64::from(dot(ry, q)));
-                w_sum += w;
-                sx += w * x;
-                sy += w * y;
-                sxx += w * x * x;
-                syy += w * y * y;
-                sxy += w * x * y;
-                n += 1;
-            }
-            if n < TOP_LAYER_MIN_POINTS || w_sum <= 0.0 {
-                return None;
-            }
-            let (mx, my) = (sx / w_sum, sy / w_sum);
-            let (cxx, cyy, cxy) = (sxx / w_sum - mx * mx, syy / w_sum - my * my, sxy / w_sum - mx * my);
-            Some(Matrix3::new(cxx, cxy, 0.0, cxy, cyy, 0.0, 0.0, 0.0, 0.0))
+            let top = select(&mut heights, k);
+            top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), &mut Vec::new(), &mut Vec::new())
         }
 
         /// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
@@ -1559,6 +1647,117 @@ mod tests {
                 .collect();
             let (a, b) = (smallest_2(&d2s), smallest_k(&d2s, 2));
             assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "case {case}: {d2s:?}");
+        }
+    }
+
+    /// A rectangle's rim (`a` × `b` m, 1 cm wide) at `yaw`, sampled with
+    /// density falling off along x (a perspective view), jittered by `noise`
+    /// m, with the part of the ring behind `gap` (an angular sector, rad,
+    /// from its centre) hidden.
+    fn rim(rng: &mut ChaCha8Rng, a: f64, b: f64, yaw: f64, noise: f64, gap: (f64, f64)) -> Vec<[f64; 2]> {
+        let (s, c) = yaw.sin_cos();
+        let mut out = Vec::new();
+        while out.len() < 1500 {
+            let (x, y) = (rng.random_range(-a / 2.0..a / 2.0), rng.random_range(-b / 2.0..b / 2.0));
+            let on_rim = x.abs() > a / 2.0 - 0.01 || y.abs() > b / 2.0 - 0.01;
+            let angle = y.atan2(x);
+            // twice as many samples on the near (−x) side as on the far one
+            let keep = rng.random_range(0.0..1.0) < 0.75 - 0.5 * x / a;
+            if !on_rim || !keep || (gap.0..gap.1).contains(&angle) {
+                continue;
+            }
+            let (jx, jy) = (rng.random_range(-noise..=noise), rng.random_range(-noise..=noise));
+            out.push([c * x - s * y + 3.0 + jx, s * x + c * y - 1.0 + jy]);
+        }
+        out
+    }
+
+    fn yaw_error(found: f64, truth: f64) -> f64 {
+        // a rectangle's yaw is defined modulo π/2 when its sides are compared
+        let d = (found - truth).rem_euclid(std::f64::consts::FRAC_PI_2);
+        d.min(std::f64::consts::FRAC_PI_2 - d)
+    }
+
+    #[test]
+    fn the_smallest_rectangle_finds_the_yaw_of_a_partly_hidden_rim() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut worst_rect, mut worst_cov) = (0f64, 0f64);
+        for case in 0..40 {
+            let yaw = rng.random_range(-1.5..1.5);
+            let gap = if case % 2 == 0 { (0.3, 1.4) } else { (-2.8, -2.0) };
+            let mut pts = rim(&mut rng, 0.26, 0.22, yaw, 0.003, gap);
+            // the covariance's major axis, as the lift took it before
+            let n = pts.len() as f64;
+            let (mx, my) = (pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n);
+            let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
+            for p in &pts {
+                cxx += (p[0] - mx).powi(2);
+                cyy += (p[1] - my).powi(2);
+                cxy += (p[0] - mx) * (p[1] - my);
+            }
+            let cov_yaw = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
+            let found = min_area_yaw(&mut pts, &mut Vec::new()).expect("a rim spans an area");
+            assert!(found > -std::f64::consts::FRAC_PI_2 && found <= std::f64::consts::FRAC_PI_2, "yaw {found}");
+            worst_rect = worst_rect.max(yaw_error(found, yaw));
+            worst_cov = worst_cov.max(yaw_error(cov_yaw, yaw));
+        }
+        assert!(worst_rect.to_degrees() < 2.0, "rectangle yaw off by up to {:.1}°", worst_rect.to_degrees());
+        // what the covariance of the same points gave
+        assert!(worst_cov.to_degrees() > 8.0, "covariance yaw off by up to {:.1}°", worst_cov.to_degrees());
+    }
+
+    #[test]
+    fn the_long_side_sets_the_yaw() {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        for yaw in [0.0, 0.4, -0.4, 1.2, -1.2] {
+            let mut pts = rim(&mut rng, 0.40, 0.20, yaw, 0.0, (0.0, 0.0));
+            let found = min_area_yaw(&mut pts, &mut Vec::new()).expect("a rim spans an area");
+            assert!((found - yaw).abs() < 0.02, "yaw {yaw}: found {found}");
+        }
+        // points on a line span no area
+        let mut line: Vec<[f64; 2]> = (0..50).map(|i| [f64::from(i) * 0.01, f64::from(i) * 0.02]).collect();
+        assert_eq!(min_area_yaw(&mut line, &mut Vec::new()), None);
+        assert_eq!(min_area_yaw(&mut vec![[0.0, 0.0], [1.0, 0.0]], &mut Vec::new()), None);
+    }
+
+    #[test]
+    fn convex_hull_is_convex_and_holds_every_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for case in 0..300 {
+            let n = rng.random_range(0..200);
+            // some on a coarse grid (repeats and collinear runs), some anywhere
+            let pts: Vec<[f64; 2]> = (0..n)
+                .map(|_| {
+                    if case % 3 == 0 {
+                        [f64::from(rng.random_range(0..5u8)), f64::from(rng.random_range(0..4u8))]
+                    } else {
+                        [rng.random_range(-1.0..1.0), rng.random_range(-0.3..0.3)]
+                    }
+                })
+                .collect();
+            let mut work = pts.clone();
+            let mut hull = Vec::new();
+            convex_hull(&mut work, &mut hull);
+            if n < 3 {
+                assert_eq!(hull.len(), n);
+                continue;
+            }
+            let h = hull.len();
+            for v in &hull {
+                assert!(pts.contains(v), "case {case}: hull vertex {v:?} is not an input point");
+            }
+            if h < 3 {
+                // every point on the segment's line
+                assert!(pts.iter().all(|&q| cross(hull[0], hull[h - 1], q).abs() < 1e-12), "case {case}");
+                continue;
+            }
+            for i in 0..h {
+                let (a, b) = (hull[i], hull[(i + 1) % h]);
+                assert!(cross(a, b, hull[(i + 2) % h]) > 0.0, "case {case}: not strictly convex at {i}");
+                for &q in &pts {
+                    assert!(cross(a, b, q) >= -1e-12, "case {case}: {q:?} outside edge {i}");
+                }
+            }
         }
     }
 

@@ -230,10 +230,24 @@ impl Track {
         // a view much smaller than the box is a part of it, cut by something
         // the lift could not tell (a desk seen between the things on it)
         let partial = m.lifted.truncated || !self.covers(&known, &m.lifted);
-        // parts add up only where they touch what is known: a cut view of
+        let reanchors = m.eye.is_some()
+            && self.extents_depth_m >= REANCHOR_MIN_SOURCE_M
+            && m.lifted.median_depth_m < REANCHOR_DEPTH_RATIO * self.extents_depth_m;
+        // Parts add up only where they touch what is known: a cut view of
         // the next cup along is not more of this one (the gate of a cut
-        // view is wide)
-        if partial && near && (gap <= 0.0 || !self.extents_truncated) {
+        // view is wide). A part of a box seen whole is more of it where it
+        // lies within `jump_agree_m` of the box, or, seen from much nearer
+        // than the box was, where the gate puts it (a far box is that far
+        // off): the gate of a track unseen for a while grows to tens of
+        // centimetres, and a sliver of something else 17 cm from a bottle
+        // standing in a tray moved the bottle's box onto the sliver; the next
+        // thing put into the tray was lowered onto the bottle.
+        let joins = if self.extents_truncated {
+            near && gap <= 0.0
+        } else {
+            gap <= p.jump_agree_m || (d2 <= p.gate_chi2 && reanchors)
+        };
+        if partial && joins {
             if self.extents_truncated {
                 // Seen in part again (furniture wider than the view, say):
                 // each view bounds the entity from below, so the box grows to
@@ -250,8 +264,7 @@ impl Track {
                 // enough to contain what is seen (a partial view bounds it),
                 // and a much closer one puts the face it sees where it sees it.
                 if let Some(eye) = m.eye
-                    && self.extents_depth_m >= REANCHOR_MIN_SOURCE_M
-                    && m.lifted.median_depth_m < REANCHOR_DEPTH_RATIO * self.extents_depth_m
+                    && reanchors
                 {
                     self.reanchor(&m.lifted.aabb, &eye);
                     // once per halving of the distance: a close view cut by
@@ -265,8 +278,8 @@ impl Track {
             }
             return UpdateOutcome::Accepted;
         }
-        // (a cut view that does not touch a box of cut views is something else)
-        let apart = partial && self.extents_truncated && gap > 0.0;
+        // (a part that does not join the box is something else)
+        let apart = partial;
         if d2 <= p.gate_chi2 && !apart {
             let s = self.p + m.lifted.covariance;
             let Some(si) = s.try_inverse() else {
@@ -536,6 +549,31 @@ pub(crate) mod tests {
         assert_eq!(t.step(Some(cut), 200_000_000, &p), UpdateOutcome::Accepted);
         assert!((t.half_extents - Vector3::new(0.13, 0.11, 0.06)).norm() < 1e-12, "{:?}", t.half_extents);
         assert!((t.x - before - Vector3::new(0.0, -0.02, 0.0)).norm() < 1e-9, "{:?} vs {before:?}", t.x);
+    }
+
+    #[test]
+    fn a_sliver_away_from_a_stale_box_does_not_move_it() {
+        let p = TrackingParams::default();
+        // a bottle seen whole, then not seen for 76 frames: its gate is wide
+        let mut t = Track::new(1, measurement([0.433, -0.391, 0.857], [0.032, 0.032, 0.10], false), 0);
+        let mut stamp = 0i64;
+        for _ in 0..76 {
+            stamp += 100_000_000;
+            assert_eq!(t.step(None, stamp, &p), UpdateOutcome::Missed);
+        }
+        let before = t.world_box();
+        // a sliver of something else, seen whole, 17 cm from its box
+        let sliver = measurement([0.218, -0.323, 0.778], [0.007, 0.014, 0.032], false);
+        assert!(t.mahalanobis2(&sliver.lifted, stamp + 100_000_000, &p) <= p.gate_chi2, "the gate takes it in");
+        stamp += 100_000_000;
+        assert_ne!(t.step(Some(sliver.clone()), stamp, &p), UpdateOutcome::Accepted);
+        let after = t.world_box();
+        assert!((after.min - before.min).norm() < 1e-12 && (after.max - before.max).norm() < 1e-12, "{after:?}");
+        // a sliver of the bottle itself, sticking out 2 cm: the box moves to it
+        let part = measurement([0.47, -0.391, 0.80], [0.005, 0.01, 0.03], false);
+        stamp += 100_000_000;
+        assert_eq!(t.step(Some(part), stamp, &p), UpdateOutcome::Accepted);
+        assert!((t.world_box().max.x - 0.475).abs() < 1e-9, "{:?}", t.world_box());
     }
 
     #[test]
