@@ -1473,11 +1473,9 @@ const FREE_SPOT_WALL_M: f64 = 0.03;
 /// hangs tilted in the hand, and the lowering wanders by as much (a can
 /// lowered 2 cm from a bottle knocked it off the table).
 const FREE_SPOT_GAP_M: f64 = 0.05;
-/// How far (m) back from a put-down spot, towards the robot's base, the
-/// forearm comes down with the hand: what stands in a container within
-/// [`FREE_SPOT_ARM_M`] of that way is in the arm's way.
-const FREE_SPOT_REACH_M: f64 = 0.25;
-/// Half width (m) of the forearm's way down to a put-down spot.
+/// Half width (m) of the hand's way to a put-down spot, from the robot's
+/// base, beyond the radius of what stands beside it: the hand keeps 2 cm
+/// off their faces, and comes with the carried object.
 const FREE_SPOT_ARM_M: f64 = 0.04;
 /// The least gap (m) to the others of a spot taken when every spot with
 /// [`FREE_SPOT_GAP_M`] is behind one of them.
@@ -1591,8 +1589,18 @@ fn free_point(
     let r = 0.5 * carried.extent[0].max(carried.extent[1]);
     let [hx, hy] = floor_half(carried, dest);
     let need = r + FREE_SPOT_GAP_M;
-    // whether the forearm, coming down to `p` from the base's side, passes
-    // over one of the others
+    // What the hand keeps clear of on its way (see `halfspaces_world`: the
+    // planes are vertical, so it goes around, never over): what stands on
+    // the container's support, the others in it included.
+    let floor = dest.centroid[2] - 0.5 * dest.extent[2];
+    let in_the_way: Vec<([f64; 2], f64)> = world
+        .obstacles
+        .iter()
+        .filter(|o| o.id != carried.ref_id && o.id != dest.ref_id)
+        .filter(|o| o.top() > floor + 0.01 && o.bottom() < floor + 0.3)
+        .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
+        .collect();
+    // whether the hand, coming to `p` from the base's side, passes one of them
     let behind = |p: [f64; 2]| {
         let (dx, dy) = (base[0] - p[0], base[1] - p[1]);
         let len = dx.hypot(dy);
@@ -1600,9 +1608,9 @@ fn free_point(
             return false;
         }
         let (ux, uy) = (dx / len, dy / len);
-        others.iter().any(|(q, rq)| {
+        in_the_way.iter().any(|(q, rq)| {
             let (qx, qy) = (q[0] - p[0], q[1] - p[1]);
-            let t = (qx * ux + qy * uy).clamp(0.0, FREE_SPOT_REACH_M.min(len));
+            let t = (qx * ux + qy * uy).clamp(0.0, len);
             (qx - t * ux).hypot(qy - t * uy) < rq + FREE_SPOT_ARM_M
         })
     };
@@ -1974,7 +1982,7 @@ mod tests {
             let (ux, uy) = ((base[0] - p[0]) / len, (base[1] - p[1]) / len);
             let (qx, qy) = (bottle.center[0] - p[0], bottle.center[1] - p[1]);
             let (along, across) = (qx * ux + qy * uy, (qx * uy - qy * ux).abs());
-            along <= 0.0 || along > FREE_SPOT_REACH_M || across >= 0.032 + FREE_SPOT_ARM_M
+            along <= 0.0 || across >= 0.032 + FREE_SPOT_ARM_M
         };
         let off_bottle = |p: [f64; 2]| {
             (p[0] - 0.39).hypot(p[1] + 0.40) >= 0.032 + 0.033 + FREE_SPOT_GAP_M - 1e-9 && within_floor(&can, &tray, p)
