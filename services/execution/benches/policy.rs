@@ -68,6 +68,10 @@ fn bench(c: &mut Criterion) {
         black_box(tract.forward(black_box(&o), None).unwrap());
         tt.push(t0.elapsed().as_secs_f64());
     }
+    if let Some(path) = std::env::var_os("CYBO_POLICY_TRACE") {
+        let lines: String = tn.iter().zip(&tt).map(|(a, b)| format!("{:.0} {:.0}\n", a * 1e9, b * 1e9)).collect();
+        std::fs::write(path, lines).unwrap();
+    }
     let (nm, np) = (quantile(&mut tn.clone(), 0.5), quantile(&mut tn, 0.99));
     let (tm, tp) = (quantile(&mut tt.clone(), 0.5), quantile(&mut tt, 0.99));
     println!(

@@ -7,13 +7,28 @@
 //! ```text
 //! inputs  obs [1,47], h_in [1,64], c_in [1,64]
 //! x      = Concat(obs, h_in)                       [1,111]
-//! gates  = Gemm(x, W_gate, b_ih + b_hh, transB=1)  [1,256]   W_gate = [W_ih | W_hh]
-//! i,f,g,o = Split(gates)                            4 × [1,64]
-//! c_out  = Sigmoid(f)·c_in + Sigmoid(i)·Tanh(g)
-//! h_out  = Sigmoid(o)·Tanh(c_out)
-//! action = Gemm(Elu(Gemm(h_out, W1, b1)), W2, b2)  [1,12]
+//! gates  = Gemm(x, W_gate, b_gate, transB=1)       [1,256]   W_gate = [W_ih | W_hh]
+//! i,f,s,o = Split(Sigmoid(gates))                  4 × [1,64]
+//! c_out  = f·c_in + i·(2s − 1)
+//! h_out  = o·Tanh(c_out)
+//! z      = Gemm(h_out, W1, b1)                     [1,32]
+//! action = Gemm(z + Relu(Exp(Min(z, 0)) − 1 − z), W2, b2)  [1,12]
 //! outputs action, h_out, c_out
 //! ```
+//!
+//! Two identities keep the node count down (tract's cost is mostly per node):
+//! the g gate's rows of `W_gate` and of `b_gate = b_ih + b_hh` are doubled (a
+//! power of two, so exact), which makes one Sigmoid over all 256 gates give
+//! σ(2g), and `tanh g = 2σ(2g) − 1` (the native path's formula); and
+//! `ELU(z) = z + Relu(e^min(z,0) − 1 − z)` (α = 1), which tract runs as a
+//! min, an exp and one fused chain instead of its compare/select expansion of
+//! `Elu`. That form keeps a NaN z a NaN (z is added back outside the Relu),
+//! unlike `Max(z, e^min(z,0) − 1)`; it differs from ELU only at z = −∞, which
+//! a finite state and finite weights cannot produce. (A NaN observation does
+//! not get that far under tract: its Sigmoid and Tanh kernels return finite
+//! values for NaN, with this graph and with the previous one alike; NaN
+//! inputs are refused by `build_observation`, and the walking controller
+//! refuses a non-finite action.)
 //!
 //! The committed file `services/execution/data/g1_motion_policy.onnx` is what
 //! [`export_policy_onnx`] writes for `motion.pt`; a test keeps the two equal.
@@ -33,7 +48,6 @@ use tract_onnx::tract_hir::infer::Factoid;
 pub const GAIT_INPUT: &str = "gait_id";
 
 const FLOAT: i32 = 1; // TensorProto.DataType.FLOAT
-const ATTR_FLOAT: i32 = 1; // AttributeProto.AttributeType.FLOAT
 const ATTR_INT: i32 = 2; // AttributeProto.AttributeType.INT
 
 fn initializer(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
@@ -81,8 +95,14 @@ fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
     pb::AttributeProto { name: name.to_owned(), r#type: ATTR_INT, i: v, ..Default::default() }
 }
 
-fn attr_float(name: &str, v: f32) -> pb::AttributeProto {
-    pb::AttributeProto { name: name.to_owned(), r#type: ATTR_FLOAT, f: v, ..Default::default() }
+/// `rows` (a gate matrix or bias, gates i, f, g, o) with the g gate's rows
+/// doubled, exactly (a power of two), so one Sigmoid over all gates gives σ(2g).
+fn doubled_g_rows(mut rows: Vec<f32>) -> Vec<f32> {
+    let per_gate = rows.len() / 4;
+    for v in &mut rows[2 * per_gate..3 * per_gate] {
+        *v *= 2.0;
+    }
+    rows
 }
 
 /// Writes the ONNX model (bytes of a `ModelProto`) of the policy.
@@ -90,30 +110,39 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
     let nodes = vec![
         node("Concat", &["obs", "h_in"], &["x"], vec![attr_int("axis", 1)]),
         node("Gemm", &["x", "W_gate", "b_gate"], &["gates"], vec![attr_int("transB", 1)]),
-        node("Split", &["gates"], &["gate_i", "gate_f", "gate_g", "gate_o"], vec![attr_int("axis", 1)]),
-        node("Sigmoid", &["gate_i"], &["i"], vec![]),
-        node("Sigmoid", &["gate_f"], &["f"], vec![]),
-        node("Tanh", &["gate_g"], &["g"], vec![]),
-        node("Sigmoid", &["gate_o"], &["o"], vec![]),
+        node("Sigmoid", &["gates"], &["s"], vec![]),
+        node("Split", &["s"], &["i", "f", "s_g", "o"], vec![attr_int("axis", 1)]),
+        // tanh g = 2σ(2g) − 1, the g rows of the gate matrix being doubled
+        node("Mul", &["s_g", "two"], &["s_g2"], vec![]),
+        node("Sub", &["s_g2", "one"], &["g"], vec![]),
         node("Mul", &["f", "c_in"], &["fc"], vec![]),
         node("Mul", &["i", "g"], &["ig"], vec![]),
         node("Add", &["fc", "ig"], &["c_out"], vec![]),
         node("Tanh", &["c_out"], &["tanh_c"], vec![]),
         node("Mul", &["o", "tanh_c"], &["h_out"], vec![]),
         node("Gemm", &["h_out", "W1", "b1"], &["z1"], vec![attr_int("transB", 1)]),
-        node("Elu", &["z1"], &["a1"], vec![attr_float("alpha", 1.0)]),
+        // ELU(z) = z + Relu(e^min(z, 0) − 1 − z)
+        node("Min", &["z1", "zero"], &["z1_neg"], vec![]),
+        node("Exp", &["z1_neg"], &["exp_neg"], vec![]),
+        node("Sub", &["exp_neg", "one"], &["elu_neg"], vec![]),
+        node("Sub", &["elu_neg", "z1"], &["elu_gap"], vec![]),
+        node("Relu", &["elu_gap"], &["elu_lift"], vec![]),
+        node("Add", &["z1", "elu_lift"], &["a1"], vec![]),
         node("Gemm", &["a1", "W2", "b2"], &["action"], vec![attr_int("transB", 1)]),
     ];
     let graph = pb::GraphProto {
         name: "g1_motion_policy".into(),
         node: nodes,
         initializer: vec![
-            initializer("W_gate", &[GATES as i64, FUSED_IN as i64], &w.fused_gate_matrix()),
-            initializer("b_gate", &[GATES as i64], &w.fused_gate_bias()),
+            initializer("W_gate", &[GATES as i64, FUSED_IN as i64], &doubled_g_rows(w.fused_gate_matrix())),
+            initializer("b_gate", &[GATES as i64], &doubled_g_rows(w.fused_gate_bias())),
             initializer("W1", &[MLP_HIDDEN as i64, HIDDEN as i64], &w.w1),
             initializer("b1", &[MLP_HIDDEN as i64], &w.b1),
             initializer("W2", &[ACTIONS as i64, MLP_HIDDEN as i64], &w.w2),
             initializer("b2", &[ACTIONS as i64], &w.b2),
+            initializer("zero", &[1], &[0.0]),
+            initializer("one", &[1], &[1.0]),
+            initializer("two", &[1], &[2.0]),
         ],
         input: vec![
             value_info("obs", &[1, OBS_DIM as i64]),
@@ -400,6 +429,12 @@ mod tests {
         for j in 0..ACTIONS {
             assert!((shifted[j] - base[j] - 0.004).abs() < 1e-5, "{j}: {} vs {}", shifted[j], base[j]);
         }
+    }
+
+    #[test]
+    fn only_the_g_rows_are_doubled() {
+        let rows: Vec<f32> = (0..8).map(|v| v as f32).collect();
+        assert_eq!(doubled_g_rows(rows), [0.0, 1.0, 2.0, 3.0, 8.0, 10.0, 6.0, 7.0]);
     }
 
     /// The gate Gemm stays one matrix product (see [`TractPolicy`]): 3 in all.

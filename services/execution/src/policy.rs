@@ -262,6 +262,15 @@ fn sigmoid(x: f32) -> f32 {
     if x < -17.0 { 0.0 } else { s }
 }
 
+/// ELU with α = 1: `x` above 0, else `e^x − 1` with [`exp_f32`] (absolute
+/// error under 2e-7, where `expm1` is a libm call per value), branch-free so
+/// a loop of it vectorises; a NaN stays NaN.
+#[inline]
+fn elu(x: f32) -> f32 {
+    let neg = exp_f32(x.clamp(-87.0, 0.0)) - 1.0;
+    if x > 0.0 { x } else { neg }
+}
+
 /// `tanh x = 2σ(2x) − 1` (exactly ±1 beyond |x| = 8.5).
 #[inline]
 fn tanh(x: f32) -> f32 {
@@ -360,8 +369,10 @@ impl NativePolicy {
         }
         let mut z = [0.0f32; MLP_HIDDEN];
         for (r, zr) in z.iter_mut().enumerate() {
-            let v = dot(&self.w1[r * HIDDEN..(r + 1) * HIDDEN], &self.state.h) + self.b1[r];
-            *zr = if v > 0.0 { v } else { v.exp_m1() };
+            *zr = dot(&self.w1[r * HIDDEN..(r + 1) * HIDDEN], &self.state.h) + self.b1[r];
+        }
+        for v in &mut z {
+            *v = elu(*v);
         }
         let mut out = [0.0f32; ACTIONS];
         for (r, o) in out.iter_mut().enumerate() {
@@ -619,6 +630,22 @@ mod tests {
                 assert_eq!(dot(&a, &b).to_bits(), plain(&a, &b).to_bits(), "n = {n}");
             }
         }
+    }
+
+    /// `elu` against `expm1` over the range the clamp covers, and at its edges.
+    #[test]
+    fn elu_matches_expm1() {
+        let mut worst = 0.0f32;
+        for k in 0..=200_000 {
+            let x = -90.0 + 100.0 * k as f32 / 200_000.0;
+            let want = if x > 0.0 { x } else { x.exp_m1() };
+            worst = worst.max((elu(x) - want).abs());
+        }
+        assert!(worst < 2e-7, "{worst}");
+        assert_eq!(elu(3.5), 3.5);
+        assert_eq!(elu(0.0), 0.0);
+        assert_eq!(elu(f32::NEG_INFINITY), -1.0);
+        assert!(elu(f32::NAN).is_nan());
     }
 
     #[test]
