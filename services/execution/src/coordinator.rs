@@ -1479,7 +1479,7 @@ const FREE_SPOT_GAP_M: f64 = 0.05;
 const FREE_SPOT_ARM_M: f64 = 0.04;
 /// The least gap (m) to the others of a spot taken when every spot with
 /// [`FREE_SPOT_GAP_M`] is behind one of them.
-const FREE_SPOT_TIGHT_GAP_M: f64 = 0.015;
+const FREE_SPOT_TIGHT_GAP_M: f64 = 0.03;
 
 /// Moves the place point inside a low destination (a tray, a basket) off
 /// what already stands in it: among points of its floor that keep the
