@@ -1629,10 +1629,11 @@ fn free_point(
     });
     let dist = |p: &[f64; 2]| (p[0] - here[0]).hypot(p[1] - here[1]);
     let points: Vec<([f64; 2], f64)> = grid.map(|p| (p, clearance(p))).collect();
-    let nearest = |ok: &dyn Fn(&([f64; 2], f64)) -> bool| {
+    type Spot = ([f64; 2], f64);
+    let nearest = |ok: &dyn Fn(&Spot) -> bool| {
         points.iter().filter(|q| ok(q)).min_by(|a, b| dist(&a.0).total_cmp(&dist(&b.0))).map(|(p, _)| *p)
     };
-    let freest = |ok: &dyn Fn(&([f64; 2], f64)) -> bool| {
+    let freest = |ok: &dyn Fn(&Spot) -> bool| {
         points.iter().filter(|q| ok(q)).max_by(|a, b| a.1.total_cmp(&b.1)).map(|(p, _)| *p)
     };
     // the hand is kept on its side of the nearest other object (see

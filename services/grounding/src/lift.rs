@@ -898,6 +898,9 @@ fn top_layer_yaw(
     top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), xy, hull)
 }
 
+/// A row of the camera-to-world rotation, f32.
+type Row = (f32, f32, f32);
+
 /// [`top_layer_yaw`] from the top level `top`: the layer's points (their xy
 /// in the camera-centred world frame: a shift turns no rectangle) into `xy`,
 /// then [`min_area_yaw`].
@@ -905,11 +908,11 @@ fn top_layer_footprint_yaw(
     inl: &[[f32; 3]],
     top: f32,
     band: f64,
-    (rx, ry, rz): ((f32, f32, f32), (f32, f32, f32), (f32, f32, f32)),
+    (rx, ry, rz): (Row, Row, Row),
     xy: &mut Vec<[f64; 2]>,
     hull: &mut Vec<[f64; 2]>,
 ) -> Option<f64> {
-    let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
+    let dot = |r: Row, q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
     let (lo, hi) = (top - band as f32, top + band as f32);
     xy.clear();
     xy.extend(
