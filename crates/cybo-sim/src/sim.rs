@@ -803,7 +803,8 @@ impl Sim {
     }
 
     /// Render the current view into the simulator's frame buffer and return
-    /// it (no allocation after the first call). Advances the frame counter,
+    /// it (no allocation after the first call, unless [`Self::observe`] took
+    /// the buffer). Advances the frame counter,
     /// which seeds the frame's noise.
     pub fn render(&mut self) -> &Frame {
         self.build_prims();
@@ -861,14 +862,16 @@ impl Sim {
         }
     }
 
-    /// Render and report everything the body senses.
+    /// Render and report everything the body senses. The frame is moved
+    /// out, not copied: the simulator's frame buffer is left empty and the
+    /// next render allocates a new one.
     pub fn observe(&mut self) -> Observation {
         self.render();
         Observation {
             stamp: self.time,
             frame_index: self.frame_index,
             camera: CameraInfo { intrinsics: self.renderer.intrinsics(), pose: self.camera_pose(), depth_scale: 0.001 },
-            frame: self.frame.clone(),
+            frame: std::mem::take(&mut self.frame),
             labels: self.labels(),
             robot: self.robot_state(),
         }

@@ -103,6 +103,28 @@ args = { support = "panel", category = "cup" }
 value = false
 "#;
 
+/// `observe` moves the frame out instead of copying it: each observation
+/// holds the frame just rendered (what `render` gives a twin simulator),
+/// and the next render, into a fresh buffer, is whole again.
+#[test]
+fn observed_frames_are_the_rendered_ones() {
+    let mut a = Sim::builtin("tidy-desk", 3).unwrap_or_else(|e| panic!("{e}"));
+    let mut b = Sim::builtin("tidy-desk", 3).unwrap_or_else(|e| panic!("{e}"));
+    for k in 0..4 {
+        let obs = a.observe();
+        let rendered = b.render().clone();
+        assert!(!rendered.ids.is_empty());
+        assert_eq!(obs.frame, rendered, "frame {k}");
+        assert_eq!(obs.frame.digest(), rendered.digest(), "frame {k}");
+        if k % 2 == 1 {
+            // a render after an observe sees the same as its twin's
+            assert_eq!(a.render(), b.render(), "frame {k}, render after observe");
+        }
+        stand(&mut a, 0.1);
+        stand(&mut b, 0.1);
+    }
+}
+
 #[test]
 fn a_known_box_renders_at_the_right_depth_and_id() {
     let spec = SceneSpec::from_toml(BOX_SCENE, "box.toml").unwrap_or_else(|e| panic!("{e}"));
