@@ -91,10 +91,16 @@ const YIELD_THRESHOLD: usize = 32 * 1024;
 /// `largest` bytes: the message and its header as they arrive plus the
 /// message's length again (what tonic reserves after reading the header),
 /// so neither the arrival nor the reservation reallocates; never below
-/// tonic's default.
+/// tonic's default, and never above [`MAX_START_BUFFER_BYTES`] (a single
+/// message near the 64 MiB limit would otherwise make every later decoder
+/// start at 128 MiB; a larger message still decodes, the buffer growing).
 pub fn receive_buffer_bytes(largest: usize) -> usize {
-    largest.saturating_mul(2).saturating_add(HEADER_BYTES).max(DEFAULT_BUFFER_BYTES)
+    largest.saturating_mul(2).saturating_add(HEADER_BYTES).clamp(DEFAULT_BUFFER_BYTES, MAX_START_BUFFER_BYTES)
 }
+
+/// The largest receive buffer a decoder starts with, bytes (a 1280 × 720
+/// RGB-D frame's message is about 4.6 MB).
+pub const MAX_START_BUFFER_BYTES: usize = 32 * 1024 * 1024;
 
 /// Encodes a prost message into a buffer reserved to its exact length.
 #[derive(Debug, Clone, Copy)]
@@ -195,7 +201,7 @@ mod tests {
         assert_eq!(receive_buffer_bytes(100), DEFAULT_BUFFER_BYTES);
         let frame = 640 * 480 * 7 + 200;
         assert_eq!(receive_buffer_bytes(frame), 2 * frame + HEADER_BYTES);
-        assert_eq!(receive_buffer_bytes(usize::MAX), usize::MAX);
+        assert_eq!(receive_buffer_bytes(usize::MAX), MAX_START_BUFFER_BYTES);
     }
 
     /// Frames decode to the message that was sent, before and after the
