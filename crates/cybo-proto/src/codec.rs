@@ -15,7 +15,8 @@
 //! chunk, so a frame was copied into the buffer and then copied again when
 //! that reservation doubled it. The decoders of the messages that carry
 //! images ([`carries_images`]) start instead with room for twice the largest
-//! such message decoded so far, plus the header (see [`receive_buffer_bytes`]):
+//! such message decoded so far, plus the header, at most 32 MiB (see
+//! [`receive_buffer_bytes`]):
 //! both the chunk and the reservation fit, and the frame is copied once. The
 //! decoded messages are the same; only the buffer's starting size differs.
 

@@ -1339,7 +1339,7 @@ impl Executor {
         let mut near: Vec<(&Obstacle, f64)> = world
             .obstacles
             .iter()
-            .filter(|o| !skip.contains(&o.id.as_str()) && o.top() > top + 0.01 && o.bottom() < top + 0.3)
+            .filter(|o| !skip.contains(&o.id.as_str()) && keeps_hand_off(o, top))
             .map(|o| (o, (Vector3::from(o.center) - c).norm()))
             .filter(|(_, d)| *d < 0.5)
             .collect();
@@ -1360,6 +1360,14 @@ impl Executor {
         out.truncate(self.cfg.mpc.max_halfspaces);
         out
     }
+}
+
+/// Whether the hand keeps off `o` when working over a support whose top is
+/// at `top` (m): it stands on that support, taller than 1 cm (see
+/// `Executor::halfspaces_world`, and `free_point`, which keeps the put-down
+/// spot's way clear of the same things).
+fn keeps_hand_off(o: &Obstacle, top: f64) -> bool {
+    o.top() > top + 0.01 && o.bottom() < top + 0.3
 }
 
 /// A half-space in the world frame.
@@ -1485,11 +1493,11 @@ const FREE_SPOT_TIGHT_GAP_M: f64 = 0.03;
 /// what already stands in it: among points of its floor that keep the
 /// carried object inside and clear of the objects in it, the one nearest
 /// the planned point (the centre, where a cup already stood, toppled the
-/// bottle put onto it), and, where there is one, of those that the arm
-/// reaches from the base at `base` (world xy) without coming down over
-/// something standing in it (a can put down behind a bottle, from the
-/// robot, was lowered with the forearm through the bottle, which fell off
-/// the desk).
+/// bottle put onto it), and, where there is one, of those the hand reaches
+/// from the base at `base` (world xy) without passing something standing on
+/// the container's support (the hand goes around such things, never over
+/// them: a can's spot behind a bottle, from the robot, stalled the hand
+/// against the cup before it, or swept the bottle off the desk).
 /// `OverDestination` and `Lower` move together; nothing moves when the
 /// destination is empty or nowhere is freer.
 fn free_spot(
@@ -1552,8 +1560,8 @@ fn floor_half(carried: &TargetHandle, dest: &TargetHandle) -> [f64; 2] {
 }
 
 /// The point of `dest`'s floor (world xy) nearest `here` where `carried`
-/// stands clear of what already stands in it, preferring those the arm
-/// reaches from `base` without coming down over any of it; `None` when
+/// stands clear of what already stands in it, preferring those the hand
+/// reaches from `base` without passing what stands on the support; `None` when
 /// nothing is in the way at `here` (or nothing stands in it).
 fn free_point(
     carried: &TargetHandle,
@@ -1597,7 +1605,7 @@ fn free_point(
         .obstacles
         .iter()
         .filter(|o| o.id != carried.ref_id && o.id != dest.ref_id)
-        .filter(|o| o.top() > floor + 0.01 && o.bottom() < floor + 0.3)
+        .filter(|o| keeps_hand_off(o, floor))
         .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
         .collect();
     // whether the hand, coming to `p` from the base's side, passes one of them
@@ -1618,7 +1626,7 @@ fn free_point(
         return None;
     }
     // the free point nearest the planned one (the far corner of a tray can
-    // be out of reach) that the arm comes down to clear of the others, else
+    // be out of reach) whose way from the base is clear, else
     // the freest of those at least `FREE_SPOT_TIGHT_GAP_M` clear, else the
     // nearest free one, else the freest
     let n = FREE_SPOT_GRID;

@@ -231,10 +231,10 @@ pub struct LiftScratch {
     horiz: Vec<u8>,
     /// The values [`kth`] and [`ExtentBounds::along`] select from.
     lo: Vec<f32>,
+    hi: Vec<f32>,
     /// The top layer's footprint and its convex hull ([`top_layer_yaw`]).
     xy: Vec<[f64; 2]>,
     hull: Vec<[f64; 2]>,
-    hi: Vec<f32>,
 }
 
 /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
