@@ -47,6 +47,10 @@ pub fn scene_summary(spec: &cybo_sim::SceneSpec, seed: u64) -> anyhow::Result<pb
             phrases: info.phrases.clone(),
             support,
             container,
+            size: Some({
+                let d = me.aabb.dims();
+                pb::Vec3 { x: d.x, y: d.y, z: d.z }
+            }),
         });
     }
     Ok(pb::SceneSummary { entities })

@@ -434,10 +434,16 @@ impl Episode<'_> {
             let support = support_of(o, ws);
             let container = is_container(&o.category) || o.aliases.iter().any(|a| is_container(a));
             let phrases = std::iter::once(&o.phrase).chain(o.aliases.iter());
+            // the grounded box's size, latest view (the planner picks the
+            // roomiest container by it)
+            let size = o.extent.filter(|v| [v.x, v.y, v.z].iter().all(|x| x.is_finite() && *x >= 0.0));
             match self.scene.entities.iter_mut().find(|e| e.r#ref == o.r#ref) {
                 Some(e) => {
                     if support.is_some() {
                         e.support = support;
+                    }
+                    if size.is_some() {
+                        e.size = size;
                     }
                     for p in phrases {
                         if !e.phrases.contains(p) {
@@ -459,6 +465,7 @@ impl Episode<'_> {
                         phrases: list,
                         support,
                         container,
+                        size,
                     })
                 }
             }
@@ -1749,6 +1756,7 @@ mod tests {
             phrases: vec![],
             support: support.map(str::to_owned),
             container: false,
+            size: None,
         };
         let scene = pb::SceneSummary {
             entities: vec![
@@ -1777,6 +1785,7 @@ mod tests {
             phrases: vec![category.replace('_', " ")],
             support: support.map(str::to_owned),
             container: false,
+            size: None,
         };
         let scene = pb::SceneSummary {
             entities: vec![

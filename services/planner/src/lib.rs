@@ -77,14 +77,19 @@ pub enum PlannerError {
     /// The backend could not be set up.
     #[error("planner backend setup failed: {0}")]
     Setup(String),
+    /// The request's scene summary carries an invalid value.
+    #[error("invalid scene summary: {0}")]
+    InvalidScene(String),
 }
 
 impl ServiceError for PlannerError {
     fn code(&self) -> Code {
         match self {
-            Self::Missing(_) | Self::InvalidPlan(_) | Self::InvalidSubtask(_) | Self::InvalidImage(_) => {
-                Code::InvalidArgument
-            }
+            Self::Missing(_)
+            | Self::InvalidPlan(_)
+            | Self::InvalidSubtask(_)
+            | Self::InvalidImage(_)
+            | Self::InvalidScene(_) => Code::InvalidArgument,
             Self::Rules(RulesError::Unsupported { .. }) => Code::InvalidArgument,
             Self::Rules(RulesError::Scene { .. } | RulesError::Replan(_)) => Code::FailedPrecondition,
             Self::Rules(RulesError::Bug(_)) => Code::Internal,
@@ -234,7 +239,9 @@ impl Planner {
 impl PlannerService for Planner {
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
         let req = request.into_inner();
-        let scene = Scene::from(&req.scene.unwrap_or_default());
+        let summary = req.scene.unwrap_or_default();
+        scene::validate_summary(&summary).map_err(PlannerError::InvalidScene)?;
+        let scene = Scene::from(&summary);
         let p = self.plan_instruction(&req.instruction, &scene, &req.task_id, req.image.as_ref()).await?;
         tracing::info!(task_id = %p.plan.task_id, backend = p.backend, attempts = p.attempts, subtasks = p.plan.subtasks.len(), "planned");
         Ok(Response::new(PlanResponse {
@@ -252,7 +259,9 @@ impl PlannerService for Planner {
         if feedback.subtask.is_none() {
             return Err(PlannerError::Missing("feedback.subtask").into());
         }
-        let scene = Scene::from(&req.scene.unwrap_or_default());
+        let summary = req.scene.unwrap_or_default();
+        scene::validate_summary(&summary).map_err(PlannerError::InvalidScene)?;
+        let scene = Scene::from(&summary);
         let p = self.replan_plan(&plan, &feedback, &req.completed_subtask_ids, &scene, req.image.as_ref()).await?;
         tracing::info!(task_id = %p.plan.task_id, backend = p.backend, attempts = p.attempts, "replanned");
         Ok(Response::new(ReplanResponse {

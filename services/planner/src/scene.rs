@@ -5,7 +5,7 @@ use cybo_model::validate::is_groundable_name;
 use cybo_proto::v1 as pb;
 
 /// One entity known so far.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Entity {
     /// Its reference (`cup_1`).
     pub r#ref: String,
@@ -17,6 +17,8 @@ pub struct Entity {
     pub support: Option<String>,
     /// An open container (tray, basket, bin).
     pub container: bool,
+    /// The size of its grounded box (world extents x, y, z; m), if known.
+    pub size: Option<[f64; 3]>,
 }
 
 impl Entity {
@@ -61,7 +63,7 @@ impl Entity {
 }
 
 /// The scene summary: entities in the order the request lists them.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Scene {
     pub entities: Vec<Entity>,
 }
@@ -78,10 +80,26 @@ impl From<&pb::SceneSummary> for Scene {
                 phrases: e.phrases.iter().map(|p| p.trim().to_lowercase()).filter(|p| !p.is_empty()).collect(),
                 support: e.support.as_ref().map(|s| s.trim().to_owned()).filter(|s| !s.is_empty()),
                 container: e.container,
+                size: e.size.as_ref().map(|v| [v.x, v.y, v.z]),
             })
             .collect();
         Scene { entities }
     }
+}
+
+/// Checks what a scene summary carries beyond names: each entity's `size`
+/// is finite and not negative. The error names the field
+/// (`scene.entities[2].size.y`).
+pub fn validate_summary(s: &pb::SceneSummary) -> Result<(), String> {
+    for (i, e) in s.entities.iter().enumerate() {
+        let Some(v) = &e.size else { continue };
+        for (axis, x) in [("x", v.x), ("y", v.y), ("z", v.z)] {
+            if !x.is_finite() || x < 0.0 {
+                return Err(format!("scene.entities[{i}].size.{axis} must be finite and >= 0 m, got {x}"));
+            }
+        }
+    }
+    Ok(())
 }
 
 impl Scene {
@@ -295,6 +313,7 @@ mod tests {
             phrases: vec![category.replace('_', " ")],
             support: Some("desk_1".into()),
             container,
+            size: None,
         };
         let scene = Scene {
             entities: vec![
@@ -311,6 +330,25 @@ mod tests {
     }
 
     #[test]
+    fn a_summary_with_a_bad_size_names_the_field() {
+        let entity = |size: Option<pb::Vec3>| pb::SceneEntity { r#ref: "tray_1".into(), size, ..Default::default() };
+        let summary =
+            |sizes: Vec<Option<pb::Vec3>>| pb::SceneSummary { entities: sizes.into_iter().map(entity).collect() };
+        let v = |x: f64, y: f64, z: f64| Some(pb::Vec3 { x, y, z });
+        assert_eq!(validate_summary(&summary(vec![None, v(0.36, 0.26, 0.06), v(0.0, 0.0, 0.0)])), Ok(()));
+        for (bad, field) in [
+            (v(f64::NAN, 0.2, 0.1), "scene.entities[1].size.x"),
+            (v(0.3, -0.01, 0.1), "scene.entities[1].size.y"),
+            (v(0.3, 0.2, f64::INFINITY), "scene.entities[1].size.z"),
+        ] {
+            let err = validate_summary(&summary(vec![None, bad])).err().unwrap_or_default();
+            assert!(err.starts_with(field), "{err}");
+        }
+        let s = Scene::from(&summary(vec![v(0.36, 0.26, 0.06)]));
+        assert_eq!(s.entities[0].size, Some([0.36, 0.26, 0.06]));
+    }
+
+    #[test]
     fn entities_answer_to_phrases() {
         let e = Entity {
             r#ref: "cup_1".into(),
@@ -318,6 +356,7 @@ mod tests {
             phrases: vec!["red coffee mug".into()],
             support: Some("desk_1".into()),
             container: false,
+            size: None,
         };
         assert!(e.answers_to("mug"));
         assert!(e.answers_to("coffee"));

@@ -497,11 +497,18 @@ impl<'a> Builder<'a> {
         let container = match container {
             Some(c) => self.place_of(c, Prep::Into)?,
             None => {
+                // the roomiest container on the same support (three things
+                // in a 26 × 22 cm basket left the last one no room clear of
+                // the others, when a 36 × 26 cm tray stood beside it), else
+                // any
                 let all = self.scene.containers();
-                let on_same =
-                    all.iter().find(|c| c.support.as_deref() == Some(s.r#ref.as_str()) && usable_ref(&c.r#ref));
-                let any = all.iter().find(|c| usable_ref(&c.r#ref));
-                match on_same.or(any) {
+                let on_same: Vec<&Entity> = all
+                    .iter()
+                    .copied()
+                    .filter(|c| c.support.as_deref() == Some(s.r#ref.as_str()) && usable_ref(&c.r#ref))
+                    .collect();
+                let any = all.iter().copied().find(|c| usable_ref(&c.r#ref));
+                match roomiest(&on_same).or(any) {
                     Some(c) => Place::known(c),
                     None => {
                         return Err(self.scene_err(format!(
@@ -617,6 +624,16 @@ impl<'a> Builder<'a> {
     }
 }
 
+/// The container of `cs` with the largest floor (its size's x · y), the
+/// first of equals; the first when no size is known.
+fn roomiest<'e>(cs: &[&'e Entity]) -> Option<&'e Entity> {
+    let floor = |e: &Entity| e.size.map_or(0.0, |v| v[0] * v[1]);
+    cs.iter().copied().fold(None, |best, c| match best {
+        Some(b) if floor(b) >= floor(c) => Some(b),
+        _ => Some(c),
+    })
+}
+
 /// The container whose category or phrases name the object's category (best)
 /// or its class (`fruit basket` for an apple).
 fn choose_container<'e>(o: &Entity, containers: &[&'e Entity]) -> Option<&'e Entity> {
@@ -646,6 +663,41 @@ mod tests {
     fn task_ids_are_stable() {
         assert_eq!(task_id_for("Help me tidy up the desk."), task_id_for("Help me tidy up the desk."));
         assert_eq!(task_id_for("a").len(), 8);
+    }
+
+    #[test]
+    fn a_tidy_up_uses_the_roomiest_container_on_the_desk() {
+        let e = |r: &str, category: &str, support: Option<&str>, container: bool, size: Option<[f64; 3]>| Entity {
+            r#ref: r.into(),
+            category: category.into(),
+            phrases: vec![category.into()],
+            support: support.map(str::to_owned),
+            container,
+            size,
+        };
+        let scene = |basket: Option<[f64; 3]>, tray: Option<[f64; 3]>| Scene {
+            entities: vec![
+                e("desk_1", "desk", None, false, Some([0.6, 1.4, 0.75])),
+                e("basket_1", "basket", Some("desk_1"), true, basket),
+                e("cup_1", "cup", Some("desk_1"), false, Some([0.08, 0.08, 0.1])),
+                e("can_1", "can", Some("desk_1"), false, None),
+                e("tray_1", "tray", Some("desk_1"), true, tray),
+                // roomier, but on the floor
+                e("bin_1", "bin", Some("floor"), true, Some([0.5, 0.5, 0.4])),
+            ],
+        };
+        let places = |s: &Scene| -> Vec<String> {
+            let plan = compile("Help me tidy up the desk", s, "").map_err(|e| e.to_string());
+            let plan = plan.unwrap_or_else(|e| panic!("{e}"));
+            plan.subtasks.iter().filter_map(|t| t.destination.as_ref()?.r#ref.clone()).collect()
+        };
+        let (basket, tray) = (Some([0.26, 0.22, 0.12]), Some([0.36, 0.26, 0.06]));
+        assert_eq!(places(&scene(basket, tray)), ["tray_1", "tray_1"]);
+        assert_eq!(places(&scene(tray, basket)), ["basket_1", "basket_1"], "the basket is the roomier here");
+        // unknown sizes, or equal ones: the first in the summary
+        assert_eq!(places(&scene(None, None)), ["basket_1", "basket_1"]);
+        assert_eq!(places(&scene(tray, tray)), ["basket_1", "basket_1"]);
+        assert_eq!(places(&scene(None, tray)), ["tray_1", "tray_1"]);
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub fn example_scene() -> Scene {
         phrases: vec![p.into()],
         support: s.map(str::to_owned),
         container,
+        size: None,
     };
     Scene {
         entities: vec![

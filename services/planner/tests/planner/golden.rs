@@ -59,6 +59,7 @@ fn summary(def: &SceneDef) -> pb::SceneSummary {
                 phrases: e.phrases.clone(),
                 support: e.support.clone(),
                 container: e.container,
+                size: None,
             })
             .collect(),
     }
@@ -203,6 +204,7 @@ fn understood_but_unexpandable_instructions_name_what_the_scene_lacks() -> anyho
         phrases: vec!["pen".into()],
         support: Some("table_1".into()),
         container: false,
+        size: None,
     });
     let err = rules::compile("sort the objects by category", &Scene::from(&s), "").err().map(|e| e.to_string());
     anyhow::ensure!(err.as_deref().is_some_and(|e| e.contains("pen_1")), "{err:?}");

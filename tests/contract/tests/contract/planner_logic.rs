@@ -29,6 +29,7 @@ fn entity(r: &str, category: &str, support: Option<&str>, container: bool) -> pb
         phrases: vec![category.to_owned()],
         support: support.map(str::to_owned),
         container,
+        size: None,
     }
 }
 
@@ -79,6 +80,13 @@ async fn plan_rejects_what_the_rules_cannot_compile() -> anyhow::Result<()> {
     let missing = pb::PlanRequest::default();
     let status = client.plan(missing).await.err().ok_or_else(|| anyhow::anyhow!("expected an error"))?;
     assert_eq!(status.code(), Code::InvalidArgument);
+    let mut scene = desk_scene();
+    scene.entities[3].size = Some(pb::Vec3 { x: 0.26, y: f64::NAN, z: 0.12 });
+    let bad_size =
+        pb::PlanRequest { instruction: "tidy up the desk".to_owned(), scene: Some(scene), ..Default::default() };
+    let status = client.plan(bad_size).await.err().ok_or_else(|| anyhow::anyhow!("expected an error"))?;
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("scene.entities[3].size.y"), "{}", status.message());
     stop.fire();
     Ok(())
 }
