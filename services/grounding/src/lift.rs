@@ -233,8 +233,16 @@ pub struct LiftScratch {
     lo: Vec<f32>,
     hi: Vec<f32>,
     /// The top layer's footprint and its convex hull ([`top_layer_yaw`]).
+    footprint: Footprint,
+}
+
+/// Scratch of [`top_layer_yaw`]: the top layer's footprint (xy), its convex
+/// hull, and the subsample [`convex_hull`] filters with.
+#[derive(Debug, Default)]
+struct Footprint {
     xy: Vec<[f64; 2]>,
     hull: Vec<[f64; 2]>,
+    sub: Vec<[f64; 2]>,
 }
 
 /// Lifts `mask` with segmentation score `score` from `depth` (mm) seen by a
@@ -427,7 +435,7 @@ fn lift_eroded(
     s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
     let axes = if p.gravity_aligned {
         let band = TOP_BAND_MIN_M.max(sigma_med);
-        gravity_axes(&cov_w, top_layer_yaw(&s.inl, &rm, band, &mut s.tmp, &mut s.xy, &mut s.hull), p.isotropy_ratio)
+        gravity_axes(&cov_w, top_layer_yaw(&s.inl, &rm, band, &mut s.tmp, &mut s.footprint), p.isotropy_ratio)
     } else {
         pca_axes(&cov_w)
     };
@@ -884,8 +892,7 @@ fn top_layer_yaw(
     rm: &Matrix3<f64>,
     band: f64,
     heights: &mut Vec<f32>,
-    xy: &mut Vec<[f64; 2]>,
-    hull: &mut Vec<[f64; 2]>,
+    footprint: &mut Footprint,
 ) -> Option<f64> {
     if inl.is_empty() {
         return None;
@@ -895,7 +902,7 @@ fn top_layer_yaw(
     let dot = |r: (f32, f32, f32), q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
     let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
     let top = kth(inl.len(), k, |i| dot(rz, &inl[i]), heights);
-    top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), xy, hull)
+    top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), footprint)
 }
 
 /// A row of the camera-to-world rotation, f32.
@@ -909,8 +916,7 @@ fn top_layer_footprint_yaw(
     top: f32,
     band: f64,
     (rx, ry, rz): (Row, Row, Row),
-    xy: &mut Vec<[f64; 2]>,
-    hull: &mut Vec<[f64; 2]>,
+    Footprint { xy, hull, sub }: &mut Footprint,
 ) -> Option<f64> {
     let dot = |r: Row, q: &[f32; 3]| r.0 * q[0] + r.1 * q[1] + r.2 * q[2];
     let (lo, hi) = (top - band as f32, top + band as f32);
@@ -921,7 +927,7 @@ fn top_layer_footprint_yaw(
     if xy.len() < TOP_LAYER_MIN_POINTS {
         return None;
     }
-    min_area_yaw(xy, hull)
+    min_area_yaw(xy, hull, sub)
 }
 
 /// z of the cross product (a − o) × (b − o): > 0 when o → a → b turns left.
@@ -929,33 +935,44 @@ fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 }
 
-/// The convex hull of `pts` into `hull`, counter-clockwise, without
-/// collinear points (Andrew's monotone chain). Points strictly inside the
-/// octagon of the eight extreme points (along ±x, ±y and the diagonals)
-/// cannot be on it and are dropped first (Akl–Toussaint), so only the
-/// outline's few are sorted. Reorders `pts`.
-fn convex_hull(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>) {
+/// Above this many points [`convex_hull`] first drops those strictly inside
+/// the hull of an even subsample of them.
+const HULL_PREFILTER_MIN: usize = 256;
+/// About how many points that subsample holds.
+const HULL_SUBSAMPLE: usize = 128;
+
+/// The convex hull of `pts` into `hull`, counter-clockwise from the point
+/// of least x (then y), without collinear points (Andrew's monotone chain).
+/// Points strictly inside the hull of an even subsample of them cannot be
+/// on it and are dropped first, so only the few outside it are sorted: the
+/// top layer of a tray or a basket is its rim, a ring whose points all lie
+/// near its outline, and the octagon of the extreme points (Akl–Toussaint)
+/// used before kept about half of them (the hull was then ~1.5 ms of a
+/// 7 ms tick on the desk scenes). The hull is the same either way. `sub`
+/// is scratch; reorders `pts`.
+fn convex_hull(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>, sub: &mut Vec<[f64; 2]>) {
     hull.clear();
     if pts.len() < 3 {
         hull.extend_from_slice(pts);
         return;
     }
-    let dirs: [[f64; 2]; 8] =
-        [[1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [-1.0, 1.0], [-1.0, 0.0], [-1.0, -1.0], [0.0, -1.0], [1.0, -1.0]];
-    let mut oct = [pts[0]; 8];
-    let mut best = [f64::NEG_INFINITY; 8];
-    for &q in pts.iter() {
-        for (k, d) in dirs.iter().enumerate() {
-            let v = d[0] * q[0] + d[1] * q[1];
-            if v > best[k] {
-                best[k] = v;
-                oct[k] = q;
-            }
+    if pts.len() > HULL_PREFILTER_MIN {
+        sub.clear();
+        sub.extend(pts.iter().step_by(pts.len() / HULL_SUBSAMPLE).copied());
+        monotone_chain(sub, hull);
+        if hull.len() >= 3 {
+            let inner = &*hull;
+            // (its vertices are on it, so they stay: at least 3)
+            pts.retain(|&q| !strictly_inside(inner, q));
         }
+        hull.clear();
     }
-    // (the octagon is counter-clockwise; a repeated vertex gives an edge of
-    // length 0, whose cross product 0 keeps every point)
-    pts.retain(|&q| (0..8).any(|k| cross(oct[k], oct[(k + 1) % 8], q) <= 0.0));
+    monotone_chain(pts, hull);
+}
+
+/// Andrew's monotone chain over `pts` (at least 3), sorted in place, into
+/// the empty `hull`.
+fn monotone_chain(pts: &mut [[f64; 2]], hull: &mut Vec<[f64; 2]>) {
     pts.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     for pass in 0..2 {
         let start = hull.len();
@@ -975,12 +992,33 @@ fn convex_hull(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>) {
     }
 }
 
+/// Whether `q` is strictly inside the strictly convex, counter-clockwise
+/// polygon `h` (at least 3 vertices): in the fan from `h[0]`, the wedge
+/// holding `q` found by bisection, then its outer edge. A point on the
+/// boundary is not inside.
+fn strictly_inside(h: &[[f64; 2]], q: [f64; 2]) -> bool {
+    let n = h.len();
+    if cross(h[0], h[1], q) <= 0.0 || cross(h[0], h[n - 1], q) >= 0.0 {
+        return false;
+    }
+    let (mut lo, mut hi) = (1, n - 1);
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        if cross(h[0], h[mid], q) > 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    cross(h[lo], h[hi], q) > 0.0
+}
+
 /// The yaw (in (−π/2, π/2]) of the long side of the smallest-area
 /// rectangle containing `pts` (xy), or None when they span no area. One of
 /// its sides lies on an edge of the convex hull (Freeman and Shapira, 1975),
 /// so each hull edge is tried. Reorders `pts`.
-fn min_area_yaw(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>) -> Option<f64> {
-    convex_hull(pts, hull);
+fn min_area_yaw(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>, sub: &mut Vec<[f64; 2]>) -> Option<f64> {
+    convex_hull(pts, hull, sub);
     if hull.len() < 3 {
         return None;
     }
@@ -1366,7 +1404,7 @@ mod tests {
             let mut heights: Vec<f32> = inl.iter().map(|q| dot(rz, q)).collect();
             let k = ((inl.len() - 1) as f64 * TOP_PERCENTILE) as usize;
             let top = select(&mut heights, k);
-            top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), &mut Vec::new(), &mut Vec::new())
+            top_layer_footprint_yaw(inl, top, band, (rx, ry, rz), &mut Footprint::default())
         }
 
         /// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
@@ -1699,7 +1737,7 @@ mod tests {
                 cxy += (p[0] - mx) * (p[1] - my);
             }
             let cov_yaw = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
-            let found = min_area_yaw(&mut pts, &mut Vec::new()).expect("a rim spans an area");
+            let found = min_area_yaw(&mut pts, &mut Vec::new(), &mut Vec::new()).expect("a rim spans an area");
             assert!(found > -std::f64::consts::FRAC_PI_2 && found <= std::f64::consts::FRAC_PI_2, "yaw {found}");
             worst_rect = worst_rect.max(yaw_error(found, yaw));
             worst_cov = worst_cov.max(yaw_error(cov_yaw, yaw));
@@ -1714,20 +1752,37 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         for yaw in [0.0, 0.4, -0.4, 1.2, -1.2] {
             let mut pts = rim(&mut rng, 0.40, 0.20, yaw, 0.0, (0.0, 0.0));
-            let found = min_area_yaw(&mut pts, &mut Vec::new()).expect("a rim spans an area");
+            let found = min_area_yaw(&mut pts, &mut Vec::new(), &mut Vec::new()).expect("a rim spans an area");
             assert!((found - yaw).abs() < 0.02, "yaw {yaw}: found {found}");
         }
         // points on a line span no area
         let mut line: Vec<[f64; 2]> = (0..50).map(|i| [f64::from(i) * 0.01, f64::from(i) * 0.02]).collect();
-        assert_eq!(min_area_yaw(&mut line, &mut Vec::new()), None);
-        assert_eq!(min_area_yaw(&mut vec![[0.0, 0.0], [1.0, 0.0]], &mut Vec::new()), None);
+        assert_eq!(min_area_yaw(&mut line, &mut Vec::new(), &mut Vec::new()), None);
+        assert_eq!(min_area_yaw(&mut vec![[0.0, 0.0], [1.0, 0.0]], &mut Vec::new(), &mut Vec::new()), None);
+    }
+
+    #[test]
+    fn the_subsample_filter_keeps_the_hull_of_a_rim() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        for case in 0..40 {
+            let yaw = rng.random_range(-1.5..1.5);
+            let gap = (rng.random_range(-3.0..2.0), rng.random_range(2.0..3.2));
+            let pts = rim(&mut rng, 0.26, 0.22, yaw, 0.004 * f64::from(case % 4), gap);
+            let (mut work, mut hull, mut sub) = (pts.clone(), Vec::new(), Vec::new());
+            convex_hull(&mut work, &mut hull, &mut sub);
+            assert!(work.len() < pts.len() / 4, "case {case}: {} of {} points left to sort", work.len(), pts.len());
+            let (mut all, mut plain) = (pts, Vec::new());
+            monotone_chain(&mut all, &mut plain);
+            assert_eq!(hull, plain, "case {case}");
+        }
     }
 
     #[test]
     fn convex_hull_is_convex_and_holds_every_point() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         for case in 0..300 {
-            let n = rng.random_range(0..200);
+            // (above HULL_PREFILTER_MIN points the subsample's hull filters)
+            let n = if case % 2 == 0 { rng.random_range(0..200) } else { rng.random_range(200..3000) };
             // some on a coarse grid (repeats and collinear runs), some anywhere
             let pts: Vec<[f64; 2]> = (0..n)
                 .map(|_| {
@@ -1740,7 +1795,13 @@ mod tests {
                 .collect();
             let mut work = pts.clone();
             let mut hull = Vec::new();
-            convex_hull(&mut work, &mut hull);
+            convex_hull(&mut work, &mut hull, &mut Vec::new());
+            if n >= 3 {
+                // the same hull as the chain over every point
+                let (mut all, mut plain) = (pts.clone(), Vec::new());
+                monotone_chain(&mut all, &mut plain);
+                assert_eq!(hull, plain, "case {case}");
+            }
             if n < 3 {
                 assert_eq!(hull.len(), n);
                 continue;
