@@ -1,34 +1,53 @@
 //! The same walking policy as an ONNX graph, written by us from the raw
 //! weights, and run with tract-onnx.
 //!
-//! The graph is the LSTM cell unrolled into plain gate ops (opset 13), so any
-//! runtime runs it without an LSTM kernel and with the state explicit:
+//! The graph is one step of an ONNX `LSTM` (opset 13) and the MLP head,
+//! with the recurrent state explicit (inputs and outputs of the graph):
 //!
 //! ```text
 //! inputs  obs [1,47], h_in [1,64], c_in [1,64]
-//! x      = Concat(obs, h_in)                       [1,111]
-//! gates  = Gemm(x, W_gate, b_gate, transB=1)       [1,256]   W_gate = [W_ih | W_hh]
-//! i,f,s,o = Split(Sigmoid(gates))                  4 × [1,64]
-//! c_out  = f·c_in + i·(2s − 1)
-//! h_out  = o·Tanh(c_out)
+//! x      = Max(Concat(obs, h_in), f32::MIN)        [1,111]   (see below)
+//! _, h_n, c_n = LSTM(x[None], W, R = 0, B, initial_h omitted, c_in[None])
+//!                                                  W = [W_ih | W_hh], gates i, o, f, c
+//! h_out, c_out = Squeeze(h_n), Squeeze(c_n)        [1,64]
 //! z      = Gemm(h_out, W1, b1)                     [1,32]
-//! action = Gemm(z + Relu(Exp(Min(z, 0)) − 1 − z), W2, b2)  [1,12]
+//! action = Gemm(Relu(Exp(Min(z, 0)) − 1 − z) + z, W2, b2)  [1,12]
 //! outputs action, h_out, c_out
 //! ```
 //!
-//! Two identities keep the node count down (tract's cost is mostly per node):
-//! the g gate's rows of `W_gate` and of `b_gate = b_ih + b_hh` are doubled (a
-//! power of two, so exact), which makes one Sigmoid over all 256 gates give
-//! σ(2g), and `tanh g = 2σ(2g) − 1` (the native path's formula); and
-//! `ELU(z) = z + Relu(e^min(z,0) − 1 − z)` (α = 1), which tract runs as a
-//! min, an exp and one fused chain instead of its compare/select expansion of
-//! `Elu`. That form keeps a NaN z a NaN (z is added back outside the Relu),
-//! unlike `Max(z, e^min(z,0) − 1)`; it differs from ELU only at z = −∞, which
-//! a finite state and finite weights cannot produce. (A NaN observation does
-//! not get that far under tract: its Sigmoid and Tanh kernels return finite
-//! values for NaN, with this graph and with the previous one alike; NaN
-//! inputs are refused by `build_observation`, and the walking controller
-//! refuses a non-finite action.)
+//! tract's cost is mostly per node (a few hundred ns of bookkeeping and
+//! allocation each, more than most of these ops compute), so the graph is
+//! shaped for tract's fusions:
+//!
+//! - tract imports an `LSTM` without peepholes as its fused `LstmEpilogue`
+//!   (all gate activations and the cell and hidden updates in one node) after
+//!   the gate products, and inlines the one-step loop when the state is fed
+//!   from outside, as here. That replaces the Sigmoid, four Slices and five
+//!   elementwise nodes of the cell written out by hand (the previous export).
+//! - The previous hidden state enters through `x = [obs, h_in]` and the fused
+//!   matrix `[W_ih | W_hh]`, with `R` zero and `initial_h` omitted (zero): tract
+//!   folds the constant recurrent product away, leaving one 256×111 product
+//!   (with the bias `b_ih + b_hh` fused in) instead of a 47- and a 64-wide one
+//!   plus their sum. The gate sums are the same; `R` costs 64 KiB of zeros in
+//!   the file. The `Max` with `f32::MIN` is the identity on every value but
+//!   −∞ (which it lifts to `f32::MIN`; a NaN observation is refused before it
+//!   gets here, by `build_observation`): it keeps tract's declutter pass from
+//!   pushing the `Concat` into the product, which would split it into a 47-
+//!   and a 64-wide one again.
+//! - `ELU(z) = Relu(e^min(z,0) − 1 − z) + z` (α = 1), which tract runs as a
+//!   min, an exp and one fused elementwise chain (`OptBinChain`) instead of its
+//!   compare/select expansion of `Elu`. tract folds a run of binary ops into
+//!   one chain only while each takes the previous result as its first
+//!   operand, hence `z` added last. That form keeps a NaN z a NaN (z is added
+//!   back outside the Relu), unlike `Max(z, e^min(z,0) − 1)`; it differs from
+//!   ELU only at z = −∞, which a finite state and finite weights cannot
+//!   produce.
+//!
+//! The LSTM's tanh of the g gate is tract's tanh kernel, where the native path
+//! computes `2σ(2g) − 1`; the agreement tests hold both paths to the
+//! reference within 1e-5 (measured: native vs tract 1.6e-6 over the fixture).
+//! NaN inputs are refused by `build_observation`, and the walking controller
+//! refuses a non-finite action.
 //!
 //! The committed file `services/execution/data/g1_motion_policy.onnx` is what
 //! [`export_policy_onnx`] writes for `motion.pt`; a test keeps the two equal.
@@ -48,6 +67,7 @@ use tract_onnx::tract_hir::infer::Factoid;
 pub const GAIT_INPUT: &str = "gait_id";
 
 const FLOAT: i32 = 1; // TensorProto.DataType.FLOAT
+const INT64: i32 = 7; // TensorProto.DataType.INT64
 const ATTR_INT: i32 = 2; // AttributeProto.AttributeType.INT
 
 fn initializer(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
@@ -55,6 +75,16 @@ fn initializer(name: &str, dims: &[i64], data: &[f32]) -> pb::TensorProto {
         name: name.to_owned(),
         dims: dims.to_vec(),
         data_type: FLOAT,
+        raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
+fn int64_initializer(name: &str, data: &[i64]) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.to_owned(),
+        dims: vec![data.len() as i64],
+        data_type: INT64,
         raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
         ..Default::default()
     }
@@ -95,54 +125,60 @@ fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
     pb::AttributeProto { name: name.to_owned(), r#type: ATTR_INT, i: v, ..Default::default() }
 }
 
-/// `rows` (a gate matrix or bias, gates i, f, g, o) with the g gate's rows
-/// doubled, exactly (a power of two), so one Sigmoid over all gates gives σ(2g).
-fn doubled_g_rows(mut rows: Vec<f32>) -> Vec<f32> {
+/// `rows` (a gate matrix or bias, gates in PyTorch's order i, f, g, o)
+/// reordered to the ONNX LSTM's i, o, f, c (c being PyTorch's g).
+fn onnx_gate_order(rows: &[f32]) -> Vec<f32> {
     let per_gate = rows.len() / 4;
-    for v in &mut rows[2 * per_gate..3 * per_gate] {
-        *v *= 2.0;
-    }
-    rows
+    [0, 3, 1, 2].iter().flat_map(|g| rows[g * per_gate..(g + 1) * per_gate].iter().copied()).collect()
 }
 
 /// Writes the ONNX model (bytes of a `ModelProto`) of the policy.
 pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
+    // B = [Wb | Rb]; tract adds the two halves once, at load
+    let mut bias = onnx_gate_order(&w.b_ih);
+    bias.extend(onnx_gate_order(&w.b_hh));
     let nodes = vec![
-        node("Concat", &["obs", "h_in"], &["x"], vec![attr_int("axis", 1)]),
-        node("Gemm", &["x", "W_gate", "b_gate"], &["gates"], vec![attr_int("transB", 1)]),
-        node("Sigmoid", &["gates"], &["s"], vec![]),
-        node("Split", &["s"], &["i", "f", "s_g", "o"], vec![attr_int("axis", 1)]),
-        // tanh g = 2σ(2g) − 1, the g rows of the gate matrix being doubled
-        node("Mul", &["s_g", "two"], &["s_g2"], vec![]),
-        node("Sub", &["s_g2", "one"], &["g"], vec![]),
-        node("Mul", &["f", "c_in"], &["fc"], vec![]),
-        node("Mul", &["i", "g"], &["ig"], vec![]),
-        node("Add", &["fc", "ig"], &["c_out"], vec![]),
-        node("Tanh", &["c_out"], &["tanh_c"], vec![]),
-        node("Mul", &["o", "tanh_c"], &["h_out"], vec![]),
+        node("Concat", &["obs", "h_in"], &["x_cat"], vec![attr_int("axis", 1)]),
+        // identity but at −∞; keeps tract from splitting the gate product (module doc)
+        node("Max", &["x_cat", "lowest"], &["x_kept"], vec![]),
+        node("Unsqueeze", &["x_kept", "axis0"], &["x"], vec![]),
+        node("Unsqueeze", &["c_in", "axis0"], &["c0"], vec![]),
+        // inputs X, W, R, B, sequence_lens (none), initial_h (none: zero), initial_c;
+        // outputs Y (unused), Y_h, Y_c
+        node(
+            "LSTM",
+            &["x", "W", "R", "B", "", "", "c0"],
+            &["", "h_n", "c_n"],
+            vec![attr_int("hidden_size", HIDDEN as i64)],
+        ),
+        node("Squeeze", &["h_n", "axis0"], &["h_out"], vec![]),
+        node("Squeeze", &["c_n", "axis0"], &["c_out"], vec![]),
         node("Gemm", &["h_out", "W1", "b1"], &["z1"], vec![attr_int("transB", 1)]),
-        // ELU(z) = z + Relu(e^min(z, 0) − 1 − z)
+        // ELU(z) = Relu(e^min(z, 0) − 1 − z) + z, z added last so that the
+        // −1, −z, Relu, +z run is one chain
         node("Min", &["z1", "zero"], &["z1_neg"], vec![]),
         node("Exp", &["z1_neg"], &["exp_neg"], vec![]),
         node("Sub", &["exp_neg", "one"], &["elu_neg"], vec![]),
         node("Sub", &["elu_neg", "z1"], &["elu_gap"], vec![]),
         node("Relu", &["elu_gap"], &["elu_lift"], vec![]),
-        node("Add", &["z1", "elu_lift"], &["a1"], vec![]),
+        node("Add", &["elu_lift", "z1"], &["a1"], vec![]),
         node("Gemm", &["a1", "W2", "b2"], &["action"], vec![attr_int("transB", 1)]),
     ];
     let graph = pb::GraphProto {
         name: "g1_motion_policy".into(),
         node: nodes,
         initializer: vec![
-            initializer("W_gate", &[GATES as i64, FUSED_IN as i64], &doubled_g_rows(w.fused_gate_matrix())),
-            initializer("b_gate", &[GATES as i64], &doubled_g_rows(w.fused_gate_bias())),
+            initializer("W", &[1, GATES as i64, FUSED_IN as i64], &onnx_gate_order(&w.fused_gate_matrix())),
+            initializer("R", &[1, GATES as i64, HIDDEN as i64], &[0.0; GATES * HIDDEN]),
+            initializer("B", &[1, 2 * GATES as i64], &bias),
             initializer("W1", &[MLP_HIDDEN as i64, HIDDEN as i64], &w.w1),
             initializer("b1", &[MLP_HIDDEN as i64], &w.b1),
             initializer("W2", &[ACTIONS as i64, MLP_HIDDEN as i64], &w.w2),
             initializer("b2", &[ACTIONS as i64], &w.b2),
             initializer("zero", &[1], &[0.0]),
+            initializer("lowest", &[1], &[f32::MIN]),
             initializer("one", &[1], &[1.0]),
-            initializer("two", &[1], &[2.0]),
+            int64_initializer("axis0", &[0]),
         ],
         input: vec![
             value_info("obs", &[1, OBS_DIM as i64]),
@@ -154,7 +190,7 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
             value_info("h_out", &[1, HIDDEN as i64]),
             value_info("c_out", &[1, HIDDEN as i64]),
         ],
-        doc_string: "unitree_rl_gym G1 walking policy (BSD-3), LSTM(47->64) unrolled, MLP 64->32->ELU->12".into(),
+        doc_string: "unitree_rl_gym G1 walking policy (BSD-3), LSTM(47->64) one step, MLP 64->32->ELU->12".into(),
         ..Default::default()
     };
     let model = pb::ModelProto {
@@ -181,18 +217,15 @@ fn onnx_err(e: impl std::fmt::Display) -> ExecError {
 /// gets batch 1; one that cannot take them is refused there, not at its first
 /// step).
 ///
-/// The model is typed and then optimised with tract's codegen pass only
-/// (`TypedModel::optimize`, which applies the op-local declutter rules itself),
-/// not `into_optimized`: the latter's graph-wide declutter passes push the gate
-/// Split up through the gate Gemm and the Concat down into it, fanning one
-/// 256-row matrix–vector product out into eight 64-row ones plus their adds.
-/// tract spends a few thousand instructions of bookkeeping and allocation per
-/// node and run, more than a 64-row product costs, so the export runs as 3
-/// matrix products instead of 10 (about a fifth fewer instructions per step).
-/// The ops and values are the same; each gate sum is accumulated in one pass
-/// over `[obs, h]` instead of two passes added afterwards, so results differ
-/// from the fanned-out plan in the last bits (the agreement tests hold both
-/// paths to the reference within 1e-5).
+/// The model is typed, decluttered (`TypedModel::declutter`) and then
+/// optimised (`TypedModel::optimize`, the codegen pass), which is what
+/// `into_optimized` does. The declutter pass is what inlines the export's
+/// one-step `LSTM` loop (without it the LSTM runs as a `Scan` with a plan of
+/// its own, over 20 µs a step on the development host) and folds away its
+/// zero recurrent product. With the export's `Max` fence (see the module doc)
+/// it leaves 3 matrix products: the declutter pass pushes a `Concat` feeding
+/// a product down into it, and a gate `Split` up through it, and the previous
+/// export, a Concat, one gate Gemm and a Split, fanned out there into 10.
 ///
 /// A step allocates no input tensors: the observation (and gait) tensors are
 /// kept and overwritten in place once tract has dropped its references, and
@@ -259,6 +292,7 @@ impl TractPolicy {
             model.set_input_fact(ix, InferenceFact::dt_shape(f32::datum_type(), dims)).map_err(onnx_err)?;
         }
         let mut typed = model.into_typed().map_err(onnx_err)?;
+        typed.declutter().map_err(onnx_err)?;
         typed.optimize().map_err(onnx_err)?;
         if typed.outputs.len() < 3 {
             return Err(ExecError::Onnx(format!("expected 3 outputs, got {}", typed.outputs.len())));
@@ -432,18 +466,33 @@ mod tests {
     }
 
     #[test]
-    fn only_the_g_rows_are_doubled() {
+    fn gates_go_to_the_onnx_order() {
         let rows: Vec<f32> = (0..8).map(|v| v as f32).collect();
-        assert_eq!(doubled_g_rows(rows), [0.0, 1.0, 2.0, 3.0, 8.0, 10.0, 6.0, 7.0]);
+        assert_eq!(onnx_gate_order(&rows), [0.0, 1.0, 6.0, 7.0, 2.0, 3.0, 4.0, 5.0]);
     }
 
-    /// The gate Gemm stays one matrix product (see [`TractPolicy`]): 3 in all.
+    /// The gate product stays one matrix product (see [`TractPolicy`]): 3 in all.
     #[test]
     fn the_gate_gemm_is_not_fanned_out() {
         let p = TractPolicy::from_onnx_bytes(&export_policy_onnx(&weights())).unwrap();
         let model = p.state.model();
         let products = model.nodes().iter().filter(|n| n.op.name() == "OptMatMul").count();
         assert_eq!(products, 3, "{model}");
+    }
+
+    /// The LSTM step runs as tract's fused cell, the ELU's tail as one
+    /// elementwise chain (see the module doc): 13 computing nodes in all.
+    #[test]
+    fn the_cell_and_the_elu_are_fused() {
+        let p = TractPolicy::from_onnx_bytes(&export_policy_onnx(&weights())).unwrap();
+        let model = p.state.model();
+        let ops: Vec<String> = model.nodes().iter().map(|n| n.op.name().to_string()).collect();
+        assert_eq!(ops.iter().filter(|n| *n == "LstmEpilogue").count(), 1, "{model}");
+        assert!(!ops.iter().any(|n| n == "Scan" || n == "Slice" || n == "Sigmoid"), "{model}");
+        let chains: Vec<&String> = ops.iter().filter(|n| n.starts_with("OptBinChain")).collect();
+        assert_eq!(chains, ["OptBinChain(Sub+Sub+Max+Add)"], "{model}");
+        let computing = ops.iter().filter(|n| *n != "Const" && *n != "Source").count();
+        assert_eq!(computing, 13, "{model}");
     }
 
     /// A model declaring a symbolic batch runs with batch 1, as the export does.
