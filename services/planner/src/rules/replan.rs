@@ -69,6 +69,22 @@ pub struct Replanned {
 /// The largest accepted timeout, seconds (validation's limit).
 const MAX_TIMEOUT: f64 = cybo_model::validate::MAX_TIMEOUT_SEC;
 
+/// The reposition walks (`reposition_*`, to the subtask's destination, or
+/// its target) standing right before subtask `i` of `plan`: those earlier
+/// replans inserted for it.
+fn repositions_before(plan: &Plan, i: usize) -> u32 {
+    let st = &plan.subtasks[i];
+    let to = st.destination.as_ref().and_then(|d| d.r#ref.as_deref()).or(st.target.r#ref.as_deref());
+    let n = plan.subtasks[..i]
+        .iter()
+        .rev()
+        .take_while(|s| {
+            s.kind == SubtaskType::Locomotion && s.name.starts_with("reposition_") && s.target.r#ref.as_deref() == to
+        })
+        .count();
+    u32::try_from(n).unwrap_or(u32::MAX)
+}
+
 /// Revises `plan` from the feedback record `feedback`.
 pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &Scene) -> Result<Replanned, RulesError> {
     let err = |m: String| RulesError::Replan(m);
@@ -139,7 +155,11 @@ pub fn replan(plan: &Plan, feedback: &pb::Feedback, completed: &[u32], scene: &S
         // picked again (a closed hand cannot) but taken to the destination
         // again, or to another one when the retries are spent
         let (obj, hand) = held.clone().ok_or_else(|| err(format!("subtask {id} holds no object")))?;
-        let spent = feedback.retries >= st.max_retry;
+        // each earlier answer to this failure walked to the destination
+        // again without spending a retry (tidy-desk seed 14: three walks
+        // to a tray whose every free spot lay behind a bottle, and the
+        // task ended with the can in hand, the basket empty)
+        let spent = feedback.retries >= st.max_retry || repositions_before(plan, i) >= st.max_retry;
         match if spent { r.alternative(st) } else { None } {
             Some(place) => {
                 let mut again = templates::place(&obj, &place, hand);

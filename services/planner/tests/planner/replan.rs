@@ -111,6 +111,35 @@ fn a_place_that_never_opened_the_hand_goes_back_to_the_destination_without_a_re_
 }
 
 #[test]
+fn a_place_walked_back_to_as_often_as_its_retries_goes_elsewhere() -> anyhow::Result<()> {
+    let FirstPlace(s, plan, place, old_dest, completed) = sorting_first_place()?;
+    let dest_of = |p: &Plan| p.subtask(place).and_then(|p| p.destination.clone()).and_then(|d| d.r#ref);
+    let max_retry = plan.subtask(place).map(|p| p.max_retry).unwrap_or(0);
+    assert!(max_retry >= 1);
+    // each replan walks back to the same container without spending a
+    // retry (the agent reports 0), until as many walks as retries stand
+    // before the place
+    let keys = [PredicateKey::Inside, PredicateKey::GripperOpen];
+    let mut now = plan.clone();
+    for walk in 0..max_retry {
+        let r =
+            rules::replan::replan(&now, &feedback(&now, place, pb::SubtaskStatus::Failed, &keys, 0), &completed, &s)?;
+        assert_eq!(dest_of(&r.plan), old_dest, "walk {walk}: {}", r.rationale);
+        assert!(r.rationale.contains("approach the destination again"), "{}", r.rationale);
+        now = r.plan;
+    }
+    let r = rules::replan::replan(&now, &feedback(&now, place, pb::SubtaskStatus::Failed, &keys, 0), &completed, &s)?;
+    assert_kept(&now, &r.plan, &completed);
+    assert_ne!(dest_of(&r.plan), old_dest, "{}", r.rationale);
+    assert!(r.rationale.contains("instead"), "{}", r.rationale);
+    // the walks of another subtask do not count: the first place of the
+    // original plan, with nothing before it, still walks back
+    let r = rules::replan::replan(&plan, &feedback(&plan, place, pb::SubtaskStatus::Failed, &keys, 0), &completed, &s)?;
+    assert_eq!(dest_of(&r.plan), old_dest, "{}", r.rationale);
+    Ok(())
+}
+
+#[test]
 fn failed_place_within_budget_keeps_the_container() -> anyhow::Result<()> {
     let s = Scene::from(&scene("tabletop_sorting")?);
     let plan = rules::compile("sort the objects into the containers by category", &s, "")?;
