@@ -947,9 +947,9 @@ const HULL_SUBSAMPLE: usize = 128;
 /// on it and are dropped first, so only the few outside it are sorted: the
 /// top layer of a tray or a basket is its rim, a ring whose points all lie
 /// near its outline, and the octagon of the extreme points (Akl–Toussaint)
-/// used before kept about half of them (the hull was then ~1.5 ms of a
-/// 7 ms tick on the desk scenes). The hull is the same either way. `sub`
-/// is scratch; reorders `pts`.
+/// used before kept about half of them (`top_layer_yaw` was then about
+/// 6 % of a desk-scene tick, perf on tidy-desk seed 3). The hull is the
+/// same either way. `sub` is scratch; reorders `pts`.
 fn convex_hull(pts: &mut Vec<[f64; 2]>, hull: &mut Vec<[f64; 2]>, sub: &mut Vec<[f64; 2]>) {
     hull.clear();
     if pts.len() < 3 {

@@ -111,6 +111,14 @@ impl From<PlannerError> for Status {
     }
 }
 
+/// The request's scene summary (none: empty), checked
+/// ([`scene::validate_summary`]).
+fn scene_of(summary: Option<pb::SceneSummary>) -> Result<Scene, PlannerError> {
+    let summary = summary.unwrap_or_default();
+    scene::validate_summary(&summary).map_err(PlannerError::InvalidScene)?;
+    Ok(Scene::from(&summary))
+}
+
 /// A plan with where it came from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Planned {
@@ -239,9 +247,7 @@ impl Planner {
 impl PlannerService for Planner {
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
         let req = request.into_inner();
-        let summary = req.scene.unwrap_or_default();
-        scene::validate_summary(&summary).map_err(PlannerError::InvalidScene)?;
-        let scene = Scene::from(&summary);
+        let scene = scene_of(req.scene)?;
         let p = self.plan_instruction(&req.instruction, &scene, &req.task_id, req.image.as_ref()).await?;
         tracing::info!(task_id = %p.plan.task_id, backend = p.backend, attempts = p.attempts, subtasks = p.plan.subtasks.len(), "planned");
         Ok(Response::new(PlanResponse {
@@ -259,9 +265,7 @@ impl PlannerService for Planner {
         if feedback.subtask.is_none() {
             return Err(PlannerError::Missing("feedback.subtask").into());
         }
-        let summary = req.scene.unwrap_or_default();
-        scene::validate_summary(&summary).map_err(PlannerError::InvalidScene)?;
-        let scene = Scene::from(&summary);
+        let scene = scene_of(req.scene)?;
         let p = self.replan_plan(&plan, &feedback, &req.completed_subtask_ids, &scene, req.image.as_ref()).await?;
         tracing::info!(task_id = %p.plan.task_id, backend = p.backend, attempts = p.attempts, "replanned");
         Ok(Response::new(ReplanResponse {
