@@ -38,7 +38,7 @@ fn main() -> anyhow::Result<()> {
     let k = obs.camera.intrinsics;
     let k = Intrinsics { width: k.width, height: k.height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy };
     let rays = RayTable::new(&k);
-    let depth = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.depth.clone() };
+    let depth = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.depth.clone().into() };
     let p = LiftParams::default();
     let mut s = LiftScratch::default();
     for t in sim.ground_truth() {
@@ -57,7 +57,7 @@ fn main() -> anyhow::Result<()> {
     }
     // The same frame through the noisy simulated segmenter, at a few stamps
     // (each stamp draws its own mask noise).
-    let ids = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.ids.clone() };
+    let ids = U16Image { width: obs.frame.width, height: obs.frame.height, data: obs.frame.ids.clone().into() };
     let labels: Vec<cybo_grounding::frame::Label> = obs
         .labels
         .iter()

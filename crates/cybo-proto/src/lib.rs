@@ -26,3 +26,36 @@ pub mod names {
     pub const EXECUTION: &str = "cybo.v1.ExecutionService";
     pub const BRIDGE: &str = "cybo.v1.BridgeService";
 }
+
+/// gRPC paths (`/package.Service/Method`) of the methods whose in-process
+/// calls move their messages instead of encoding them (the two that carry
+/// the RGB-D frame; see `cybo_runtime::inproc`).
+pub mod methods {
+    /// `BridgeService.Observe`.
+    pub const BRIDGE_OBSERVE: &str = "/cybo.v1.BridgeService/Observe";
+    /// `GroundingService.Ground`.
+    pub const GROUNDING_GROUND: &str = "/cybo.v1.GroundingService/Ground";
+}
+
+#[cfg(test)]
+mod tests {
+    use prost::Message as _;
+
+    /// Every path in [`super::methods`] names a method of the compiled protos.
+    #[test]
+    fn method_paths_name_methods_of_the_descriptor() {
+        let set = prost_types::FileDescriptorSet::decode(super::FILE_DESCRIPTOR_SET).expect("descriptor decodes");
+        let mut paths = Vec::new();
+        for file in &set.file {
+            for service in &file.service {
+                for method in &service.method {
+                    paths.push(format!("/{}.{}/{}", file.package(), service.name(), method.name()));
+                }
+            }
+        }
+        for path in [super::methods::BRIDGE_OBSERVE, super::methods::GROUNDING_GROUND] {
+            assert!(paths.iter().any(|p| p == path), "{path} is not a method of the protos");
+        }
+        assert!(!paths.iter().any(|p| p == "/cybo.v1.BridgeService/Nope"));
+    }
+}

@@ -20,6 +20,20 @@
 //! service started with `cybo serve`) reaches the same server over TCP as
 //! before, and `server.in_process = false` turns the registration off.
 //!
+//! **Moved messages.** The RGB-D frame crosses twice per tick (the bridge's
+//! `Observe` to the agent, the agent's `Ground` to grounding), ~2.2 MB each
+//! time; encoding it into the request body and decoding it again were about a
+//! tenth of an episode's CPU time. So a server may also answer some methods
+//! with the message *moved*: its [`LocalHandler`] names them, and
+//! [`crate::TracedChannel::call_local`] sends the request in an extension of the
+//! HTTP request (body empty) through the same tower stack — request id,
+//! trace, metrics, timeout, concurrency limit — to the handler, which takes
+//! the typed request, runs the service's own method (its validation
+//! included) and sends the typed response back the same way. What is skipped
+//! is the codec: the encode, the decode and the message-size limits (a moved
+//! message has no size on the wire). A method the handler does not name, and
+//! every call from another process, goes through the codec as before.
+//!
 //! When the server's shutdown begins, its registration closes: new calls
 //! through in-process channels answer `UNAVAILABLE` (as a TCP client's new
 //! streams are refused after GOAWAY), calls in flight finish. Each call's
@@ -30,6 +44,7 @@
 //! request timeout is; the agent's channels send none).
 
 use crate::serve::BoxError;
+use std::any::Any;
 use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -46,6 +61,8 @@ pub type InProcService = BoxCloneSyncService<http::Request<Body>, http::Response
 struct Entry {
     service: InProcService,
     open: Arc<AtomicBool>,
+    /// The methods its [`LocalHandler`] answers with moved messages.
+    local_methods: &'static [&'static str],
 }
 
 static SERVERS: LazyLock<Mutex<HashMap<SocketAddr, Entry>>> = LazyLock::new(|| Mutex::new(HashMap::new()));
@@ -103,8 +120,18 @@ impl Closer {
 
 /// Registers `service` as the server bound to `addr`.
 pub fn register(addr: SocketAddr, service: InProcService) -> Registration {
+    register_local(addr, service, &[])
+}
+
+/// Registers `service` as the server bound to `addr`, whose stack answers
+/// `local_methods` with moved messages (see [`LocalHandler`]).
+pub fn register_local(
+    addr: SocketAddr,
+    service: InProcService,
+    local_methods: &'static [&'static str],
+) -> Registration {
     let open = Arc::new(AtomicBool::new(true));
-    servers().insert(addr, Entry { service, open: open.clone() });
+    servers().insert(addr, Entry { service, open: open.clone(), local_methods });
     REGISTERED.send_modify(|n| *n = n.wrapping_add(1));
     Registration { addr, open }
 }
@@ -150,7 +177,12 @@ pub fn connect(endpoint: &str) -> Option<InProcChannel> {
     let addr = endpoint_addr(endpoint)?;
     let map = servers();
     let e = map.get(&addr)?;
-    e.open.load(Ordering::Acquire).then(|| InProcChannel { addr, service: e.service.clone(), open: e.open.clone() })
+    e.open.load(Ordering::Acquire).then(|| InProcChannel {
+        addr,
+        service: e.service.clone(),
+        open: e.open.clone(),
+        local_methods: e.local_methods,
+    })
 }
 
 /// A client's end of the in-process transport.
@@ -159,6 +191,7 @@ pub struct InProcChannel {
     addr: SocketAddr,
     service: InProcService,
     open: Arc<AtomicBool>,
+    local_methods: &'static [&'static str],
 }
 
 impl std::fmt::Debug for InProcChannel {
@@ -171,6 +204,164 @@ impl InProcChannel {
     /// The server's address.
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// Whether the server answers `method` (`/package.Service/Method`) with
+    /// moved messages ([`crate::TracedChannel::call_local`]).
+    pub fn takes_local(&self, method: &str) -> bool {
+        self.local_methods.contains(&method)
+    }
+}
+
+/// The HTTP request of a call of `method` with `message` moved (see
+/// [`crate::TracedChannel::call_local`]).
+pub fn local_request<Req: Send + 'static>(method: &str, message: Req) -> Result<http::Request<Body>, tonic::Status> {
+    let mut request = http::Request::new(Body::default());
+    *request.method_mut() = http::Method::POST;
+    *request.uri_mut() =
+        method.parse().map_err(|e| tonic::Status::internal(format!("bad method path {method:?}: {e}")))?;
+    let headers = request.headers_mut();
+    headers.insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/grpc"));
+    headers.insert(http::header::TE, http::HeaderValue::from_static("trailers"));
+    request.extensions_mut().insert(LocalSlot::new(LocalMessage::new(message)));
+    Ok(request)
+}
+
+/// The moved response of a call of `method` (see [`local_request`]), or
+/// the status the stack or handler answered.
+pub fn local_response<Resp: 'static>(response: http::Response<Body>, method: &str) -> Result<Resp, tonic::Status> {
+    if let Some(status) = tonic::Status::from_header_map(response.headers()).filter(|s| s.code() != tonic::Code::Ok) {
+        return Err(status);
+    }
+    match response.extensions().get::<LocalSlot>().and_then(LocalSlot::take) {
+        Some(message) => message.take::<Resp>(),
+        None => Err(tonic::Status::unimplemented(format!("{method} was not answered with a moved message"))),
+    }
+}
+
+/// A message moved through the in-process transport instead of encoded:
+/// the request or response of a [`LocalHandler`] method.
+pub struct LocalMessage(Box<dyn Any + Send>);
+
+impl std::fmt::Debug for LocalMessage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("LocalMessage")
+    }
+}
+
+impl LocalMessage {
+    /// Wraps `message`.
+    pub fn new<M: Send + 'static>(message: M) -> Self {
+        Self(Box::new(message))
+    }
+
+    /// The message, if it is an `M`; else `INTERNAL` naming the type (a
+    /// client and a handler that disagree on a method's types).
+    pub fn take<M: 'static>(self) -> Result<M, tonic::Status> {
+        self.0
+            .downcast::<M>()
+            .map(|b| *b)
+            .map_err(|_| tonic::Status::internal(format!("a moved message is not a {}", std::any::type_name::<M>())))
+    }
+}
+
+/// The HTTP extension that carries a [`LocalMessage`] (extensions must be
+/// `Clone + Sync`; the message is taken out once).
+#[derive(Clone)]
+struct LocalSlot(Arc<Mutex<Option<LocalMessage>>>);
+
+impl LocalSlot {
+    fn new(message: LocalMessage) -> Self {
+        Self(Arc::new(Mutex::new(Some(message))))
+    }
+
+    fn take(&self) -> Option<LocalMessage> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner).take()
+    }
+}
+
+/// The future of one [`LocalHandler`] call.
+pub type LocalFuture = Pin<Box<dyn Future<Output = Result<LocalMessage, tonic::Status>> + Send>>;
+
+/// A server's answers to the methods it takes with moved messages (see the
+/// module doc): each runs the same service method its generated server
+/// would, on the typed request.
+pub trait LocalHandler: Send + Sync + 'static {
+    /// The methods it answers (`/package.Service/Method`).
+    fn methods(&self) -> &'static [&'static str];
+
+    /// Answers `method` (one of [`Self::methods`]) for `request`.
+    fn call(&self, method: &str, request: LocalMessage) -> LocalFuture;
+}
+
+/// A unary [`LocalHandler`] answer: takes the `Req` out of `request`, runs
+/// `method` on it and moves its response back.
+pub fn unary<Req, Resp, F, Fut>(request: LocalMessage, method: F) -> LocalFuture
+where
+    Req: Send + 'static,
+    Resp: Send + 'static,
+    F: FnOnce(tonic::Request<Req>) -> Fut + Send + 'static,
+    Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>> + Send + 'static,
+{
+    Box::pin(async move {
+        let request = request.take::<Req>()?;
+        let response = method(tonic::Request::new(request)).await?;
+        Ok(LocalMessage::new(response.into_inner()))
+    })
+}
+
+/// The innermost service of an in-process stack: a request that carries a
+/// moved message goes to the [`LocalHandler`], every other to the routes.
+#[derive(Clone)]
+pub(crate) struct LocalOr<S> {
+    pub(crate) local: Option<Arc<dyn LocalHandler>>,
+    pub(crate) inner: S,
+}
+
+impl<S> tower::Service<http::Request<Body>> for LocalOr<S>
+where
+    S: tower::Service<http::Request<Body>, Response = http::Response<Body>>,
+    S::Error: Into<BoxError>,
+    S::Future: Send + 'static,
+{
+    type Response = http::Response<Body>;
+    type Error = BoxError;
+    type Future = Pin<Box<dyn Future<Output = Result<http::Response<Body>, BoxError>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx).map_err(Into::into)
+    }
+
+    fn call(&mut self, request: http::Request<Body>) -> Self::Future {
+        let Some(slot) = request.extensions().get::<LocalSlot>().cloned() else {
+            let call = self.inner.call(request);
+            return Box::pin(async move { call.await.map_err(Into::into) });
+        };
+        let method = request.uri().path();
+        let answer = match (&self.local, slot.take()) {
+            (Some(local), Some(message)) if local.methods().contains(&method) => local.call(method, message),
+            (_, None) => {
+                let status = tonic::Status::internal("a moved request arrived without its message");
+                return Box::pin(std::future::ready(Ok(status.into_http())));
+            }
+            _ => {
+                let status = tonic::Status::unimplemented(format!("{method} takes no moved messages"));
+                return Box::pin(std::future::ready(Ok(status.into_http())));
+            }
+        };
+        Box::pin(async move {
+            Ok(match answer.await {
+                Ok(message) => {
+                    let mut response = http::Response::new(Body::default());
+                    let headers = response.headers_mut();
+                    headers.insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/grpc"));
+                    headers.insert("grpc-status", http::HeaderValue::from_static("0"));
+                    response.extensions_mut().insert(LocalSlot::new(message));
+                    response
+                }
+                Err(status) => status.into_http(),
+            })
+        })
     }
 }
 

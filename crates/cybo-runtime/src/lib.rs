@@ -23,5 +23,5 @@ pub mod telemetry;
 
 pub use config::{Config, ConfigError, ServerConfig, TelemetryConfig};
 pub use error::{NotYet, ServiceError, to_status};
-pub use serve::{ServeError, ServeOptions, serve};
+pub use serve::{ServeError, ServeOptions, serve, serve_with_local};
 pub use telemetry::{TracedChannel, init_tracing};

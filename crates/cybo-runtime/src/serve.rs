@@ -31,6 +31,7 @@ use crate::config::ServerConfig;
 use http::{HeaderValue, Request};
 use std::future::Future;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
@@ -258,9 +259,19 @@ fn reflection_builder(service_names: &[&str]) -> tonic_reflection::server::Build
 /// is turned into a status response by the channel, as the tonic server
 /// does).
 pub fn in_process_service(routes: Routes, options: &ServeOptions) -> crate::inproc::InProcService {
+    in_process_service_with(routes, None, options)
+}
+
+/// [`in_process_service`] with a [`crate::inproc::LocalHandler`] for the
+/// methods that take moved messages.
+pub fn in_process_service_with(
+    routes: Routes,
+    local: Option<Arc<dyn crate::inproc::LocalHandler>>,
+    options: &ServeOptions,
+) -> crate::inproc::InProcService {
     use tower::ServiceExt as _;
     let stack = layer(options)
-        .service(routes.prepare())
+        .service(crate::inproc::LocalOr { local, inner: routes.prepare() })
         .map_request(|r: Request<tonic::body::Body>| r)
         .map_response(|r| r.map(tonic::body::Body::new));
     crate::inproc::InProcService::new(stack)
@@ -282,6 +293,22 @@ pub async fn serve<F>(
 where
     F: Future<Output = ()> + Send,
 {
+    serve_with_local(listener, routes, None, service_names, options, shutdown).await
+}
+
+/// [`serve`], and in-process callers may call the methods `local` names
+/// with moved messages instead of encoded ones ([`crate::inproc`]).
+pub async fn serve_with_local<F>(
+    listener: TcpListener,
+    routes: Routes,
+    local: Option<Arc<dyn crate::inproc::LocalHandler>>,
+    service_names: &[&str],
+    options: &ServeOptions,
+    shutdown: F,
+) -> Result<(), ServeError>
+where
+    F: Future<Output = ()> + Send,
+{
     let addr = listener.local_addr().map_err(ServeError::Listener)?;
     let (health, health_service) = tonic_health::server::health_reporter();
     let mut statuses: Vec<String> = service_names.iter().map(|s| (*s).to_owned()).collect();
@@ -294,8 +321,11 @@ where
         .add_service(reflection_builder(service_names).build_v1()?)
         .add_service(reflection_builder(service_names).build_v1alpha()?);
 
-    let registration =
-        options.in_process.then(|| crate::inproc::register(addr, in_process_service(routes.clone(), options)));
+    let registration = options.in_process.then(|| {
+        let methods = local.as_ref().map_or(&[][..], |l| l.methods());
+        let stack = in_process_service_with(routes.clone(), local, options);
+        crate::inproc::register_local(addr, stack, methods)
+    });
     let closer = registration.as_ref().map(crate::inproc::Registration::closer);
 
     let drain_timeout = options.drain_timeout;

@@ -345,6 +345,33 @@ impl TracedChannel {
     pub fn is_in_process(&self) -> bool {
         matches!(self.inner, Transport::InProcess(_))
     }
+
+    /// Whether calls of `method` (`/package.Service/Method`) can move their
+    /// messages instead of encoding them ([`Self::call_local`]): the server
+    /// runs in this process and takes `method` so.
+    pub fn takes_local(&self, method: &str) -> bool {
+        matches!(&self.inner, Transport::InProcess(c) if c.takes_local(method))
+    }
+
+    /// Calls `method` with `request` moved to the server's handler and the
+    /// response moved back (no codec; see [`crate::inproc`]), with this
+    /// channel's client span. Over TCP, or where the server does not take
+    /// `method` so ([`Self::takes_local`]), it answers `UNIMPLEMENTED`:
+    /// callers use the generated client there.
+    pub async fn call_local<Req, Resp>(&mut self, method: &str, request: Req) -> Result<Resp, tonic::Status>
+    where
+        Req: Send + 'static,
+        Resp: Send + 'static,
+    {
+        use tower::ServiceExt as _;
+        if !self.takes_local(method) {
+            return Err(tonic::Status::unimplemented(format!("{method} cannot move its messages on this channel")));
+        }
+        let request = crate::inproc::local_request(method, request)?;
+        let ready = self.ready().await.map_err(crate::inproc::status_of)?;
+        let response = tower::Service::call(ready, request).await.map_err(crate::inproc::status_of)?;
+        crate::inproc::local_response(response, method)
+    }
 }
 
 impl From<tonic::transport::Channel> for TracedChannel {

@@ -64,6 +64,11 @@ pub struct Clients {
     pub supervisor: SupervisorServiceClient<TracedChannel>,
     pub execution: ExecutionServiceClient<TracedChannel>,
     pub bridge: BridgeServiceClient<TracedChannel>,
+    /// The channels of the two clients that carry the RGB-D frame, for the
+    /// calls that move it instead of encoding it when the server runs in
+    /// this process ([`cybo_runtime::inproc`]).
+    grounding_channel: TracedChannel,
+    bridge_channel: TracedChannel,
 }
 
 /// A channel to `service` at `endpoint`: through the in-process transport
@@ -94,11 +99,13 @@ impl Clients {
     /// Connects to every service.
     pub async fn connect(e: &Endpoints) -> Result<Self, EpisodeError> {
         let max = MAX_MESSAGE_BYTES;
+        let grounding = channel("grounding", &e.grounding).await?;
+        let bridge = channel("bridge", &e.bridge).await?;
         Ok(Clients {
             planner: PlannerServiceClient::new(channel("planner", &e.planner).await?)
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            grounding: GroundingServiceClient::new(channel("grounding", &e.grounding).await?)
+            grounding: GroundingServiceClient::new(grounding.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
             supervisor: SupervisorServiceClient::new(channel("supervisor", &e.supervisor).await?)
@@ -107,10 +114,28 @@ impl Clients {
             execution: ExecutionServiceClient::new(channel("execution", &e.execution).await?)
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            bridge: BridgeServiceClient::new(channel("bridge", &e.bridge).await?)
+            bridge: BridgeServiceClient::new(bridge.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
+            grounding_channel: grounding,
+            bridge_channel: bridge,
         })
+    }
+
+    /// `Bridge.Observe`, the frame moved when the bridge runs in this process.
+    pub async fn observe(&mut self, request: pb::ObserveRequest) -> Result<pb::Observation, tonic::Status> {
+        if self.bridge_channel.takes_local(cybo_proto::methods::BRIDGE_OBSERVE) {
+            return self.bridge_channel.call_local(cybo_proto::methods::BRIDGE_OBSERVE, request).await;
+        }
+        self.bridge.observe(request).await.map(tonic::Response::into_inner)
+    }
+
+    /// `Grounding.Ground`, the frame moved when grounding runs in this process.
+    pub async fn ground(&mut self, request: pb::GroundRequest) -> Result<pb::GroundResponse, tonic::Status> {
+        if self.grounding_channel.takes_local(cybo_proto::methods::GROUNDING_GROUND) {
+            return self.grounding_channel.call_local(cybo_proto::methods::GROUNDING_GROUND, request).await;
+        }
+        self.grounding.ground(request).await.map(tonic::Response::into_inner)
     }
 }
 
@@ -382,13 +407,8 @@ impl Episode<'_> {
     }
 
     async fn observe_with(&mut self, state_only: bool) -> Result<pb::Observation, EpisodeError> {
-        let obs = self
-            .clients
-            .bridge
-            .observe(pb::ObserveRequest { state_only })
-            .await
-            .map_err(upstream("bridge", "Observe"))?
-            .into_inner();
+        let obs =
+            self.clients.observe(pb::ObserveRequest { state_only }).await.map_err(upstream("bridge", "Observe"))?;
         self.now_sec = stamp_sec(obs.stamp.as_ref());
         if self.start_sec.is_none() {
             self.start_sec = Some(self.now_sec);
@@ -406,7 +426,6 @@ impl Episode<'_> {
         self.report.frames += 1;
         let resp = self
             .clients
-            .grounding
             .ground(pb::GroundRequest {
                 session_id: self.task_id.clone(),
                 observation: Some(pb::Observation {
@@ -417,8 +436,7 @@ impl Episode<'_> {
                 queries: queries.to_vec(),
             })
             .await
-            .map_err(upstream("grounding", "Ground"))?
-            .into_inner();
+            .map_err(upstream("grounding", "Ground"))?;
         if let Some(ws) = &resp.workspace {
             self.remember(ws);
         }

@@ -36,7 +36,7 @@ fn bench(c: &mut Criterion) {
         let pose = raycast::head([1.0, 0.0, 0.75]);
         let r = raycast::render(&scene, &pose, Noise::d435(1));
         let mask = Mask::from_fn(W, H, (0, 0, W, H), |u, v| r.ids[(v * W + u) as usize] == id);
-        let depth = U16Image { width: W, height: H, data: r.depth };
+        let depth = U16Image { width: W, height: H, data: r.depth.into() };
         let mut scratch = LiftScratch::default();
         eprintln!("{name}: {} mask pixels", mask.area());
         c.bench_function(&format!("lift_640x480_{name}"), |b| {
@@ -86,8 +86,8 @@ fn bench_segment(c: &mut Criterion) {
     let scene = tabletop();
     let pose = raycast::head([1.0, 0.0, 0.75]);
     let r = raycast::render(&scene, &pose, Noise::d435(1));
-    let ids = U16Image { width: W, height: H, data: r.ids };
-    let depth = U16Image { width: W, height: H, data: r.depth };
+    let ids = U16Image { width: W, height: H, data: r.ids.into() };
+    let depth = U16Image { width: W, height: H, data: r.depth.into() };
     let labels: Vec<Label> =
         scene.iter().map(|o| Label { id: o.id, category: o.category.clone(), phrases: o.phrases.clone() }).collect();
     let table_px = ids.data.iter().filter(|&&i| i == 1).count();
@@ -142,8 +142,8 @@ fn bench_tick(c: &mut Criterion) {
     ];
     for (name, scene, pose, phrases) in cases {
         let r = raycast::render(&scene, &pose, Noise::d435(1));
-        let ids = U16Image { width: W, height: H, data: r.ids };
-        let depth = U16Image { width: W, height: H, data: r.depth };
+        let ids = U16Image { width: W, height: H, data: r.ids.into() };
+        let depth = U16Image { width: W, height: H, data: r.depth.into() };
         let labels: Vec<Label> = scene
             .iter()
             .map(|o| Label { id: o.id, category: o.category.clone(), phrases: o.phrases.clone() })

@@ -59,7 +59,7 @@ fn main() -> anyhow::Result<()> {
         let mask = Mask::from_fn(W, H, (0, 0, W, H), |u, v| r.ids[(v * W + u) as usize] == 2);
         let mask_bytes: Vec<u8> = r.ids.iter().map(|&i| u8::from(i == 2)).collect();
         let depth_bytes: Vec<u8> = r.depth.iter().flat_map(|d| d.to_le_bytes()).collect();
-        let depth = U16Image { width: W, height: H, data: r.depth };
+        let depth = U16Image { width: W, height: H, data: r.depth.into() };
         let mut scratch = LiftScratch::default();
         let mut times = Vec::with_capacity(iters);
         let mut last = None;

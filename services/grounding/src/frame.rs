@@ -104,7 +104,84 @@ pub struct U16Image {
     /// Height, pixels.
     pub height: u32,
     /// One value a pixel.
-    pub data: Vec<u16>,
+    pub data: U16Pixels,
+}
+
+/// The pixels of a [`U16Image`]: owned, or a view of the wire bytes they
+/// came in (a frame moved in process arrives as the renderer's `u16`
+/// buffer; reading it in place saves a 1.2 MB copy a tick). Reads as
+/// `[u16]`; a write to a view copies it first.
+#[derive(Clone)]
+pub struct U16Pixels(Pixels);
+
+#[derive(Clone)]
+enum Pixels {
+    Owned(Vec<u16>),
+    /// Little-endian `u16`s, the bytes 2-aligned and of even length
+    /// (checked in [`U16Pixels::view`], on little-endian targets only).
+    View(bytes::Bytes),
+}
+
+impl U16Pixels {
+    /// A view of `bytes` if they can be read in place as `u16`s (a
+    /// little-endian target, an aligned start, an even length), else a copy.
+    fn view(bytes: &bytes::Bytes) -> Self {
+        if !cfg!(target_endian = "little") {
+            return Self(Pixels::Owned(bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()));
+        }
+        if bytemuck::try_cast_slice::<u8, u16>(bytes).is_ok() {
+            return Self(Pixels::View(bytes.clone()));
+        }
+        // one copy (a start that is not 2-aligned: a slice of a receive buffer)
+        let n = bytes.len() / 2;
+        let mut v = vec![0u16; n];
+        bytemuck::cast_slice_mut::<u16, u8>(&mut v).copy_from_slice(&bytes[..2 * n]);
+        Self(Pixels::Owned(v))
+    }
+}
+
+impl From<Vec<u16>> for U16Pixels {
+    fn from(v: Vec<u16>) -> Self {
+        Self(Pixels::Owned(v))
+    }
+}
+
+impl std::ops::Deref for U16Pixels {
+    type Target = [u16];
+
+    fn deref(&self) -> &[u16] {
+        match &self.0 {
+            Pixels::Owned(v) => v,
+            // checked when the view was made, so this cast cannot fail
+            Pixels::View(b) => bytemuck::try_cast_slice(b).unwrap_or_default(),
+        }
+    }
+}
+
+impl std::ops::DerefMut for U16Pixels {
+    fn deref_mut(&mut self) -> &mut [u16] {
+        if let Pixels::View(_) = &self.0 {
+            self.0 = Pixels::Owned(self.to_vec());
+        }
+        match &mut self.0 {
+            Pixels::Owned(v) => v,
+            Pixels::View(_) => &mut [],
+        }
+    }
+}
+
+impl PartialEq for U16Pixels {
+    fn eq(&self, other: &Self) -> bool {
+        **self == **other
+    }
+}
+
+impl Eq for U16Pixels {}
+
+impl std::fmt::Debug for U16Pixels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        (**self).fmt(f)
+    }
 }
 
 impl U16Image {
@@ -132,22 +209,14 @@ impl U16Image {
                 format!("{} bytes, expected {} for {}x{} u16", img.data.len(), 2 * n, img.width, img.height),
             ));
         }
-        let mut data = vec![0u16; n];
-        if cfg!(target_endian = "little") {
-            // one copy of the wire bytes (alignment need not match, so not a view)
-            bytemuck::cast_slice_mut::<u16, u8>(&mut data).copy_from_slice(&img.data);
-        } else {
-            for (d, c) in data.iter_mut().zip(img.data.chunks_exact(2)) {
-                *d = u16::from_le_bytes([c[0], c[1]]);
-            }
-        }
+        let data = U16Pixels::view(&img.data);
         Ok(Self { width: img.width, height: img.height, data })
     }
 
     /// Encodes as a wire image.
     pub fn to_proto(&self, encoding: pb::ImageEncoding) -> pb::Image {
         let mut data = Vec::with_capacity(self.data.len() * 2);
-        for v in &self.data {
+        for v in self.data.iter() {
             data.extend_from_slice(&v.to_le_bytes());
         }
         pb::Image { width: self.width, height: self.height, encoding: encoding as i32, data: data.into() }
@@ -386,4 +455,39 @@ pub fn instance_image_from_proto(
         return Err(FieldError::new(format!("{path}.width"), "image is empty"));
     }
     U16Image::from_proto(img, pb::ImageEncoding::InstanceU16, size, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aligned_wire_bytes_are_read_in_place_and_copied_on_write() {
+        let values: Vec<u16> = (0..1000u16).map(|i| i.wrapping_mul(977)).collect();
+        let wire: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        // one spare byte in front, so both a 2-aligned and an odd start exist
+        let mut buf = vec![0u8];
+        buf.extend_from_slice(&wire);
+        buf.push(0);
+        let buf = bytes::Bytes::from(buf);
+        let (a, b) = (buf.slice(0..wire.len()), buf.slice(1..1 + wire.len()));
+        let (aligned, odd) = if (a.as_ptr() as usize).is_multiple_of(2) { (a, b) } else { (b, a) };
+        let aligned_values: Vec<u16> = aligned.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+        let odd_values: Vec<u16> = odd.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+
+        let mut view = U16Pixels::view(&aligned);
+        assert_eq!(&*view, &aligned_values[..]);
+        if cfg!(target_endian = "little") {
+            assert_eq!(view.as_ptr().cast::<u8>(), aligned.as_ptr(), "an aligned start is read in place");
+        }
+        let copy = U16Pixels::view(&odd);
+        assert_eq!(&*copy, &odd_values[..]);
+        assert_ne!(copy.as_ptr().cast::<u8>(), odd.as_ptr());
+
+        view[0] = 4242;
+        assert_eq!(view[0], 4242);
+        assert_eq!(&view[1..], &aligned_values[1..]);
+        assert_eq!(u16::from_le_bytes([aligned[0], aligned[1]]), aligned_values[0], "the wire bytes are left alone");
+        assert_eq!(U16Pixels::from(aligned_values.clone()), U16Pixels::view(&aligned));
+    }
 }

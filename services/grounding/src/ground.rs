@@ -1331,7 +1331,7 @@ mod tests {
                 nalgebra::UnitQuaternion::from_rotation_matrix(&r),
             ),
             colour: crate::frame::Colour::None,
-            depth: crate::frame::U16Image { width: 640, height: 480, data: vec![0; 640 * 480] },
+            depth: crate::frame::U16Image { width: 640, height: 480, data: vec![0; 640 * 480].into() },
             instance_ids: None,
             labels: vec![],
         };

@@ -1554,7 +1554,7 @@ mod tests {
             (1..=boxes).map(|k| Mask::from_fn(w, h, (0, 0, w, h), |u, v| ids[(v * w + u) as usize] == k)).collect();
         masks.push(Mask::from_fn(w, h, (0, 0, w, h), |u, v| ids[(v * w + u) as usize] == 0));
         masks.push(random_mask_of(rng, w, h));
-        (U16Image { width: w, height: h, data: depth }, masks)
+        (U16Image { width: w, height: h, data: depth.into() }, masks)
     }
 
     fn random_params(rng: &mut ChaCha8Rng, case: usize) -> LiftParams {

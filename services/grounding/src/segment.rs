@@ -925,7 +925,11 @@ mod tests {
                 Label { id: id_of(k), category: cat.to_owned(), phrases }
             })
             .collect();
-        (U16Image { width: w, height: h, data: ids }, U16Image { width: w, height: h, data: depth }, labels)
+        (
+            U16Image { width: w, height: h, data: ids.into() },
+            U16Image { width: w, height: h, data: depth.into() },
+            labels,
+        )
     }
 
     fn random_phrases(rng: &mut ChaCha8Rng) -> Vec<String> {

@@ -20,7 +20,7 @@ fn mask_of(ids: &[u16], id: u16) -> Mask {
 fn lift_object(objects: &[Object], id: u16, noise: Noise, eye_target: [f64; 3]) -> (Lifted, Object) {
     let pose = raycast::head(eye_target);
     let r = raycast::render(objects, &pose, noise);
-    let depth = U16Image { width: W, height: H, data: r.depth };
+    let depth = U16Image { width: W, height: H, data: r.depth.into() };
     let m = mask_of(&r.ids, id);
     let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default());
     let obj = objects.iter().find(|o| o.id == id).cloned();
@@ -99,7 +99,7 @@ fn injected_outliers_are_removed() {
             injected += 1;
         }
     });
-    let depth = U16Image { width: W, height: H, data: depth };
+    let depth = U16Image { width: W, height: H, data: depth.into() };
     let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default());
     let Ok(l) = l else { panic!("{l:?}") };
     let (c, dims) = scene[2].truth();
@@ -136,7 +136,7 @@ fn a_table_seen_across_its_corner_keeps_its_yaw() {
     for seed in 0..4u64 {
         let pose = raycast::looking_at([-0.9, 0.0, 1.25], [1.11, 2.38, 0.4]);
         let r = raycast::render(&scene, &pose, Noise::d435(seed));
-        let depth = U16Image { width: W, height: H, data: r.depth };
+        let depth = U16Image { width: W, height: H, data: r.depth.into() };
         let m = mask_of(&r.ids, 1);
         let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default())
             .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
@@ -177,7 +177,7 @@ fn a_box_cut_by_the_image_border_is_flagged_truncated_and_less_certain() {
         let m = mask_of(&r.ids, 2);
         let (u0, v0, u1, v1) = m.bbox().expect("the box is in view");
         if u0 == 0 || v0 == 0 || u1 == W || v1 == H {
-            let depth = U16Image { width: W, height: H, data: r.depth };
+            let depth = U16Image { width: W, height: H, data: r.depth.into() };
             break lift(&depth, &rays(), &eye, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default())
                 .expect("a cut box still lifts");
         }

@@ -26,7 +26,7 @@ fn ids() -> (U16Image, Vec<Label>) {
         phrases: p.iter().map(|s| (*s).into()).collect(),
     };
     (
-        U16Image { width: SW, height: SH, data },
+        U16Image { width: SW, height: SH, data: data.into() },
         vec![
             label(1, "cup", &["red cup"]),
             label(2, "cup", &["red cup"]),

@@ -13,7 +13,7 @@ use tonic::Code;
 
 /// A 64×48 frame seen from 1 m straight down: a 20×16 px "cup" (id 1) on
 /// the floor (z = 0 in the world), on a background 0.2 m lower.
-fn frame() -> pb::RgbdFrame {
+pub(crate) fn frame() -> pb::RgbdFrame {
     let (w, h) = (64u32, 48u32);
     let mut depth = Vec::new();
     let mut ids = Vec::new();
@@ -45,7 +45,7 @@ fn frame() -> pb::RgbdFrame {
     }
 }
 
-fn request(frame: pb::RgbdFrame) -> pb::GroundRequest {
+pub(crate) fn request(frame: pb::RgbdFrame) -> pb::GroundRequest {
     pb::GroundRequest {
         session_id: "t".into(),
         observation: Some(pb::Observation { stamp: frame.stamp, frame: Some(frame), robot: None }),

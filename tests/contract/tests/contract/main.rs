@@ -13,6 +13,7 @@ mod bridge_g1;
 mod execution;
 mod grounding;
 mod grounding_logic;
+mod moved;
 mod planner;
 mod planner_logic;
 mod runtime;
