@@ -176,6 +176,18 @@ fn noise_follows_k_z_squared_and_is_seeded() {
     let expect = k * z * z;
     assert!((sd - expect).abs() < 0.2 * expect + 0.0006, "σ {sd} vs k·z² {expect}");
     assert!(mean.abs() < 0.001);
+    // neighbours' draws are independent: no correlation across a row or a column
+    let (cols, rows) = (240, 180);
+    let corr = |step: usize, pairs: usize| {
+        let mut c = 0.0;
+        for i in 0..pairs {
+            c += (vals[i] - mean) * (vals[i + step] - mean);
+        }
+        c / pairs as f64 / (sd * sd)
+    };
+    let right = corr(1, vals.len() - 1);
+    let below = corr(cols, (rows - 1) * cols);
+    assert!(right.abs() < 0.03 && below.abs() < 0.03, "correlation right {right}, below {below}");
     // the next frame differs (new noise draw)
     assert_ne!(sim.render().digest(), f.digest());
 }
