@@ -28,13 +28,23 @@ pub mod names {
 }
 
 /// gRPC paths (`/package.Service/Method`) of the methods whose in-process
-/// calls move their messages instead of encoding them (the two that carry
-/// the RGB-D frame; see `cybo_runtime::inproc`).
+/// calls move their messages instead of encoding them (the closed loop's
+/// calls of every tick, two of them carrying the RGB-D frame; see
+/// `cybo_runtime::inproc`).
 pub mod methods {
     /// `BridgeService.Observe`.
     pub const BRIDGE_OBSERVE: &str = "/cybo.v1.BridgeService/Observe";
+    /// `BridgeService.Step`.
+    pub const BRIDGE_STEP: &str = "/cybo.v1.BridgeService/Step";
     /// `GroundingService.Ground`.
     pub const GROUNDING_GROUND: &str = "/cybo.v1.GroundingService/Ground";
+    /// `SupervisorService.Evaluate`.
+    pub const SUPERVISOR_EVALUATE: &str = "/cybo.v1.SupervisorService/Evaluate";
+    /// `ExecutionService.Step`.
+    pub const EXECUTION_STEP: &str = "/cybo.v1.ExecutionService/Step";
+
+    /// Every path above.
+    pub const ALL: [&str; 5] = [BRIDGE_OBSERVE, BRIDGE_STEP, GROUNDING_GROUND, SUPERVISOR_EVALUATE, EXECUTION_STEP];
 }
 
 #[cfg(test)]
@@ -53,7 +63,7 @@ mod tests {
                 }
             }
         }
-        for path in [super::methods::BRIDGE_OBSERVE, super::methods::GROUNDING_GROUND] {
+        for path in super::methods::ALL {
             assert!(paths.iter().any(|p| p == path), "{path} is not a method of the protos");
         }
         assert!(!paths.iter().any(|p| p == "/cybo.v1.BridgeService/Nope"));

@@ -24,7 +24,7 @@
 //! `Observe` to the agent, the agent's `Ground` to grounding), ~2.2 MB each
 //! time; encoding it into the request body and decoding it again were about a
 //! tenth of an episode's CPU time. So a server may also answer some methods
-//! with the message *moved*: its [`LocalHandler`] names them, and
+//! with the message *moved*: its [`LocalMethods`] names them, and
 //! [`crate::TracedChannel::call_local`] sends the request in an extension of the
 //! HTTP request (body empty) through the same tower stack — request id,
 //! trace, metrics, timeout, concurrency limit — to the handler, which takes
@@ -61,8 +61,8 @@ pub type InProcService = BoxCloneSyncService<http::Request<Body>, http::Response
 struct Entry {
     service: InProcService,
     open: Arc<AtomicBool>,
-    /// The methods its [`LocalHandler`] answers with moved messages.
-    local_methods: &'static [&'static str],
+    /// The methods its [`LocalMethods`] answers with moved messages.
+    local_methods: Arc<[&'static str]>,
 }
 
 static SERVERS: LazyLock<Mutex<HashMap<SocketAddr, Entry>>> = LazyLock::new(|| Mutex::new(HashMap::new()));
@@ -120,18 +120,14 @@ impl Closer {
 
 /// Registers `service` as the server bound to `addr`.
 pub fn register(addr: SocketAddr, service: InProcService) -> Registration {
-    register_local(addr, service, &[])
+    register_local(addr, service, Vec::new())
 }
 
 /// Registers `service` as the server bound to `addr`, whose stack answers
-/// `local_methods` with moved messages (see [`LocalHandler`]).
-pub fn register_local(
-    addr: SocketAddr,
-    service: InProcService,
-    local_methods: &'static [&'static str],
-) -> Registration {
+/// `local_methods` with moved messages (see [`LocalMethods`]).
+pub fn register_local(addr: SocketAddr, service: InProcService, local_methods: Vec<&'static str>) -> Registration {
     let open = Arc::new(AtomicBool::new(true));
-    servers().insert(addr, Entry { service, open: open.clone(), local_methods });
+    servers().insert(addr, Entry { service, open: open.clone(), local_methods: local_methods.into() });
     REGISTERED.send_modify(|n| *n = n.wrapping_add(1));
     Registration { addr, open }
 }
@@ -181,7 +177,7 @@ pub fn connect(endpoint: &str) -> Option<InProcChannel> {
         addr,
         service: e.service.clone(),
         open: e.open.clone(),
-        local_methods: e.local_methods,
+        local_methods: e.local_methods.clone(),
     })
 }
 
@@ -191,7 +187,7 @@ pub struct InProcChannel {
     addr: SocketAddr,
     service: InProcService,
     open: Arc<AtomicBool>,
-    local_methods: &'static [&'static str],
+    local_methods: Arc<[&'static str]>,
 }
 
 impl std::fmt::Debug for InProcChannel {
@@ -240,7 +236,7 @@ pub fn local_response<Resp: 'static>(response: http::Response<Body>, method: &st
 }
 
 /// A message moved through the in-process transport instead of encoded:
-/// the request or response of a [`LocalHandler`] method.
+/// the request or response of a [`LocalMethods`] method.
 pub struct LocalMessage(Box<dyn Any + Send>);
 
 impl std::fmt::Debug for LocalMessage {
@@ -280,41 +276,68 @@ impl LocalSlot {
     }
 }
 
-/// The future of one [`LocalHandler`] call.
+/// The future of one [`LocalMethods`] call.
 pub type LocalFuture = Pin<Box<dyn Future<Output = Result<LocalMessage, tonic::Status>> + Send>>;
 
-/// A server's answers to the methods it takes with moved messages (see the
-/// module doc): each runs the same service method its generated server
-/// would, on the typed request.
-pub trait LocalHandler: Send + Sync + 'static {
-    /// The methods it answers (`/package.Service/Method`).
-    fn methods(&self) -> &'static [&'static str];
+type LocalCall = Arc<dyn Fn(LocalMessage) -> LocalFuture + Send + Sync>;
 
-    /// Answers `method` (one of [`Self::methods`]) for `request`.
-    fn call(&self, method: &str, request: LocalMessage) -> LocalFuture;
+/// The methods a server answers with moved messages (see the module doc):
+/// each runs the same service method its generated server would, on the
+/// typed request.
+#[derive(Clone, Default)]
+pub struct LocalMethods {
+    calls: Vec<(&'static str, LocalCall)>,
 }
 
-/// A unary [`LocalHandler`] answer: takes the `Req` out of `request`, runs
-/// `method` on it and moves its response back.
-pub fn unary<Req, Resp, F, Fut>(request: LocalMessage, method: F) -> LocalFuture
-where
-    Req: Send + 'static,
-    Resp: Send + 'static,
-    F: FnOnce(tonic::Request<Req>) -> Fut + Send + 'static,
-    Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>> + Send + 'static,
-{
-    Box::pin(async move {
-        let request = request.take::<Req>()?;
-        let response = method(tonic::Request::new(request)).await?;
-        Ok(LocalMessage::new(response.into_inner()))
-    })
+impl std::fmt::Debug for LocalMethods {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.calls.iter().map(|(m, _)| m)).finish()
+    }
+}
+
+impl LocalMethods {
+    /// No methods.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds unary `method` (`/package.Service/Method`), answered by
+    /// `handler` (the service's own method) on the moved request.
+    pub fn unary<Req, Resp, F, Fut>(mut self, method: &'static str, handler: F) -> Self
+    where
+        Req: Send + 'static,
+        Resp: Send + 'static,
+        F: Fn(tonic::Request<Req>) -> Fut + Send + Sync + 'static,
+        Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>> + Send + 'static,
+    {
+        let call: LocalCall = Arc::new(move |message: LocalMessage| -> LocalFuture {
+            match message.take::<Req>() {
+                Ok(request) => {
+                    let response = handler(tonic::Request::new(request));
+                    Box::pin(async move { Ok(LocalMessage::new(response.await?.into_inner())) })
+                }
+                Err(status) => Box::pin(std::future::ready(Err(status))),
+            }
+        });
+        self.calls.push((method, call));
+        self
+    }
+
+    /// The methods it answers.
+    pub fn methods(&self) -> Vec<&'static str> {
+        self.calls.iter().map(|(m, _)| *m).collect()
+    }
+
+    fn call(&self, method: &str, message: LocalMessage) -> Option<LocalFuture> {
+        self.calls.iter().find(|(m, _)| *m == method).map(|(_, call)| call(message))
+    }
 }
 
 /// The innermost service of an in-process stack: a request that carries a
-/// moved message goes to the [`LocalHandler`], every other to the routes.
+/// moved message goes to the [`LocalMethods`], every other to the routes.
 #[derive(Clone)]
 pub(crate) struct LocalOr<S> {
-    pub(crate) local: Option<Arc<dyn LocalHandler>>,
+    pub(crate) local: Arc<LocalMethods>,
     pub(crate) inner: S,
 }
 
@@ -338,14 +361,14 @@ where
             return Box::pin(async move { call.await.map_err(Into::into) });
         };
         let method = request.uri().path();
-        let answer = match (&self.local, slot.take()) {
-            (Some(local), Some(message)) if local.methods().contains(&method) => local.call(method, message),
-            (_, None) => {
-                let status = tonic::Status::internal("a moved request arrived without its message");
+        let answer = match slot.take().map(|message| self.local.call(method, message)) {
+            Some(Some(answer)) => answer,
+            Some(None) => {
+                let status = tonic::Status::unimplemented(format!("{method} takes no moved messages"));
                 return Box::pin(std::future::ready(Ok(status.into_http())));
             }
-            _ => {
-                let status = tonic::Status::unimplemented(format!("{method} takes no moved messages"));
+            None => {
+                let status = tonic::Status::internal("a moved request arrived without its message");
                 return Box::pin(std::future::ready(Ok(status.into_http())));
             }
         };

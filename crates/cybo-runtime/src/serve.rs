@@ -259,19 +259,18 @@ fn reflection_builder(service_names: &[&str]) -> tonic_reflection::server::Build
 /// is turned into a status response by the channel, as the tonic server
 /// does).
 pub fn in_process_service(routes: Routes, options: &ServeOptions) -> crate::inproc::InProcService {
-    in_process_service_with(routes, None, options)
+    in_process_service_with(routes, crate::inproc::LocalMethods::new(), options)
 }
 
-/// [`in_process_service`] with a [`crate::inproc::LocalHandler`] for the
-/// methods that take moved messages.
+/// [`in_process_service`] with the methods that take moved messages.
 pub fn in_process_service_with(
     routes: Routes,
-    local: Option<Arc<dyn crate::inproc::LocalHandler>>,
+    local: crate::inproc::LocalMethods,
     options: &ServeOptions,
 ) -> crate::inproc::InProcService {
     use tower::ServiceExt as _;
     let stack = layer(options)
-        .service(crate::inproc::LocalOr { local, inner: routes.prepare() })
+        .service(crate::inproc::LocalOr { local: Arc::new(local), inner: routes.prepare() })
         .map_request(|r: Request<tonic::body::Body>| r)
         .map_response(|r| r.map(tonic::body::Body::new));
     crate::inproc::InProcService::new(stack)
@@ -293,7 +292,7 @@ pub async fn serve<F>(
 where
     F: Future<Output = ()> + Send,
 {
-    serve_with_local(listener, routes, None, service_names, options, shutdown).await
+    serve_with_local(listener, routes, crate::inproc::LocalMethods::new(), service_names, options, shutdown).await
 }
 
 /// [`serve`], and in-process callers may call the methods `local` names
@@ -301,7 +300,7 @@ where
 pub async fn serve_with_local<F>(
     listener: TcpListener,
     routes: Routes,
-    local: Option<Arc<dyn crate::inproc::LocalHandler>>,
+    local: crate::inproc::LocalMethods,
     service_names: &[&str],
     options: &ServeOptions,
     shutdown: F,
@@ -322,7 +321,7 @@ where
         .add_service(reflection_builder(service_names).build_v1alpha()?);
 
     let registration = options.in_process.then(|| {
-        let methods = local.as_ref().map_or(&[][..], |l| l.methods());
+        let methods = local.methods();
         let stack = in_process_service_with(routes.clone(), local, options);
         crate::inproc::register_local(addr, stack, methods)
     });

@@ -64,11 +64,32 @@ pub struct Clients {
     pub supervisor: SupervisorServiceClient<TracedChannel>,
     pub execution: ExecutionServiceClient<TracedChannel>,
     pub bridge: BridgeServiceClient<TracedChannel>,
-    /// The channels of the two clients that carry the RGB-D frame, for the
-    /// calls that move it instead of encoding it when the server runs in
-    /// this process ([`cybo_runtime::inproc`]).
+    /// The channels of the clients, for the calls of every tick, which move
+    /// their messages instead of encoding them when the server runs in this
+    /// process ([`cybo_runtime::inproc`]).
     grounding_channel: TracedChannel,
+    supervisor_channel: TracedChannel,
+    execution_channel: TracedChannel,
     bridge_channel: TracedChannel,
+}
+
+/// Calls `method` on `channel` with the messages moved when its server
+/// takes that, else through the generated client (`encoded`).
+async fn moved_or_encoded<Req, Resp, Fut>(
+    channel: &mut TracedChannel,
+    method: &str,
+    request: Req,
+    encoded: impl FnOnce(Req) -> Fut,
+) -> Result<Resp, tonic::Status>
+where
+    Req: Send + 'static,
+    Resp: Send + 'static,
+    Fut: std::future::Future<Output = Result<tonic::Response<Resp>, tonic::Status>>,
+{
+    if channel.takes_local(method) {
+        return channel.call_local(method, request).await;
+    }
+    encoded(request).await.map(tonic::Response::into_inner)
 }
 
 /// A channel to `service` at `endpoint`: through the in-process transport
@@ -100,6 +121,8 @@ impl Clients {
     pub async fn connect(e: &Endpoints) -> Result<Self, EpisodeError> {
         let max = MAX_MESSAGE_BYTES;
         let grounding = channel("grounding", &e.grounding).await?;
+        let supervisor = channel("supervisor", &e.supervisor).await?;
+        let execution = channel("execution", &e.execution).await?;
         let bridge = channel("bridge", &e.bridge).await?;
         Ok(Clients {
             planner: PlannerServiceClient::new(channel("planner", &e.planner).await?)
@@ -108,34 +131,53 @@ impl Clients {
             grounding: GroundingServiceClient::new(grounding.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            supervisor: SupervisorServiceClient::new(channel("supervisor", &e.supervisor).await?)
+            supervisor: SupervisorServiceClient::new(supervisor.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            execution: ExecutionServiceClient::new(channel("execution", &e.execution).await?)
+            execution: ExecutionServiceClient::new(execution.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
             bridge: BridgeServiceClient::new(bridge.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
             grounding_channel: grounding,
+            supervisor_channel: supervisor,
+            execution_channel: execution,
             bridge_channel: bridge,
         })
     }
 
     /// `Bridge.Observe`, the frame moved when the bridge runs in this process.
     pub async fn observe(&mut self, request: pb::ObserveRequest) -> Result<pb::Observation, tonic::Status> {
-        if self.bridge_channel.takes_local(cybo_proto::methods::BRIDGE_OBSERVE) {
-            return self.bridge_channel.call_local(cybo_proto::methods::BRIDGE_OBSERVE, request).await;
-        }
-        self.bridge.observe(request).await.map(tonic::Response::into_inner)
+        let method = cybo_proto::methods::BRIDGE_OBSERVE;
+        moved_or_encoded(&mut self.bridge_channel, method, request, |r| self.bridge.observe(r)).await
+    }
+
+    /// `Bridge.Step`, moved when the bridge runs in this process.
+    pub async fn step_body(&mut self, request: pb::StepBodyRequest) -> Result<pb::StepBodyResponse, tonic::Status> {
+        let method = cybo_proto::methods::BRIDGE_STEP;
+        moved_or_encoded(&mut self.bridge_channel, method, request, |r| self.bridge.step(r)).await
     }
 
     /// `Grounding.Ground`, the frame moved when grounding runs in this process.
     pub async fn ground(&mut self, request: pb::GroundRequest) -> Result<pb::GroundResponse, tonic::Status> {
-        if self.grounding_channel.takes_local(cybo_proto::methods::GROUNDING_GROUND) {
-            return self.grounding_channel.call_local(cybo_proto::methods::GROUNDING_GROUND, request).await;
-        }
-        self.grounding.ground(request).await.map(tonic::Response::into_inner)
+        let method = cybo_proto::methods::GROUNDING_GROUND;
+        moved_or_encoded(&mut self.grounding_channel, method, request, |r| self.grounding.ground(r)).await
+    }
+
+    /// `Supervisor.Evaluate`, moved when the supervisor runs in this process.
+    pub async fn evaluate(&mut self, request: pb::EvaluateRequest) -> Result<pb::EvaluateResponse, tonic::Status> {
+        let method = cybo_proto::methods::SUPERVISOR_EVALUATE;
+        moved_or_encoded(&mut self.supervisor_channel, method, request, |r| self.supervisor.evaluate(r)).await
+    }
+
+    /// `Execution.Step`, moved when execution runs in this process.
+    pub async fn execute(
+        &mut self,
+        request: pb::StepExecutionRequest,
+    ) -> Result<pb::StepExecutionResponse, tonic::Status> {
+        let method = cybo_proto::methods::EXECUTION_STEP;
+        moved_or_encoded(&mut self.execution_channel, method, request, |r| self.execution.step(r)).await
     }
 }
 
@@ -494,11 +536,9 @@ impl Episode<'_> {
         self.command_digest = Some(chain_command_digest(self.command_digest, &command));
         let resp = self
             .clients
-            .bridge
-            .step(pb::StepBodyRequest { command: Some(command), dt: self.opts.tick_sec })
+            .step_body(pb::StepBodyRequest { command: Some(command), dt: self.opts.tick_sec })
             .await
-            .map_err(upstream("bridge", "Step"))?
-            .into_inner();
+            .map_err(upstream("bridge", "Step"))?;
         self.report.ticks += 1;
         cybo_runtime::metrics::agent_tick();
         self.now_sec = stamp_sec(resp.stamp.as_ref()).max(self.now_sec);
@@ -777,7 +817,6 @@ impl Episode<'_> {
             } else {
                 let resp = self
                     .clients
-                    .supervisor
                     .evaluate(pb::EvaluateRequest {
                         session_id: self.task_id.clone(),
                         subtask: Some(wire.clone()),
@@ -785,8 +824,7 @@ impl Episode<'_> {
                         robot: obs.robot.clone(),
                     })
                     .await
-                    .map_err(upstream("supervisor", "Evaluate"))?
-                    .into_inner();
+                    .map_err(upstream("supervisor", "Evaluate"))?;
                 let v = resp.verdict.ok_or(EpisodeError::Missing {
                     service: "supervisor",
                     rpc: "Evaluate",
@@ -892,8 +930,7 @@ impl Episode<'_> {
             };
             let step = self
                 .clients
-                .execution
-                .step(pb::StepExecutionRequest {
+                .execute(pb::StepExecutionRequest {
                     session_id: self.task_id.clone(),
                     tick: obs.stamp,
                     robot: obs.robot.clone(),
@@ -902,8 +939,7 @@ impl Episode<'_> {
                     verdict: verdict.clone(),
                 })
                 .await
-                .map_err(upstream("execution", "Step"))?
-                .into_inner();
+                .map_err(upstream("execution", "Step"))?;
             primitive_done |= step.primitive_complete;
             stuck = step.stuck.then(|| step.detail.clone());
             if step.phase != last_phase {

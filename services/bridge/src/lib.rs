@@ -29,7 +29,7 @@ use cybo_proto::v1::{
     ResetBodyRequest, ResetBodyResponse, StepBodyRequest, StepBodyResponse,
 };
 use cybo_runtime::config::BridgeBackend;
-use cybo_runtime::inproc::{self, LocalFuture, LocalHandler, LocalMessage};
+use cybo_runtime::inproc::LocalMethods;
 use cybo_runtime::{Config, NotYet, ServeError, ServeOptions, ServiceError};
 use std::future::Future;
 use tokio::net::TcpListener;
@@ -299,34 +299,27 @@ where
         tokio::spawn(bridge.sim().clone().realtime_loop(stop.clone()));
     }
     let routes = Routes::new(service_for(bridge.clone()));
-    let local: std::sync::Arc<dyn LocalHandler> = std::sync::Arc::new(MovedFrames(bridge.clone()));
+    let local = moved_methods(&bridge);
     let shutdown = async move {
         shutdown.await;
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         bridge.safe_stop().await;
     };
-    cybo_runtime::serve_with_local(listener, routes, Some(local), SERVICE_NAMES, &options, shutdown).await
+    cybo_runtime::serve_with_local(listener, routes, local, SERVICE_NAMES, &options, shutdown).await
 }
 
-/// In-process callers get `Observe`'s RGB-D frame moved, not encoded
-/// ([`cybo_runtime::inproc`]); the answer is [`Bridge`]'s own `observe`.
-struct MovedFrames(Bridge);
-
-impl LocalHandler for MovedFrames {
-    fn methods(&self) -> &'static [&'static str] {
-        &[cybo_proto::methods::BRIDGE_OBSERVE]
-    }
-
-    fn call(&self, method: &str, request: LocalMessage) -> LocalFuture {
-        let bridge = self.0.clone();
-        match method {
-            cybo_proto::methods::BRIDGE_OBSERVE => {
-                inproc::unary(request, move |r: Request<ObserveRequest>| async move { bridge.observe(r).await })
-            }
-            other => {
-                let status = Status::unimplemented(format!("{other} takes no moved messages"));
-                Box::pin(std::future::ready(Err(status)))
-            }
-        }
-    }
+/// In-process callers get `Observe`'s RGB-D frame, and `Step`'s command
+/// and events, moved, not encoded ([`cybo_runtime::inproc`]); the answers
+/// are [`Bridge`]'s own methods.
+fn moved_methods(bridge: &Bridge) -> LocalMethods {
+    let (observe, step) = (bridge.clone(), bridge.clone());
+    LocalMethods::new()
+        .unary(cybo_proto::methods::BRIDGE_OBSERVE, move |r: Request<ObserveRequest>| {
+            let b = observe.clone();
+            async move { b.observe(r).await }
+        })
+        .unary(cybo_proto::methods::BRIDGE_STEP, move |r: Request<StepBodyRequest>| {
+            let b = step.clone();
+            async move { b.step(r).await }
+        })
 }

@@ -675,7 +675,22 @@ where
     F: Future<Output = ()> + Send,
 {
     let options = ServeOptions::from(&config.server);
-    cybo_runtime::serve(listener, routes(&config), SERVICE_NAMES, &options, shutdown).await
+    let execution = Execution::new(&config);
+    let routes = Routes::new(
+        ExecutionServiceServer::new(execution.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    );
+    // in-process callers get `Step`'s messages moved, not encoded
+    // (`cybo_runtime::inproc`); the answer is execution's own
+    let local = cybo_runtime::inproc::LocalMethods::new().unary(
+        cybo_proto::methods::EXECUTION_STEP,
+        move |r: tonic::Request<cybo_proto::v1::StepExecutionRequest>| {
+            let e = execution.clone();
+            async move { e.step(r).await }
+        },
+    );
+    cybo_runtime::serve_with_local(listener, routes, local, SERVICE_NAMES, &options, shutdown).await
 }
 
 #[cfg(test)]

@@ -29,7 +29,7 @@ use cybo_proto::v1::segmenter_service_server::{SegmenterService, SegmenterServic
 use cybo_proto::v1::{
     GroundRequest, GroundResponse, ResetGroundingRequest, ResetGroundingResponse, SegmentRequest, SegmentResponse,
 };
-use cybo_runtime::inproc::{self, LocalFuture, LocalHandler, LocalMessage};
+use cybo_runtime::inproc::LocalMethods;
 use cybo_runtime::{Config, ServeError, ServeOptions, ServiceError};
 use tokio::net::TcpListener;
 use tonic::service::Routes;
@@ -265,36 +265,17 @@ where
     let routes =
         Routes::new(GroundingServiceServer::new(grounding.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES))
             .add_service(segmenter_service(&config));
-    cybo_runtime::serve_with_local(listener, routes, Some(moved_frames(grounding)), SERVICE_NAMES, &options, shutdown)
-        .await
+    cybo_runtime::serve_with_local(listener, routes, moved_methods(grounding), SERVICE_NAMES, &options, shutdown).await
 }
 
 /// In-process callers get `Ground`'s request (the RGB-D frame) moved, not
 /// encoded ([`cybo_runtime::inproc`]); the answer is [`Grounding`]'s own
 /// `ground`, validation included.
-fn moved_frames(grounding: Grounding) -> Arc<dyn LocalHandler> {
-    Arc::new(MovedFrames(grounding))
-}
-
-struct MovedFrames(Grounding);
-
-impl LocalHandler for MovedFrames {
-    fn methods(&self) -> &'static [&'static str] {
-        &[cybo_proto::methods::GROUNDING_GROUND]
-    }
-
-    fn call(&self, method: &str, request: LocalMessage) -> LocalFuture {
-        let grounding = self.0.clone();
-        match method {
-            cybo_proto::methods::GROUNDING_GROUND => {
-                inproc::unary(request, move |r: Request<GroundRequest>| async move { grounding.ground(r).await })
-            }
-            other => {
-                let status = Status::unimplemented(format!("{other} takes no moved messages"));
-                Box::pin(std::future::ready(Err(status)))
-            }
-        }
-    }
+fn moved_methods(grounding: Grounding) -> LocalMethods {
+    LocalMethods::new().unary(cybo_proto::methods::GROUNDING_GROUND, move |r: Request<GroundRequest>| {
+        let g = grounding.clone();
+        async move { g.ground(r).await }
+    })
 }
 
 /// Why [`run_with`] stopped.
@@ -324,7 +305,7 @@ where
     let threshold = settings.segmenter.score_threshold;
     let core = Arc::new(Grounder::new(settings, segmenter.clone()));
     let routes = routes_for(core.clone(), segmenter, threshold);
-    let local = moved_frames(Grounding::from_core(core));
-    cybo_runtime::serve_with_local(listener, routes, Some(local), SERVICE_NAMES, &options, shutdown).await?;
+    let local = moved_methods(Grounding::from_core(core));
+    cybo_runtime::serve_with_local(listener, routes, local, SERVICE_NAMES, &options, shutdown).await?;
     Ok(())
 }

@@ -284,6 +284,16 @@ where
     F: Future<Output = ()> + Send,
 {
     let options = ServeOptions::from(&config.server);
-    let routes = Routes::new(SupervisorServiceServer::new(Supervisor::with_settings(settings)));
-    cybo_runtime::serve(listener, routes, SERVICE_NAMES, &options, shutdown).await
+    let supervisor = Supervisor::with_settings(settings);
+    let routes = Routes::new(SupervisorServiceServer::new(supervisor.clone()));
+    // in-process callers get `Evaluate`'s messages moved, not encoded
+    // (`cybo_runtime::inproc`); the answer is the supervisor's own
+    let local = cybo_runtime::inproc::LocalMethods::new().unary(
+        cybo_proto::methods::SUPERVISOR_EVALUATE,
+        move |r: tonic::Request<cybo_proto::v1::EvaluateRequest>| {
+            let s = supervisor.clone();
+            async move { s.evaluate(r).await }
+        },
+    );
+    cybo_runtime::serve_with_local(listener, routes, local, SERVICE_NAMES, &options, shutdown).await
 }

@@ -1,12 +1,14 @@
 //! Moved messages (`cybo_runtime::inproc`): an in-process caller of the
-//! bridge's `Observe` and grounding's `Ground` gets the same answers as a
-//! TCP caller, with the message moved instead of encoded, through the same
-//! stack (its validation, its errors, its refusal after shutdown).
+//! closed loop's per-tick methods (the bridge's `Observe` and `Step`,
+//! grounding's `Ground`, the supervisor's `Evaluate`, execution's `Step`)
+//! gets the same answers as a TCP caller, with the messages moved instead of
+//! encoded, through the same stack (its validation, its errors, its refusal
+//! after shutdown).
 
 use crate::grounding_logic::{frame, request};
 use crate::support::*;
 use cybo_cli::services::ServiceKind;
-use cybo_proto::methods::{BRIDGE_OBSERVE, GROUNDING_GROUND};
+use cybo_proto::methods::{BRIDGE_OBSERVE, BRIDGE_STEP, EXECUTION_STEP, GROUNDING_GROUND, SUPERVISOR_EVALUATE};
 use cybo_proto::v1 as pb;
 use cybo_proto::v1::bridge_service_client::BridgeServiceClient;
 use cybo_proto::v1::grounding_service_client::GroundingServiceClient;
@@ -31,8 +33,8 @@ async fn a_moved_observation_is_the_encoded_one() -> anyhow::Result<()> {
     let (a, b) = (start(ServiceKind::Bridge).await?, start(ServiceKind::Bridge).await?);
     let mut tcp = BridgeServiceClient::new(a.channel.clone()).max_decoding_message_size(64 << 20);
     let mut moved = in_process(&b).await?;
-    assert!(moved.takes_local(BRIDGE_OBSERVE));
-    assert!(!moved.takes_local("/cybo.v1.BridgeService/Step"));
+    assert!(moved.takes_local(BRIDGE_OBSERVE) && moved.takes_local(BRIDGE_STEP));
+    assert!(!moved.takes_local("/cybo.v1.BridgeService/GroundTruth"));
 
     // the handler's own errors come back as they do over TCP
     let over_tcp = tcp.observe(pb::ObserveRequest::default()).await.expect_err("no scene yet");
@@ -45,20 +47,35 @@ async fn a_moved_observation_is_the_encoded_one() -> anyhow::Result<()> {
     let reset = pb::ResetBodyRequest { scene: "tidy-desk".to_owned(), seed: 3 };
     tcp.reset(reset.clone()).await?;
     BridgeServiceClient::new(moved.clone()).reset(reset).await?;
+    let walk = pb::StepBodyRequest {
+        command: Some(pb::BodyCommand {
+            base: Some(pb::BaseCommand { velocity: Some(pb::Twist2 { vx: 0.2, vy: 0.0, wz: 0.1 }), gait_id: 0 }),
+            ..Default::default()
+        }),
+        dt: 0.1,
+    };
     for _ in 0..2 {
         let encoded = tcp.observe(pb::ObserveRequest::default()).await?.into_inner();
         let local: pb::Observation = moved.call_local(BRIDGE_OBSERVE, pb::ObserveRequest::default()).await?;
         let frame = local.frame.as_ref().ok_or_else(|| anyhow::anyhow!("a frame"))?;
         assert!(frame.depth.as_ref().is_some_and(|d| d.data.len() == 2 * 640 * 480));
         assert_eq!(local, encoded);
+        let encoded = tcp.step(walk.clone()).await?.into_inner();
+        let local: pb::StepBodyResponse = moved.call_local(BRIDGE_STEP, walk.clone()).await?;
+        assert_eq!(local, encoded);
     }
+    // a bad command: the same INVALID_ARGUMENT naming the field
+    let bad = pb::StepBodyRequest { dt: -1.0, ..walk };
+    let over_tcp = tcp.step(bad.clone()).await.expect_err("dt < 0");
+    let local = moved.call_local::<_, pb::StepBodyResponse>(BRIDGE_STEP, bad).await.expect_err("dt < 0");
+    assert_eq!((local.code(), local.message()), (over_tcp.code(), over_tcp.message()));
 
-    // a method the handler does not name is refused, not guessed at
-    let step = moved
-        .call_local::<_, pb::StepBodyResponse>("/cybo.v1.BridgeService/Step", pb::StepBodyRequest::default())
+    // a method the server does not take moved is refused, not guessed at
+    let truth = moved
+        .call_local::<_, pb::GroundTruthResponse>("/cybo.v1.BridgeService/GroundTruth", pb::GroundTruthRequest {})
         .await
-        .expect_err("Step is not moved");
-    assert_eq!(step.code(), tonic::Code::Unimplemented, "{step:?}");
+        .expect_err("GroundTruth is not moved");
+    assert_eq!(truth.code(), tonic::Code::Unimplemented, "{truth:?}");
 
     b.trigger();
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -99,4 +116,35 @@ async fn a_moved_ground_request_is_answered_and_checked_as_an_encoded_one() -> a
     assert_eq!(local.message(), over_tcp.message());
     b.stop().await?;
     a.stop().await
+}
+
+#[tokio::test]
+async fn the_supervisor_and_execution_take_their_tick_moved() -> anyhow::Result<()> {
+    let supervisor = start(ServiceKind::Supervisor).await?;
+    let execution = start(ServiceKind::Execution).await?;
+    let mut s = in_process(&supervisor).await?;
+    let mut e = in_process(&execution).await?;
+    assert!(s.takes_local(SUPERVISOR_EVALUATE) && e.takes_local(EXECUTION_STEP));
+    // bad input answers as over TCP: INVALID_ARGUMENT naming the field
+    let over_tcp = cybo_proto::v1::supervisor_service_client::SupervisorServiceClient::new(supervisor.channel.clone())
+        .evaluate(pb::EvaluateRequest::default())
+        .await
+        .expect_err("no subtask");
+    let local = s
+        .call_local::<_, pb::EvaluateResponse>(SUPERVISOR_EVALUATE, pb::EvaluateRequest::default())
+        .await
+        .expect_err("no subtask");
+    assert_eq!((local.code(), local.message()), (over_tcp.code(), over_tcp.message()));
+    assert_eq!(local.code(), tonic::Code::InvalidArgument);
+    let over_tcp = cybo_proto::v1::execution_service_client::ExecutionServiceClient::new(execution.channel.clone())
+        .step(pb::StepExecutionRequest::default())
+        .await
+        .expect_err("no session");
+    let local = e
+        .call_local::<_, pb::StepExecutionResponse>(EXECUTION_STEP, pb::StepExecutionRequest::default())
+        .await
+        .expect_err("no session");
+    assert_eq!((local.code(), local.message()), (over_tcp.code(), over_tcp.message()));
+    execution.stop().await?;
+    supervisor.stop().await
 }
