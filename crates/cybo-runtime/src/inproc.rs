@@ -23,9 +23,10 @@
 //! **Moved messages.** The RGB-D frame crosses twice per tick (the bridge's
 //! `Observe` to the agent, the agent's `Ground` to grounding), ~2.2 MB each
 //! time; encoding it into the request body and decoding it again (with the
-//! copies and the cache they cost) took an episode's CPU time up by about a
-//! sixth: the 320-episode suite took 350 s with the frames moved against
-//! 402–427 s encoded, every episode the same. So a server may also answer
+//! copies and the cache they cost) was a large share of an episode's CPU
+//! time: on 32 episodes run alternately in one hour, 67–78 s of episode wall
+//! with the frames moved against 98–101 s encoded, every episode the same.
+//! So a server may also answer
 //! some methods with the message *moved* — the bridge its `Observe` and
 //! `Step`, grounding its `Ground`, the supervisor its `Evaluate`, execution
 //! its `Step`: every call of the closed loop's tick: its [`LocalMethods`]

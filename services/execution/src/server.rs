@@ -658,7 +658,12 @@ fn arms_to_trajectory(out: &TickOutput, now: f64) -> Option<pb::JointTrajectory>
 
 /// The execution tonic service.
 pub fn service(config: &Config) -> ExecutionServiceServer<Execution> {
-    ExecutionServiceServer::new(Execution::new(config))
+    service_for(Execution::new(config))
+}
+
+/// The tonic service around `execution`.
+pub fn service_for(execution: Execution) -> ExecutionServiceServer<Execution> {
+    ExecutionServiceServer::new(execution)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
@@ -676,11 +681,7 @@ where
 {
     let options = ServeOptions::from(&config.server);
     let execution = Execution::new(&config);
-    let routes = Routes::new(
-        ExecutionServiceServer::new(execution.clone())
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES),
-    );
+    let routes = Routes::new(service_for(execution.clone()));
     // in-process callers get `Step`'s messages moved, not encoded
     // (`cybo_runtime::inproc`); the answer is execution's own
     let local = cybo_runtime::inproc::LocalMethods::new().unary(

@@ -219,7 +219,12 @@ impl SegmenterService for Segmentation {
 
 /// The grounding tonic service (default settings).
 pub fn service(config: &Config) -> GroundingServiceServer<Grounding> {
-    GroundingServiceServer::new(Grounding::new(config)).max_decoding_message_size(MAX_MESSAGE_BYTES)
+    service_for(Grounding::new(config))
+}
+
+/// The grounding tonic service around `grounding`.
+pub fn service_for(grounding: Grounding) -> GroundingServiceServer<Grounding> {
+    GroundingServiceServer::new(grounding).max_decoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// The segmenter tonic service (default settings).
@@ -239,19 +244,26 @@ pub fn routes(config: &Config) -> Routes {
 
 /// Everything this server routes with `settings`.
 pub fn routes_with(settings: GroundingSettings) -> Result<Routes, GroundingError> {
+    let (core, segmenter, threshold) = parts_with(settings)?;
+    Ok(routes_for(core, segmenter, threshold))
+}
+
+/// The grounder, its segmenter backend and the score threshold.
+type Parts = (Arc<Grounder>, Arc<dyn Segmenter>, f64);
+
+/// The [`Parts`] `settings` make.
+fn parts_with(settings: GroundingSettings) -> Result<Parts, GroundingError> {
     let segmenter = segmenter_from_settings(&settings)?;
     let threshold = settings.segmenter.score_threshold;
-    let core = Arc::new(Grounder::new(settings, segmenter.clone()));
-    Ok(routes_for(core, segmenter, threshold))
+    Ok((Arc::new(Grounder::new(settings, segmenter.clone())), segmenter, threshold))
 }
 
 /// Routes around an existing grounder and segmenter backend.
 pub fn routes_for(core: Arc<Grounder>, segmenter: Arc<dyn Segmenter>, score_threshold: f64) -> Routes {
-    Routes::new(GroundingServiceServer::new(Grounding::from_core(core)).max_decoding_message_size(MAX_MESSAGE_BYTES))
-        .add_service(
-            SegmenterServiceServer::new(Segmentation::from_backend(segmenter, score_threshold))
-                .max_decoding_message_size(MAX_MESSAGE_BYTES),
-        )
+    Routes::new(service_for(Grounding::from_core(core))).add_service(
+        SegmenterServiceServer::new(Segmentation::from_backend(segmenter, score_threshold))
+            .max_decoding_message_size(MAX_MESSAGE_BYTES),
+    )
 }
 
 /// Serves grounding and the segmenter port on `listener` until `shutdown`
@@ -262,9 +274,7 @@ where
 {
     let options = ServeOptions::from(&config.server);
     let grounding = Grounding::new(&config);
-    let routes =
-        Routes::new(GroundingServiceServer::new(grounding.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES))
-            .add_service(segmenter_service(&config));
+    let routes = Routes::new(service_for(grounding.clone())).add_service(segmenter_service(&config));
     cybo_runtime::serve_with_local(listener, routes, moved_methods(grounding), SERVICE_NAMES, &options, shutdown).await
 }
 
@@ -301,9 +311,7 @@ where
     F: Future<Output = ()> + Send,
 {
     let options = ServeOptions::from(&config.server);
-    let segmenter = segmenter_from_settings(&settings)?;
-    let threshold = settings.segmenter.score_threshold;
-    let core = Arc::new(Grounder::new(settings, segmenter.clone()));
+    let (core, segmenter, threshold) = parts_with(settings)?;
     let routes = routes_for(core.clone(), segmenter, threshold);
     let local = moved_methods(Grounding::from_core(core));
     cybo_runtime::serve_with_local(listener, routes, local, SERVICE_NAMES, &options, shutdown).await?;
