@@ -69,8 +69,9 @@ async fn deliver_basket_succeeds() -> anyhow::Result<()> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn place_coffee_succeeds() -> anyhow::Result<()> {
-    // (seed 2 fails since the renderer's noise draws changed: the coffee
-    // ends on the floor, out of reach; `cybo bench` counts it, 19/20)
+    // (seed 2 ended with the coffee on the floor, out of reach, between the
+    // renderer's noise change and the lift's rim; `cybo bench` counts such
+    // seeds)
     reaches_ground_truth_success("place-coffee", "Put the coffee on the coffee table", 1).await
 }
 

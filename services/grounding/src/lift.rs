@@ -15,7 +15,11 @@
 //!    mean distance to its `sor_k` nearest of the 8 lattice neighbours (the
 //!    nearest ones: a foreshortened face has one short lattice direction); a
 //!    point is an outlier when that exceeds max(μ + `sor_std_ratio`·σ,
-//!    `sor_min_ratio`·μ), or it has no neighbour;
+//!    `sor_min_ratio`·μ), or it has no neighbour; on a stride lattice, the
+//!    rim: the outline's pixels between the lattice's, each kept when near
+//!    the lattice points at its cell's corners ([`rim_points`]), for steps 7
+//!    and 8 only (a lattice alone misses up to stride − 1 pixels at the
+//!    outline, where the extents are read);
 //! 6. centroid and covariance weighted by 1/σ_z² (σ_z = k·z²), in the camera
 //!    frame, then rotated to the world once;
 //! 7. axes: gravity-aligned (world z, yaw from the smallest rectangle
@@ -41,7 +45,7 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, SymmetricEigen, UnitQuaternion, Ve
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{RayTable, U16Image};
-use crate::mask::Mask;
+use crate::mask::{Mask, first_nonzero};
 
 /// Parameters of the lift (defaults in [`LiftParams::default`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,7 +80,11 @@ pub struct LiftParams {
     pub min_points: usize,
     /// Point support at which q's support factor reaches 1.
     pub support_points_full: usize,
-    /// Pixels are taken on a stride lattice above this many mask pixels.
+    /// Pixels are taken on a stride lattice above this many mask pixels (the
+    /// outline still at full resolution, see [`rim_points`]). 2048: the
+    /// lift's work grows with the points, and it was most of what grounding
+    /// costs an agent tick; with 8192 the lifts of one seed of each paper
+    /// task averaged 4600 points.
     pub max_points: usize,
     /// Stereo subpixel accuracy (D435: 0.08) of σ_z = z²·subpixel/(f·baseline).
     pub stereo_subpixel: f64,
@@ -124,7 +132,7 @@ impl Default for LiftParams {
             flat_ratio: 0.05,
             min_points: 30,
             support_points_full: 400,
-            max_points: 8192,
+            max_points: 2048,
             stereo_subpixel: 0.08,
             stereo_baseline_m: 0.050,
             sigma_floor_m: 0.005,
@@ -222,8 +230,13 @@ pub struct LiftScratch {
     /// Per point, its cell in `grid`.
     cell: Vec<u32>,
     md: Vec<f32>,
-    /// The inlier points (`md ≤ thr`), in cloud order.
+    /// The inlier points (`md ≤ thr`), in cloud order, then the rim's.
     inl: Vec<[f32; 3]>,
+    /// On a stride lattice: the outline's pixels between the lattice's
+    /// ([`rim_points`]).
+    rim: Vec<[f32; 3]>,
+    /// [`rim_points`]' outline flags of one row.
+    edge: Vec<u8>,
     /// [`occluded_boundary`]'s lattice of mask cells, framed like `grid`.
     inside: Vec<u8>,
     /// The eroded mask, and its horizontal pass.
@@ -394,12 +407,18 @@ fn lift_eroded(
         }
         s.md.push(m);
     }
-    for &cell in &s.cell {
-        s.grid[cell as usize] = [0.0; 3];
-    }
     let mean = sum / cnt.max(1) as f64;
     let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
     let thr = (mean + p.sor_std_ratio * std).max(p.sor_min_ratio * mean) as f32;
+    s.rim.clear();
+    if stride > 1 {
+        let lattice = Lattice { u0: u0 as usize, v0: v0 as usize, bw: bw as usize, bh: bh as usize, stride, gp };
+        let rim = (&mut s.rim, &mut s.edge);
+        rim_points(depth, rays, bits, &lattice, (zmin, zmax, med, gate), k, thr, &s.grid, rim);
+    }
+    for &cell in &s.cell {
+        s.grid[cell as usize] = [0.0; 3];
+    }
 
     // 6. weighted mean and covariance in the camera frame (inliers only)
     let (mut w_sum, mut m1, mut m2) = (0f64, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
@@ -433,6 +452,8 @@ fn lift_eroded(
     // 7. axes
     s.inl.clear();
     s.inl.extend(s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q));
+    s.inl.extend_from_slice(&s.rim);
+    let bounded = s.inl.len();
     let axes = if p.gravity_aligned {
         let band = TOP_BAND_MIN_M.max(sigma_med);
         gravity_axes(&cov_w, top_layer_yaw(&s.inl, &rm, band, &mut s.tmp, &mut s.footprint), p.isotropy_ratio)
@@ -450,11 +471,11 @@ fn lift_eroded(
         erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
         gravity_aligned: p.gravity_aligned,
     };
-    let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, inliers);
+    let (lo, hi) = bounds.along(&axes, &rm, &t, &mean_w, s, bounded);
     let obb_center = mean_w + axes * ((lo + hi) * 0.5);
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
     let obb = Obb::new(obb_center, (hi - lo) * 0.5, rotation);
-    let (wlo, whi) = bounds.along(&Matrix3::identity(), &rm, &t, &mean_w, s, inliers);
+    let (wlo, whi) = bounds.along(&Matrix3::identity(), &rm, &t, &mean_w, s, bounded);
     let aabb = Aabb::new(mean_w + wlo, mean_w + whi);
     let centroid = aabb.center();
 
@@ -500,6 +521,120 @@ fn lift_eroded(
         truncated,
         occluded_fraction,
     })
+}
+
+/// Where a mask's pixels are taken on a stride lattice: the mask's box
+/// (`u0`, `v0`, `bw` × `bh` pixels), the stride, and the row pitch `gp` of
+/// the framed point grid (cell of lattice point (gx, gy): (gy + 1)·gp + gx + 1).
+struct Lattice {
+    u0: usize,
+    v0: usize,
+    bw: usize,
+    bh: usize,
+    stride: usize,
+    gp: usize,
+}
+
+/// The rim of a mask taken on a stride lattice: its outline pixels (in the
+/// mask, with a 4-neighbour outside it) that are not lattice pixels, as
+/// points, row-major. A lattice of stride s misses up to s − 1 pixels at the
+/// outline, which on a foreshortened face are several millimetres (a box's
+/// far corner came 9 mm short at stride 2), and the extents are read off the
+/// outline. A rim pixel is kept when its depth passes the same range and
+/// median gate as the lattice's and the mean distance to its `k` nearest of
+/// the (up to 4) lattice points at the corners of its lattice cell, each
+/// scaled to one lattice step ([`rim_scale`]), is within the outlier
+/// threshold `thr`: a flying pixel on the edge is far from them.
+/// The rim serves the extents and the top layer's footprint only, not the
+/// centroid's weighted mean, the covariance or the point counts.
+#[allow(clippy::too_many_arguments)]
+fn rim_points(
+    depth: &U16Image,
+    rays: &RayTable,
+    bits: &[u8],
+    l: &Lattice,
+    (zmin, zmax, med, gate): (f32, f32, f32, f32),
+    k: usize,
+    thr: f32,
+    grid: &[[f32; 3]],
+    (rim, edge): (&mut Vec<[f32; 3]>, &mut Vec<u8>),
+) {
+    let (bw, bh, st) = (l.bw, l.bh, l.stride);
+    let width = depth.width as usize;
+    edge.clear();
+    edge.resize(bw, 0);
+    for lv in 0..bh {
+        let row = &bits[lv * bw..][..bw];
+        // in the mask, with a 4-neighbour outside it (or outside the box):
+        // first the vertical neighbours, then the horizontal ones
+        let up = if lv > 0 { &bits[(lv - 1) * bw..][..bw] } else { &bits[..0] };
+        let down = if lv + 1 < bh { &bits[(lv + 1) * bw..][..bw] } else { &bits[..0] };
+        if up.is_empty() || down.is_empty() {
+            edge.copy_from_slice(row);
+        } else {
+            for (((e, &c), &a), &b) in edge.iter_mut().zip(row).zip(up).zip(down) {
+                *e = u8::from(c != 0) & (u8::from(a == 0) | u8::from(b == 0));
+            }
+        }
+        if bw > 2 {
+            let (left, mid, right) = (&row[..bw - 2], &row[1..bw - 1], &row[2..]);
+            for (((e, &c), &l), &r) in edge[1..bw - 1].iter_mut().zip(mid).zip(left).zip(right) {
+                *e |= u8::from(c != 0) & (u8::from(l == 0) | u8::from(r == 0));
+            }
+        }
+        edge[0] = u8::from(row[0] != 0);
+        edge[bw - 1] = u8::from(row[bw - 1] != 0);
+        let lattice_row = lv % st == 0;
+        let v = l.v0 + lv;
+        let mut next = 0;
+        while let Some(i) = first_nonzero(&edge[next..]) {
+            let lu = next + i;
+            next = lu + 1;
+            if lattice_row && lu % st == 0 {
+                continue;
+            }
+            let u = l.u0 + lu;
+            let d = depth.data[v * width + u];
+            if d == 0 {
+                continue;
+            }
+            let z = f32::from(d) * 0.001;
+            if z < zmin || z > zmax || (z - med).abs() > gate {
+                continue;
+            }
+            let q = [rays.rx[u] * z, rays.ry[v] * z, z];
+            let (gx, gy) = (lu / st, lv / st);
+            let mut d2s = [f32::INFINITY; 8];
+            let mut found = 0usize;
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                let c = grid[(gy + dy + 1) * l.gp + gx + dx + 1];
+                if c[2] == 0.0 {
+                    continue;
+                }
+                let d2 = (q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2);
+                d2s[found] = d2 * rim_scale(st, (gx + dx) * st, lu, (gy + dy) * st, lv);
+                found += 1;
+            }
+            let used = found.min(k);
+            if used == 0 {
+                continue;
+            }
+            let best = smallest_k(&d2s[..found], k);
+            let m = best[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32;
+            if m <= thr {
+                rim.push(q);
+            }
+        }
+    }
+}
+
+/// The factor a rim pixel's squared distance to a lattice point `(cu, cv)`
+/// pixels away from it `(u, v)` is scaled by to compare with neighbour
+/// distances on the lattice: (stride / pixel distance)², so a point of the
+/// same surface scores like a lattice neighbour, wherever it lies in its cell.
+fn rim_scale(stride: usize, cu: usize, u: usize, cv: usize, v: usize) -> f32 {
+    let (du, dv) = (cu.abs_diff(u), cv.abs_diff(v));
+    (stride * stride) as f32 / (du * du + dv * dv) as f32
 }
 
 /// The fraction of `m`'s boundary cells (on its `stride` lattice, with a
@@ -1293,6 +1428,63 @@ mod tests {
             let std = (sum2 / cnt.max(1) as f64 - mean * mean).max(0.0).sqrt();
             let thr = (mean + p.sor_std_ratio * std).max(p.sor_min_ratio * mean) as f32;
 
+            // 5b. on a lattice: the outline's other pixels, each near the
+            // lattice points at its cell's corners
+            let mut rim: Vec<[f32; 3]> = Vec::new();
+            if stride > 1 {
+                let (bw, bh) = (bw as usize, bh as usize);
+                let at = |lu: i64, lv: i64| {
+                    lu >= 0 && lv >= 0 && (lu as usize) < bw && (lv as usize) < bh && {
+                        bits[lv as usize * bw + lu as usize] != 0
+                    }
+                };
+                for lv in 0..bh {
+                    for lu in 0..bw {
+                        let (iu, iv) = (lu as i64, lv as i64);
+                        if !at(iu, iv) || (lu % stride == 0 && lv % stride == 0) {
+                            continue;
+                        }
+                        if at(iu - 1, iv) && at(iu + 1, iv) && at(iu, iv - 1) && at(iu, iv + 1) {
+                            continue;
+                        }
+                        let (u, v) = (u0 as usize + lu, v0 as usize + lv);
+                        let d = depth.data[v * width + u];
+                        let z = f32::from(d) * 0.001;
+                        if d == 0 || z < zmin || z > zmax || (z - med).abs() > gate {
+                            continue;
+                        }
+                        let q = [rays.rx[u] * z, rays.ry[v] * z, z];
+                        let mut d2s = Vec::new();
+                        for (gx, gy) in [(lu / stride, lv / stride), (lu / stride + 1, lv / stride)] {
+                            for gy in [gy, gy + 1] {
+                                if gx >= gw || gy >= gh {
+                                    continue;
+                                }
+                                let j = s.grid[gy * gw + gx];
+                                if j >= 0 {
+                                    let c = s.pts[j as usize];
+                                    let d2 = (q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2);
+                                    // scaled to one lattice step
+                                    let (du, dv) = ((gx * stride).abs_diff(lu), (gy * stride).abs_diff(lv));
+                                    d2s.push(d2 * (stride * stride) as f32 / (du * du + dv * dv) as f32);
+                                }
+                            }
+                        }
+                        if d2s.is_empty() {
+                            continue;
+                        }
+                        let used = d2s.len().min(k);
+                        // the k smallest, summed in increasing order
+                        let mut sorted = d2s.clone();
+                        sorted.sort_by(f32::total_cmp);
+                        let m = sorted[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32;
+                        if m <= thr {
+                            rim.push(q);
+                        }
+                    }
+                }
+            }
+
             // 6. weighted mean and covariance in the camera frame (inliers only)
             let (mut w_sum, mut m1, mut m2) = (0f64, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
             let origin = Vector3::new(0.0, 0.0, f64::from(med));
@@ -1324,7 +1516,14 @@ mod tests {
 
             // 7. axes
             let axes = if p.gravity_aligned {
-                let inl: Vec<[f32; 3]> = s.pts.iter().zip(&s.md).filter(|(_, m)| **m <= thr).map(|(q, _)| *q).collect();
+                let inl: Vec<[f32; 3]> = s
+                    .pts
+                    .iter()
+                    .zip(&s.md)
+                    .filter(|(_, m)| **m <= thr)
+                    .map(|(q, _)| *q)
+                    .chain(rim.iter().copied())
+                    .collect();
                 let band = TOP_BAND_MIN_M.max(sigma_med);
                 gravity_axes(&cov_w, top_layer_yaw(&inl, &rm, band), p.isotropy_ratio)
             } else {
@@ -1341,11 +1540,11 @@ mod tests {
                 erosion: if used_erosion && p.compensate_erosion { f64::from(p.erode_px) * pitch } else { 0.0 },
                 gravity_aligned: p.gravity_aligned,
             };
-            let (lo, hi) = along(&bounds, &axes, &rm, &t, &mean_w, s, thr, inliers);
+            let (lo, hi) = along(&bounds, &axes, &rm, &t, &mean_w, s, thr, &rim);
             let obb_center = mean_w + axes * ((lo + hi) * 0.5);
             let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(axes));
             let obb = Obb::new(obb_center, (hi - lo) * 0.5, rotation);
-            let (wlo, whi) = along(&bounds, &Matrix3::identity(), &rm, &t, &mean_w, s, thr, inliers);
+            let (wlo, whi) = along(&bounds, &Matrix3::identity(), &rm, &t, &mean_w, s, thr, &rim);
             let aabb = Aabb::new(mean_w + wlo, mean_w + whi);
             let centroid = aabb.center();
 
@@ -1472,7 +1671,7 @@ mod tests {
             mean_w: &Vector3<f64>,
             s: &mut Scratch,
             thr: f32,
-            inliers: usize,
+            rim: &[[f32; 3]],
         ) -> (Vector3<f64>, Vector3<f64>) {
             // proj_k = (Rᵀ a_k)·p_c + a_k·(t − mean_w): no per-point world transform
             for (kax, proj) in s.proj.iter_mut().enumerate() {
@@ -1486,9 +1685,12 @@ mod tests {
                         .iter()
                         .zip(&s.md)
                         .filter(|(_, m)| **m <= thr)
-                        .map(|(q, _)| bx * q[0] + by * q[1] + bz * q[2] + c),
+                        .map(|(q, _)| q)
+                        .chain(rim)
+                        .map(|q| bx * q[0] + by * q[1] + bz * q[2] + c),
                 );
             }
+            let inliers = s.proj[0].len();
             let i_lo = (b.percentile * (inliers - 1) as f64).floor() as usize;
             let i_hi = (((1.0 - b.percentile) * (inliers - 1) as f64).ceil() as usize).min(inliers - 1);
             let grow = erosion_growth(axes, &(mean_w - t), b.erosion, b.gravity_aligned);

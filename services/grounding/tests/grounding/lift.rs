@@ -100,7 +100,10 @@ fn injected_outliers_are_removed() {
         }
     });
     let depth = U16Image { width: W, height: H, data: depth.into() };
-    let l = lift(&depth, &rays(), &pose, &m, 0.9, &LiftParams::default(), &mut LiftScratch::default());
+    // every mask pixel taken (no stride lattice), so that every injected
+    // pixel is one the outlier removal sees
+    let p = LiftParams { max_points: usize::MAX, ..LiftParams::default() };
+    let l = lift(&depth, &rays(), &pose, &m, 0.9, &p, &mut LiftScratch::default());
     let Ok(l) = l else { panic!("{l:?}") };
     let (c, dims) = scene[2].truth();
     assert!(l.outliers_removed >= injected * 8 / 10, "removed {} of {injected}", l.outliers_removed);
@@ -122,6 +125,54 @@ fn yawed_box_gets_a_gravity_aligned_yaw() {
     let yaw = x.y.atan2(x.x);
     assert!((yaw - 0.5).abs() < 0.12, "yaw {yaw}");
     assert!((l.centroid - Vector3::new(1.0, 0.0, 0.79)).norm() < 0.01, "{:?}", l.centroid);
+}
+
+/// On a stride lattice the extents still come from the outline at full
+/// resolution (the rim): each bound of the box is as near the truth as at
+/// stride 1, within 3 mm, where the lattice alone left a yawed box's far
+/// corner 9 mm further off.
+#[test]
+fn a_stride_lattice_keeps_the_outline() {
+    let mut o = Object::boxed(2, "box", &["box"], [200, 30, 30], [1.0, 0.0, 0.79], [0.12, 0.03, 0.04]);
+    if let raycast::Shape::Box { yaw, .. } = &mut o.shape {
+        *yaw = 0.5;
+    }
+    let cup = Object::cylinder(3, "cup", &["cup"], [30, 60, 200], [0.9, -0.2, 0.81], 0.04, 0.06);
+    let scene = vec![raycast::table(1), o, cup];
+    let pose = raycast::head([1.0, 0.0, 0.75]);
+    for noise in [Noise::NONE, Noise::d435(3)] {
+        let r = raycast::render(&scene, &pose, noise);
+        let depth = U16Image { width: W, height: H, data: r.depth.into() };
+        for (id, obj) in [(2u16, &scene[1]), (3, &scene[2])] {
+            let (c, dims) = obj.truth();
+            let (tlo, thi) = (c - dims / 2.0, c + dims / 2.0);
+            let m = mask_of(&r.ids, id);
+            let at = |max_points: usize| {
+                let p = LiftParams { max_points, ..LiftParams::default() };
+                match lift(&depth, &rays(), &pose, &m, 0.9, &p, &mut LiftScratch::default()) {
+                    Ok(l) => l,
+                    Err(e) => panic!("lift of {id} with at most {max_points} points: {e}"),
+                }
+            };
+            let (full, strided) = (at(usize::MAX), at(m.area() / 5));
+            assert!(
+                strided.support_points * 3 < full.support_points,
+                "{} vs {}",
+                strided.support_points,
+                full.support_points
+            );
+            for a in 0..3 {
+                for (got, want, truth) in
+                    [(strided.aabb.min[a], full.aabb.min[a], tlo[a]), (strided.aabb.max[a], full.aabb.max[a], thi[a])]
+                {
+                    assert!(
+                        (got - truth).abs() <= (want - truth).abs() + 0.003,
+                        "id {id} axis {a}: {got} at stride 3, {want} at stride 1, truth {truth}"
+                    );
+                }
+            }
+        }
+    }
 }
 
 /// A low table seen from 3 m across its corner (the place-coffee scene's
