@@ -235,8 +235,10 @@ pub struct LiftScratch {
     /// On a stride lattice: the outline's pixels between the lattice's
     /// ([`rim_points`]).
     rim: Vec<[f32; 3]>,
-    /// [`rim_points`]' outline flags of one row.
+    /// [`rim_points`]' outline flags of one row, and each column's lattice
+    /// column.
     edge: Vec<u8>,
+    col: Vec<u32>,
     /// [`occluded_boundary`]'s lattice of mask cells, framed like `grid`.
     inside: Vec<u8>,
     /// The eroded mask, and its horizontal pass.
@@ -413,7 +415,7 @@ fn lift_eroded(
     s.rim.clear();
     if stride > 1 {
         let lattice = Lattice { u0: u0 as usize, v0: v0 as usize, bw: bw as usize, bh: bh as usize, stride, gp };
-        let rim = (&mut s.rim, &mut s.edge);
+        let rim = (&mut s.rim, &mut s.edge, &mut s.col);
         rim_points(depth, rays, bits, &lattice, (zmin, zmax, med, gate), k, thr, &s.grid, rim);
     }
     for &cell in &s.cell {
@@ -557,12 +559,15 @@ fn rim_points(
     k: usize,
     thr: f32,
     grid: &[[f32; 3]],
-    (rim, edge): (&mut Vec<[f32; 3]>, &mut Vec<u8>),
+    (rim, edge, col): (&mut Vec<[f32; 3]>, &mut Vec<u8>, &mut Vec<u32>),
 ) {
     let (bw, bh, st) = (l.bw, l.bh, l.stride);
     let width = depth.width as usize;
     edge.clear();
     edge.resize(bw, 0);
+    // (no division per outline pixel)
+    col.clear();
+    col.extend((0..bw).map(|lu| (lu / st) as u32));
     for lv in 0..bh {
         let row = &bits[lv * bw..][..bw];
         // in the mask, with a 4-neighbour outside it (or outside the box):
@@ -584,13 +589,15 @@ fn rim_points(
         }
         edge[0] = u8::from(row[0] != 0);
         edge[bw - 1] = u8::from(row[bw - 1] != 0);
-        let lattice_row = lv % st == 0;
+        let gy = lv / st;
+        let lattice_row = gy * st == lv;
         let v = l.v0 + lv;
         let mut next = 0;
         while let Some(i) = first_nonzero(&edge[next..]) {
             let lu = next + i;
             next = lu + 1;
-            if lattice_row && lu % st == 0 {
+            let gx = col[lu] as usize;
+            if lattice_row && gx * st == lu {
                 continue;
             }
             let u = l.u0 + lu;
@@ -603,7 +610,6 @@ fn rim_points(
                 continue;
             }
             let q = [rays.rx[u] * z, rays.ry[v] * z, z];
-            let (gx, gy) = (lu / st, lv / st);
             let mut d2s = [f32::INFINITY; 8];
             let mut found = 0usize;
             for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
