@@ -1481,9 +1481,8 @@ mod tests {
                         }
                         let used = d2s.len().min(k);
                         // the k smallest, summed in increasing order
-                        let mut sorted = d2s.clone();
-                        sorted.sort_by(f32::total_cmp);
-                        let m = sorted[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32;
+                        d2s.sort_by(f32::total_cmp);
+                        let m = d2s[..used].iter().map(|d| d.sqrt()).sum::<f32>() / used as f32;
                         if m <= thr {
                             rim.push(q);
                         }
