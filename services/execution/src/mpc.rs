@@ -21,6 +21,7 @@
 //!   is the terminal weight), `½ w_post ‖N (q_k − q_rest)‖²` (posture in the
 //!   task's null space, `N = I − J⁺J`), `½ w_trust ‖q_k − q_0‖²` (keeps the
 //!   linearisation honest), `½ w_vel ‖u_k‖²` and `½ w_smooth ‖u_k − u_{k−1}‖²`
+//!   (on every stage unless [`MpcConfig::smooth_stages`] says fewer)
 //!   with `u_{−1}` the previously commanded velocity (in `q`: constant
 //!   banded terms of `P`, and linear terms in `q_0`, `u_{−1}`);
 //! * constraints: joint position limits (with a margin) on every `q_k`,
@@ -74,6 +75,20 @@ pub struct MpcConfig {
     pub w_vel: f64,
     /// Smoothness (velocity change) weight.
     pub w_smooth: f64,
+    /// Stages whose velocity change `u_k − u_{k−1}` is penalised with
+    /// `w_smooth`: `k < smooth_stages`, or every stage when none (the
+    /// default). Fewer stages is a trade of plan smoothness for speed: the
+    /// velocity change couples three consecutive stages, and beyond
+    /// `smooth_stages` the factor fills a band of one stage instead of two.
+    /// Measured at 4 (the velocities the coordinator sends, its
+    /// `setpoints_ahead`, and the change from the last command), same run:
+    /// the closed-loop bench's factor has 2409 nonzeros instead of 3201, the
+    /// solve median is 657 µs instead of 800 µs (0.82×) at the same
+    /// iteration counts; but on the bench's tidy-desk and tabletop-sorting
+    /// seeds 1–40 the full system succeeded in 71 of 80 episodes against
+    /// 76 of 80 with every stage smoothed (the hand knocked more things
+    /// over), so the default keeps every stage.
+    pub smooth_stages: Option<usize>,
     /// Cap on every joint speed, rad/s, on top of the joint's own limit.
     pub max_joint_speed: f64,
     /// Acceleration limit, rad/s², or none.
@@ -123,6 +138,7 @@ impl Default for MpcConfig {
             w_trust: 0.02,
             w_vel: 0.01,
             w_smooth: 0.2,
+            smooth_stages: None,
             max_joint_speed: 1.5,
             max_joint_accel: None,
             joint_margin: 0.02,
@@ -392,7 +408,9 @@ impl UpperBodyMpc {
         for k in 0..nn {
             for j in 0..n {
                 square(cfg.w_vel, &u(k, j));
-                square(cfg.w_smooth, &du(k, j));
+                if cfg.smooth_stages.is_none_or(|s| k < s) {
+                    square(cfg.w_smooth, &du(k, j));
+                }
             }
         }
         for k in 1..=nn {
@@ -1011,6 +1029,40 @@ mod tests {
             u = sol.velocities[0].clone();
         }
         assert!(largest > 0.9 * acc * dt, "the limit never binds: {largest}");
+    }
+
+    #[test]
+    fn velocity_changes_are_penalised_on_the_first_smooth_stages_only() {
+        let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
+        let n = 3;
+        let horizon = cfg().horizon;
+        let q = vec![0.3, -0.6, 0.2];
+        let u_prev = vec![0.8, -0.5, 0.6];
+        let here = MpcTarget { position: arm.fk(&q).translation.vector, orientation: None };
+        let mut first_change = Vec::new();
+        // none (the default) is every stage
+        for stages in [Some(0), Some(4), None] {
+            let smooth = stages.unwrap_or(horizon);
+            let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { smooth_stages: stages, ..cfg() }).unwrap();
+            // u_k − u_{k−1} = (q_{k+1} − 2q_k + q_{k−1})/dt couples q_{k−1} and q_{k+1}
+            // (k ≥ 2; q_0 is the measured state): only where it is penalised
+            let (colptr, rowval, _, _) = mpc.pattern();
+            for k in 2..horizon {
+                let col = k * n; // q_{k+1}, joint 0
+                let row = (k - 2) * n; // q_{k−1}, joint 0
+                let coupled = rowval[colptr[col]..colptr[col + 1]].contains(&row);
+                assert_eq!(coupled, k < smooth, "stage {k}, smooth_stages {smooth}");
+            }
+            let sol = mpc.solve(&arm, &q, &u_prev, &here, &[]).unwrap();
+            assert!(matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved), "{:?}", sol.status);
+            let change: f64 = sol.velocities[0].iter().zip(&u_prev).map(|(a, b)| (a - b).powi(2)).sum();
+            first_change.push(change.sqrt());
+        }
+        // the target is where the hand is: without the smoothness term the
+        // first velocity owes nothing to the last command; with it, it stays near it
+        let last: f64 = u_prev.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(first_change[0] > 0.9 * last, "{first_change:?} against {last}");
+        assert!(first_change[1] < 0.8 * first_change[0], "{first_change:?}");
     }
 
     #[test]

@@ -909,7 +909,18 @@ fn expand_survey(
             add_alias(&mut session.aliases, n, &spec.phrase);
             continue;
         }
-        let known = session.tracks.iter().find(|(k, t)| same_place(&track_estimate(t), k, c, &spec.phrase));
+        // a cut view answering a phrase the tracked object has answered
+        // before (its alias) and overlapping its box is that object, as a
+        // cut view under its own noun is: a cup cut by the image border
+        // answered only "mug" (IoU 0.19 with the cup's track, centres 2 cm
+        // apart), became a second object, and the robot tried to pick the
+        // cup from the tray it had put it in (tidy-desk seed 35)
+        let alias_of = |key: &str| session.aliases.get(key).is_some_and(|a| a.contains(&spec.phrase));
+        let known = session.tracks.iter().find(|(k, t)| {
+            let e = track_estimate(t);
+            same_place(&e, k, c, &spec.phrase)
+                || (alias_of(k) && (e.truncated || c.truncated) && overlap_volume(&e.aabb, &c.aabb) > 0.0)
+        });
         let name = match known {
             Some((key, _)) if phrase_from_ref(key).is_some_and(|p| p == spec.phrase) => key.clone(),
             // known under another phrase: this view is of it too (the near
@@ -1305,6 +1316,38 @@ mod tests {
         let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
         assert_eq!(named, ["apple_1", "coffee_table_1", "basket_1"], "{out:?}");
         assert_eq!(session.aliases.get("coffee_table_1").map(Vec::as_slice), Some(&["table".to_owned()][..]));
+    }
+
+    #[test]
+    fn a_cut_view_under_an_alias_is_the_tracked_object() {
+        let specs = [survey_spec("cup"), survey_spec("mug"), survey_spec("bottle")];
+        let phrases: Vec<String> = specs.iter().map(|s| s.phrase.clone()).collect();
+        let cup = survey_candidate([0.32, 0.02, 0.80], [0.04, 0.04, 0.05], false);
+        let bottle = survey_candidate([0.32, -0.08, 0.86], [0.0325, 0.0325, 0.11], false);
+        let mut session = Session::default();
+        // the cup answers "cup" and "mug" in one frame: one object, "mug" its alias
+        let first = vec![vec![cup.clone()], vec![cup.clone()], vec![bottle.clone()]];
+        let out = expand_survey(&mut session, &specs, &phrases, &first);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["cup_1", "bottle_1"], "{out:?}");
+        assert_eq!(session.aliases.get("cup_1").map(Vec::as_slice), Some(&["mug".to_owned()][..]));
+        for (k, l) in [("cup_1", &cup), ("bottle_1", &bottle)] {
+            let m = Measurement { lifted: l.lifted.clone(), origin: MaskOrigin::default(), colour: None, eye: None };
+            session.tracks.insert(k.into(), Track::new(1, m, 0));
+        }
+        // next frame the image border cuts the cup, and only "mug" answers:
+        // a box a sixth its size, 3 cm off (IoU 0.18, below the same-box test)
+        let cut = survey_candidate([0.34, 0.04, 0.785], [0.02, 0.02, 0.035], true);
+        let second = vec![vec![], vec![cut.clone()], vec![bottle.clone()]];
+        let out = expand_survey(&mut session, &specs, &phrases, &second);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["cup_1", "bottle_1"], "{out:?}");
+        // a whole view under the alias, beside the cup, is another object
+        let other = survey_candidate([0.32, 0.14, 0.80], [0.04, 0.04, 0.05], false);
+        let third = vec![vec![cup], vec![other], vec![bottle]];
+        let out = expand_survey(&mut session, &specs, &phrases, &third);
+        let named: Vec<&str> = out.iter().filter_map(|s| s.plan_ref.as_deref()).collect();
+        assert_eq!(named, ["cup_1", "mug_1", "bottle_1"], "{out:?}");
     }
 
     #[test]
