@@ -100,7 +100,35 @@ pub fn stance_pose(
     obstacles: &[&Obstacle],
     cfg: &NavConfig,
 ) -> Option<Pose2> {
-    let need = cfg.robot_radius + cfg.clearance;
+    stance_clear_by(target, side, robot, obstacles, cfg, cfg.robot_radius + cfg.clearance.max(0.0))
+}
+
+/// [`stance_pose`] clear of every footprint by `robot_radius` only (what a
+/// path's goal needs, [`plan_path`]), for a target that has no stance with
+/// the clearance: the clearance is for perceived footprints being a few
+/// centimetres off, and they are as often too large (a counter's front face
+/// seen 6 cm too near from across the room left a bottle 22.5 cm in from it
+/// without a stance, and the robot never came near enough to see the face
+/// right: bring-me-a-drink seed 14).
+pub fn tight_stance_pose(
+    target: [f64; 2],
+    side: Side,
+    robot: Pose2,
+    obstacles: &[&Obstacle],
+    cfg: &NavConfig,
+) -> Option<Pose2> {
+    stance_clear_by(target, side, robot, obstacles, cfg, cfg.robot_radius)
+}
+
+/// [`stance_pose`] with every footprint kept `need` m away.
+fn stance_clear_by(
+    target: [f64; 2],
+    side: Side,
+    robot: Pose2,
+    obstacles: &[&Obstacle],
+    cfg: &NavConfig,
+    need: f64,
+) -> Option<Pose2> {
     let mut best: Option<(f64, Pose2)> = None;
     let steps = 5;
     for i in 0..cfg.candidates.max(1) {
@@ -510,6 +538,27 @@ mod tests {
         // a target deep in the middle of a large table has no stance
         let big = Obstacle { half_extents: [1.5, 1.5, 0.375], ..table() };
         assert!(stance_pose([2.0, 0.0], Side::Right, robot, &[&big], &cfg).is_none());
+    }
+
+    #[test]
+    fn a_target_too_deep_for_the_clearance_gets_a_stance_at_the_robot_radius() {
+        let t = table();
+        let cfg = NavConfig::default();
+        let robot = Pose2 { x: 0.0, y: 0.0, yaw: 0.0 };
+        let edge = t.center[0] - t.half_extents[0];
+        // the farthest the hand reaches from the pelvis
+        let far = cfg.reach_range[1].hypot(cfg.lateral_offset);
+        // deeper than the reach less radius and clearance, not than the reach less the radius
+        let depth = far - cfg.robot_radius - 0.5 * cfg.clearance;
+        assert!(stance_pose([edge + depth, 0.0], Side::Right, robot, &[&t], &cfg).is_none());
+        let s = tight_stance_pose([edge + depth, 0.0], Side::Right, robot, &[&t], &cfg).unwrap();
+        let clear = t.footprint_distance([s.x, s.y]);
+        assert!(clear >= cfg.robot_radius - 1e-9 && clear < cfg.robot_radius + cfg.clearance, "{clear}");
+        let l = s.to_local([edge + depth, 0.0]);
+        assert!(l[0] <= cfg.reach_range[1] + 1e-9, "{l:?}");
+        // beyond the reach less the radius, none
+        let deeper = far - cfg.robot_radius + 0.02;
+        assert!(tight_stance_pose([edge + deeper, 0.0], Side::Right, robot, &[&t], &cfg).is_none());
     }
 
     #[test]
