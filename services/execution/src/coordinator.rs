@@ -26,7 +26,7 @@ use crate::g1::G1Arm;
 use crate::gait::{BaseVelocity, GaitId, Primitive};
 use crate::kinematics::{ArmKinematics, Side};
 use crate::mpc::{BodyPoint, DlsIk, HalfSpace, MpcConfig, MpcStatus, MpcTarget, UpperBodyMpc};
-use crate::nav::{FollowerConfig, NavConfig, PathFollower, plan_path, stance_pose, tight_stance_pose};
+use crate::nav::{FollowerConfig, NavConfig, PathFollower, plan_path, stance_pose, stance_pose_keeping};
 use crate::primitives::{Goal, Phase, Scene, Stage, bimanual_offset, first_reach_point, stages};
 use crate::types::{
     Action, ArmCommand, ArmRequest, BaseCommand, Feedback, HandCommand, Obstacle, RobotState, SetPoint, Subtask,
@@ -450,9 +450,15 @@ impl Executor {
                                     return Ok(info);
                                 }
                                 // none with the clearance: one at the robot's radius
-                                // (`nav::tight_stance_pose`), before giving up
-                                None if let Some(p) =
-                                    tight_stance_pose([t.centroid[0], t.centroid[1]], side, here, &obstacles, nav) =>
+                                // (`nav::stance_pose_keeping`), before giving up
+                                None if let Some(p) = stance_pose_keeping(
+                                    [t.centroid[0], t.centroid[1]],
+                                    side,
+                                    here,
+                                    &obstacles,
+                                    nav,
+                                    nav.robot_radius,
+                                ) =>
                                 {
                                     p
                                 }

@@ -100,28 +100,18 @@ pub fn stance_pose(
     obstacles: &[&Obstacle],
     cfg: &NavConfig,
 ) -> Option<Pose2> {
-    stance_clear_by(target, side, robot, obstacles, cfg, cfg.robot_radius + cfg.clearance.max(0.0))
+    stance_pose_keeping(target, side, robot, obstacles, cfg, cfg.robot_radius + cfg.clearance)
 }
 
-/// [`stance_pose`] clear of every footprint by `robot_radius` only (what a
-/// path's goal needs, [`plan_path`]), for a target that has no stance with
-/// the clearance: the clearance is for perceived footprints being a few
-/// centimetres off, and they are as often too large (a counter's front face
-/// seen 6 cm too near from across the room left a bottle 22.5 cm in from it
-/// without a stance, and the robot never came near enough to see the face
-/// right: bring-me-a-drink seed 14).
-pub fn tight_stance_pose(
-    target: [f64; 2],
-    side: Side,
-    robot: Pose2,
-    obstacles: &[&Obstacle],
-    cfg: &NavConfig,
-) -> Option<Pose2> {
-    stance_clear_by(target, side, robot, obstacles, cfg, cfg.robot_radius)
-}
-
-/// [`stance_pose`] with every footprint kept `need` m away.
-fn stance_clear_by(
+/// [`stance_pose`] with every footprint kept `need` m away. The approach
+/// takes one at `need = robot_radius` (what a path's goal needs,
+/// [`plan_path`]) for a target that has no stance with the clearance: the
+/// clearance is for perceived footprints being a few centimetres off, and
+/// they are as often too large (a counter's front face seen 6 cm too near
+/// from across the room left a bottle 22.5 cm in from it without a stance,
+/// and the robot never came near enough to see the face right:
+/// bring-me-a-drink seed 14).
+pub fn stance_pose_keeping(
     target: [f64; 2],
     side: Side,
     robot: Pose2,
@@ -551,14 +541,14 @@ mod tests {
         // deeper than the reach less radius and clearance, not than the reach less the radius
         let depth = far - cfg.robot_radius - 0.5 * cfg.clearance;
         assert!(stance_pose([edge + depth, 0.0], Side::Right, robot, &[&t], &cfg).is_none());
-        let s = tight_stance_pose([edge + depth, 0.0], Side::Right, robot, &[&t], &cfg).unwrap();
+        let s = stance_pose_keeping([edge + depth, 0.0], Side::Right, robot, &[&t], &cfg, cfg.robot_radius).unwrap();
         let clear = t.footprint_distance([s.x, s.y]);
         assert!(clear >= cfg.robot_radius - 1e-9 && clear < cfg.robot_radius + cfg.clearance, "{clear}");
         let l = s.to_local([edge + depth, 0.0]);
         assert!(l[0] <= cfg.reach_range[1] + 1e-9, "{l:?}");
         // beyond the reach less the radius, none
         let deeper = far - cfg.robot_radius + 0.02;
-        assert!(tight_stance_pose([edge + deeper, 0.0], Side::Right, robot, &[&t], &cfg).is_none());
+        assert!(stance_pose_keeping([edge + deeper, 0.0], Side::Right, robot, &[&t], &cfg, cfg.robot_radius).is_none());
     }
 
     #[test]
