@@ -883,13 +883,18 @@ fn expand_survey(
     cands.retain(|c| c.2 >= SURVEY_MIN_SCORE);
     cands.sort_by(|a, b| tier(a.2).cmp(&tier(b.2)).then(a.0.cmp(&b.0)).then(b.2.total_cmp(&a.2)));
     // two views cut by the image border show different parts of one big
-    // thing (a table turned past): overlapping boxes named by the same noun
-    // are the same object (a tray on the table is not the table)
+    // thing (a table turned past): overlapping boxes named by the same noun,
+    // or by a phrase the named object has answered before (its alias), are
+    // the same object (a tray on the table is not the table: a cup cut by
+    // the border answered only "mug", IoU 0.19 with the cup's track and
+    // centres 2 cm apart, became a second object, and the robot went back
+    // for it in the tray it had put the cup in: tidy-desk seed 35)
     // and two pieces of furniture do not stand inside each other: a desk
     // answering "coffee table" too is one desk
-    let same_place = |a: &Lifted, a_name: &str, b: &Lifted, b_phrase: &str| {
+    let same_place = |a: &Lifted, a_name: &str, b: &Lifted, b_phrase: &str, aliases: &BTreeMap<String, Vec<String>>| {
         let a_phrase = phrase_from_ref(a_name);
-        let same_noun = a_phrase.as_deref().is_some_and(|p| head_noun(p) == head_noun(b_phrase));
+        let same_noun = a_phrase.as_deref().is_some_and(|p| head_noun(p) == head_noun(b_phrase))
+            || aliases.get(a_name).is_some_and(|l| l.iter().any(|p| p == b_phrase));
         let furniture = is_furniture_phrase;
         let overlap = overlap_volume(&a.aabb, &b.aabb);
         aabb_iou(&a.aabb, &b.aabb) >= SURVEY_SAME_BOX_IOU
@@ -905,22 +910,12 @@ fn expand_survey(
         let spec = &specs[i];
         let Some(pi) = phrases.iter().position(|p| p == &spec.phrase) else { continue };
         let c = &lifted[pi][k].lifted;
-        if let Some((n, _)) = named.iter().find(|(n, l)| same_place(l, n, c, &spec.phrase)) {
+        if let Some((n, _)) = named.iter().find(|(n, l)| same_place(l, n, c, &spec.phrase, &session.aliases)) {
             add_alias(&mut session.aliases, n, &spec.phrase);
             continue;
         }
-        // a cut view answering a phrase the tracked object has answered
-        // before (its alias) and overlapping its box is that object, as a
-        // cut view under its own noun is: a cup cut by the image border
-        // answered only "mug" (IoU 0.19 with the cup's track, centres 2 cm
-        // apart), became a second object, and the robot tried to pick the
-        // cup from the tray it had put it in (tidy-desk seed 35)
-        let alias_of = |key: &str| session.aliases.get(key).is_some_and(|a| a.contains(&spec.phrase));
-        let known = session.tracks.iter().find(|(k, t)| {
-            let e = track_estimate(t);
-            same_place(&e, k, c, &spec.phrase)
-                || (alias_of(k) && (e.truncated || c.truncated) && overlap_volume(&e.aabb, &c.aabb) > 0.0)
-        });
+        let known =
+            session.tracks.iter().find(|(k, t)| same_place(&track_estimate(t), k, c, &spec.phrase, &session.aliases));
         let name = match known {
             Some((key, _)) if phrase_from_ref(key).is_some_and(|p| p == spec.phrase) => key.clone(),
             // known under another phrase: this view is of it too (the near
