@@ -160,8 +160,17 @@ fn closed_loop_stats() {
     }
     drop(dump);
     if let Some((kkt, l)) = l.mpc.kkt_nonzeros() {
-        println!("kkt nonzeros {kkt}, factor nonzeros {l}");
+        println!("kkt nonzeros {kkt}, factor nonzeros {l} (last solve)");
     }
+    let st = l.mpc.stats();
+    println!(
+        "row screening: {} solves, {} of them re-solves, {} solvers built; {} of {} rows in the last solve",
+        st.solves,
+        st.resolves,
+        st.builds,
+        st.rows,
+        l.mpc.dimensions().1
+    );
     let med_s = quantile(&mut solve.clone(), 0.5);
     let p99_s = quantile(&mut solve.clone(), 0.99);
     let med_w = quantile(&mut wall.clone(), 0.5);

@@ -30,13 +30,42 @@
 //!   to `max_halfspaces` half-spaces `nᵀ p(q_k) ≥ d + margin` on the hand or
 //!   the elbow, linearised with their Jacobians.
 //!
-//! The sparsity pattern is fixed when the controller is built: `P` and `A`
-//! are assembled once, and every tick only overwrites their values and
-//! `q`, `b` through Clarabel's `update_P/q/A/b` (presolve and zero-dropping
-//! off), which reuses the symbolic factorisation. Unused half-space slots
-//! stay in the pattern as rows `0 ≤ 1`. A `time_limit` bounds each solve; on
-//! `MaxTime` (or any non-solved status) the previous trajectory, shifted by
-//! one stage, is kept.
+//! The sparsity pattern of the full QP is fixed when the controller is
+//! built: `P` and `A` are assembled once, and every tick only overwrites
+//! their values and `q`, `b`. Unused half-space slots stay in the pattern as
+//! rows `0 ≤ 1`.
+//!
+//! Row screening: Clarabel gets only the rows that can matter this tick, and
+//! the solution is checked against all the others.
+//!
+//! * A position-limit row a joint cannot reach within its stage at full
+//!   speed is implied by the velocity rows, and left out (rounded to groups
+//!   of stages, so that the subsets repeat).
+//! * A joint's velocity rows are left out while last tick's solution,
+//!   shifted by one stage, keeps that joint under half its speed limit.
+//! * Unused half-space slots are left out. The half-spaces in use are always
+//!   kept: leaving out the inactive ones made the interior-point method
+//!   slower on the bench's QPs (7 iterations median and 18 at most, instead
+//!   of 5 and 8, with the table's half-space active).
+//!
+//! If the solution breaks a row that was left out (beyond the tolerance),
+//! the tick is solved again with that row's group, until none is broken.
+//! The solution is then the full QP's: it is optimal for a relaxation of it
+//! and feasible for it.
+//!
+//! A few recently used Clarabel solvers are kept, one per row subset, each
+//! with a fixed pattern; a tick uses the smallest one whose rows include the
+//! wanted ones (within a few stages' worth of extra rows), else builds one.
+//! The values go in through `update_P/q/A/b` (presolve and zero-dropping
+//! off), which reuses the symbolic factorisation. On the closed-loop bench
+//! (`benches/mpc.rs`) the KKT system shrinks from 780 to about 225 rows, the
+//! solve takes 0.6× as long, no tick is solved twice and 8 solvers are
+//! built in 1000 ticks. In the paper bench's episodes the arm moves much
+//! more: 1.9 % of the solves were re-solves and 28 % built a solver (a build
+//! costs about 1.1–1.3 solves). [`UpperBodyMpc::stats`] counts them.
+//!
+//! A `time_limit` bounds each solve; on `MaxTime` (or any non-solved status)
+//! the previous trajectory, shifted by one stage, is kept.
 //!
 //! Simplifications: one Jacobian (at `q_0`) for all stages, re-linearised
 //! every tick in closed loop; half-spaces are linear in the hand or elbow
@@ -326,8 +355,80 @@ pub struct UpperBodyMpc {
     a_vals: Vec<f64>,
     q_vec: Vec<f64>,
     b_vec: Vec<f64>,
-    solver: Option<DefaultSolver<f64>>,
+    solvers: Vec<RowSubsetSolver>, // at most `SOLVER_CACHE`
+    current: Option<usize>,        // the entry of `solvers` that solved last
+    stamp: u64,                    // use counter for the least-recently-used eviction
+    stats: MpcStats,
+    last_x: Option<Vec<f64>>, // the last solved QP's primal solution, for the next tick's screening
     previous: Option<Plan>,
+}
+
+/// How many Clarabel solvers, one per row subset, are kept (least recently
+/// used evicted).
+const SOLVER_CACHE: usize = 8;
+
+/// The position-limit rows of one joint side are kept from a stage that is
+/// a multiple of this plus one, at or before the first stage where the limit
+/// is reachable: fewer distinct row subsets for a few more rows (bench: with
+/// groups of 5, about 10 of the 280 rows; with single stages 4 rows but
+/// 17 times as many distinct subsets).
+const ROW_GROUP: usize = 5;
+
+/// A joint's velocity rows are given to the solver when last tick's plan,
+/// shifted by one stage, comes within this fraction of its speed limit.
+const SCREEN_VELOCITY: f64 = 0.5;
+
+/// Counters of the row screening (see the module docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct MpcStats {
+    /// Rows of the QP handed to Clarabel in the last solve.
+    pub rows: usize,
+    /// Clarabel solves (one per tick, plus the re-solves).
+    pub solves: usize,
+    /// Solves repeated with more rows because the solution broke a row that was left out.
+    pub resolves: usize,
+    /// Solvers built (a row subset not in the cache).
+    pub builds: usize,
+}
+
+/// Which rows of the full QP Clarabel gets.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct RowKey {
+    /// Per joint side (upper, lower of each joint): the first stage whose
+    /// position-limit row is kept (`horizon + 1`: none).
+    limit_from: Vec<u8>,
+    /// Per joint: its velocity rows (every stage, both signs).
+    velocity: Vec<bool>,
+    /// Half-space slots in use (their rows are always kept).
+    halfspaces: usize,
+}
+
+impl RowKey {
+    /// Whether every row `other` keeps is kept here too.
+    fn covers(&self, other: &RowKey) -> bool {
+        self.limit_from.iter().zip(&other.limit_from).all(|(a, b)| a <= b)
+            && self.velocity.iter().zip(&other.velocity).all(|(a, b)| *a || !*b)
+            && self.halfspaces >= other.halfspaces
+    }
+}
+
+/// A cached solver with more rows than a tick wants is used for it (the
+/// extra rows are kept constraints, which change nothing but the work) when
+/// it has at most this many times `horizon` rows more: one joint's speed
+/// limits in both directions, or a few groups of limit rows. In the paper
+/// bench's episodes the arm moves far more than in the closed-loop bench,
+/// and with exact matches only, 42 % of the solves built a new solver.
+const REUSE_EXTRA_STAGES: usize = 2;
+
+/// A Clarabel solver for one subset of the QP's rows, with its gather maps.
+struct RowSubsetSolver {
+    key: RowKey,
+    rows: Vec<usize>,     // kept rows of the full A, ascending
+    a_gather: Vec<usize>, // per nonzero of the subset's A, its index in the full A
+    a_sub: Vec<f64>,
+    b_sub: Vec<f64>,
+    solver: DefaultSolver<f64>,
+    used: u64,
 }
 
 impl std::fmt::Debug for UpperBodyMpc {
@@ -518,7 +619,11 @@ impl UpperBodyMpc {
             m,
             q_vec: vec![0.0; nx],
             b_vec: vec![0.0; m],
-            solver: None,
+            solvers: Vec::new(),
+            current: None,
+            stamp: 0,
+            stats: MpcStats::default(),
+            last_x: None,
             previous: None,
             cfg,
         })
@@ -536,8 +641,8 @@ impl UpperBodyMpc {
         }
         self.cfg.time_limit = seconds;
         let settings = self.settings()?;
-        if let Some(solver) = self.solver.as_mut() {
-            solver.update_settings(settings).map_err(|e| ExecError::Solver(e.to_string()))?;
+        for entry in &mut self.solvers {
+            entry.solver.update_settings(settings.clone()).map_err(|e| ExecError::Solver(e.to_string()))?;
         }
         Ok(())
     }
@@ -545,6 +650,7 @@ impl UpperBodyMpc {
     /// Forgets the previous trajectory (call when a new primitive starts).
     pub fn reset(&mut self) {
         self.previous = None;
+        self.last_x = None;
     }
 
     /// Number of variables and constraints `(n, m)`, and of equality rows.
@@ -564,12 +670,241 @@ impl UpperBodyMpc {
 
     /// Sizes of the KKT system and of its LDLᵀ factor `(nnz KKT, nnz L)`, once set up.
     pub fn kkt_nonzeros(&self) -> Option<(usize, usize)> {
-        self.solver.as_ref().map(|s| (s.info.linsolver.nnzA, s.info.linsolver.nnzL))
+        self.last_solver().map(|s| (s.info.linsolver.nnzA, s.info.linsolver.nnzL))
+    }
+
+    /// Counters of the row screening so far, and the rows of the last solve.
+    pub fn stats(&self) -> MpcStats {
+        self.stats
+    }
+
+    /// Rows of the full QP handed to Clarabel in the last solve.
+    #[cfg(test)]
+    fn last_rows(&self) -> &[usize] {
+        self.current.map(|i| self.solvers[i].rows.as_slice()).unwrap_or(&[])
+    }
+
+    fn last_solver(&self) -> Option<&DefaultSolver<f64>> {
+        self.current.map(|i| &self.solvers[i].solver)
     }
 
     /// Clarabel's raw primal solution of the last solve (QP variable order: `q_1 … q_N`).
     pub fn last_raw_solution(&self) -> Option<&[f64]> {
-        self.solver.as_ref().map(|s| s.solution.x.as_slice())
+        self.last_solver().map(|s| s.solution.x.as_slice())
+    }
+
+    /// The rows Clarabel gets first this tick (module docs, "row screening").
+    ///
+    /// A position-limit row `q_k ≤ hi` (`≥ lo`) is implied by the velocity
+    /// rows of the stages before it whenever `k·dt·v_max ≤ hi − q0` (the
+    /// joint cannot get there within `k` stages); the first kept stage is
+    /// rounded down to a group of [`ROW_GROUP`] stages, which keeps a few
+    /// implied rows but makes the subsets repeat from tick to tick. A
+    /// joint's velocity rows are kept where last tick's solution, shifted by
+    /// one stage, comes near its limit ([`SCREEN_VELOCITY`]); on the first
+    /// tick (or after [`Self::reset`]) all of them. The half-spaces in use
+    /// are always kept, the unused slots (the rows `0 ≤ 1`) never.
+    fn screen(&self, q0: &[f64], used_halfspaces: usize) -> RowKey {
+        let n = self.n;
+        let nn = self.cfg.horizon;
+        let first = |room: f64, step: f64| -> usize {
+            // rounding slack: a row within 1e-9 rad of reachable is kept
+            let room = room - 1e-9;
+            if step.is_nan() || step <= 0.0 || room < step {
+                return 1;
+            }
+            let k = (room / step).floor();
+            if k >= nn as f64 {
+                return nn + 1;
+            }
+            let k = k as usize + 1; // the first k with k·step > room
+            (k - 1) / ROW_GROUP * ROW_GROUP + 1
+        };
+        let mut limit_from = Vec::with_capacity(2 * n);
+        for j in 0..n {
+            let hi = self.upper[j].max(q0[j]);
+            let lo = self.lower[j].min(q0[j]);
+            for room in [hi - q0[j], q0[j] - lo] {
+                limit_from.push(first(room, self.cfg.dt * self.vmax[j]).min(u8::MAX as usize) as u8);
+            }
+        }
+        let velocity = match &self.last_x {
+            Some(x) => {
+                // last tick's q_2 … q_N, q_N as this tick's q_1 … q_N
+                let guess: Vec<f64> = (0..nn).flat_map(|k| &x[(k + 1).min(nn - 1) * n..][..n]).copied().collect();
+                let slack = self.slack(&guess);
+                (0..n)
+                    .map(|j| {
+                        (0..nn).any(|k| {
+                            let r = self.affine_row0 + (k * n + j) * 2;
+                            slack[r].min(slack[r + 1]) < SCREEN_VELOCITY * self.vmax[j]
+                        })
+                    })
+                    .collect()
+            }
+            None => vec![true; n],
+        };
+        RowKey { limit_from, velocity, halfspaces: used_halfspaces.min(self.cfg.max_halfspaces) }
+    }
+
+    /// Which rows of the full QP `key` keeps.
+    fn kept_rows(&self, key: &RowKey) -> Vec<bool> {
+        let n = self.n;
+        let nn = self.cfg.horizon;
+        let mut keep = vec![true; self.m]; // acceleration rows, if any, are always kept
+        for k in 1..=nn {
+            for j in 0..n {
+                let r = self.pos_row0 + ((k - 1) * n + j) * 2;
+                keep[r] = k >= key.limit_from[2 * j] as usize;
+                keep[r + 1] = k >= key.limit_from[2 * j + 1] as usize;
+            }
+        }
+        for k in 0..nn {
+            for j in 0..n {
+                let r = self.affine_row0 + (k * n + j) * 2;
+                keep[r] = key.velocity[j];
+                keep[r + 1] = key.velocity[j];
+            }
+        }
+        keep[self.hs_row0 + key.halfspaces * nn..self.hs_row0 + self.cfg.max_halfspaces * nn].fill(false);
+        keep
+    }
+
+    /// `b − A x` of the full QP at this tick's values.
+    fn slack(&self, x: &[f64]) -> Vec<f64> {
+        let a = &self.a_csc;
+        let mut s = self.b_vec.clone();
+        for (c, &xc) in x.iter().enumerate().take(a.n) {
+            for i in a.colptr[c]..a.colptr[c + 1] {
+                s[a.rowval[i]] -= self.a_vals[i] * xc;
+            }
+        }
+        s
+    }
+
+    /// `key` widened by every left-out row that `x` breaks (beyond the
+    /// tolerance), or `None` when `x` keeps them all.
+    fn widened(&self, key: &RowKey, x: &[f64]) -> Option<RowKey> {
+        let n = self.n;
+        let nn = self.cfg.horizon;
+        let keep = self.kept_rows(key);
+        let slack = self.slack(x);
+        let tol = self.cfg.tolerance;
+        let broken = |r: usize| !keep[r] && slack[r] < -tol * (1.0 + self.b_vec[r].abs());
+        let mut wide = key.clone();
+        for k in 1..=nn {
+            for j in 0..n {
+                for side in 0..2 {
+                    if broken(self.pos_row0 + ((k - 1) * n + j) * 2 + side) {
+                        wide.limit_from[2 * j + side] = 1;
+                    }
+                }
+            }
+        }
+        for k in 0..nn {
+            for j in 0..n {
+                let r = self.affine_row0 + (k * n + j) * 2;
+                if broken(r) || broken(r + 1) {
+                    wide.velocity[j] = true;
+                }
+            }
+        }
+        (wide != *key).then_some(wide)
+    }
+
+    /// Solves this tick's values on the rows `key` keeps, with a cached
+    /// solver or a new one; returns the cache slot.
+    fn solve_rows(&mut self, key: RowKey) -> Result<usize> {
+        self.stamp += 1;
+        self.stats.solves += 1;
+        // the smallest cached solver whose rows include the wanted ones,
+        // unless it carries more than `REUSE_EXTRA_STAGES` stages' worth of
+        // rows beyond them
+        let wanted = self.kept_rows(&key).iter().filter(|k| **k).count();
+        let reuse = self
+            .solvers
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.key.covers(&key) && e.rows.len() <= wanted + REUSE_EXTRA_STAGES * self.cfg.horizon)
+            .min_by_key(|(_, e)| e.rows.len())
+            .map(|(i, _)| i);
+        let slot = match reuse {
+            Some(i) => {
+                let entry = &mut self.solvers[i];
+                entry.used = self.stamp;
+                for (v, &g) in entry.a_sub.iter_mut().zip(&entry.a_gather) {
+                    *v = self.a_vals[g];
+                }
+                for (v, &r) in entry.b_sub.iter_mut().zip(&entry.rows) {
+                    *v = self.b_vec[r];
+                }
+                let solver = &mut entry.solver;
+                let upd = solver
+                    .update_P(&self.p_vals)
+                    .and_then(|_| solver.update_q(&self.q_vec))
+                    .and_then(|_| solver.update_A(&entry.a_sub))
+                    .and_then(|_| solver.update_b(&entry.b_sub));
+                upd.map_err(|e| ExecError::Solver(e.to_string()))?;
+                solver.solve();
+                i
+            }
+            None => {
+                let mut entry = self.build_solver(key)?;
+                entry.solver.solve();
+                self.stats.builds += 1;
+                if self.solvers.len() < SOLVER_CACHE {
+                    self.solvers.push(entry);
+                    self.solvers.len() - 1
+                } else {
+                    let (i, _) = self
+                        .solvers
+                        .iter()
+                        .enumerate()
+                        .min_by_key(|(_, e)| e.used)
+                        .ok_or_else(|| ExecError::Solver("empty solver cache".into()))?;
+                    self.solvers[i] = entry;
+                    i
+                }
+            }
+        };
+        self.current = Some(slot);
+        self.stats.rows = self.solvers[slot].rows.len();
+        Ok(slot)
+    }
+
+    /// A solver for the rows `key` keeps, set up with this tick's values.
+    fn build_solver(&self, key: RowKey) -> Result<RowSubsetSolver> {
+        let keep = self.kept_rows(&key);
+        let mut new_row = vec![usize::MAX; self.m];
+        let mut rows = Vec::new();
+        for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+            new_row[r] = rows.len();
+            rows.push(r);
+        }
+        let full = &self.a_csc;
+        let mut colptr = Vec::with_capacity(full.n + 1);
+        let mut rowval = Vec::new();
+        let mut a_gather = Vec::new();
+        colptr.push(0);
+        for c in 0..full.n {
+            for i in full.colptr[c]..full.colptr[c + 1] {
+                let r = new_row[full.rowval[i]];
+                if r != usize::MAX {
+                    rowval.push(r);
+                    a_gather.push(i);
+                }
+            }
+            colptr.push(rowval.len());
+        }
+        let a_sub: Vec<f64> = a_gather.iter().map(|&g| self.a_vals[g]).collect();
+        let b_sub: Vec<f64> = rows.iter().map(|&r| self.b_vec[r]).collect();
+        let a = CscMatrix::new(rows.len(), full.n, colptr, rowval, a_sub.clone());
+        let mut p = self.p_csc.clone();
+        p.nzval.copy_from_slice(&self.p_vals);
+        let cones = [SupportedConeT::NonnegativeConeT(rows.len())];
+        let solver = DefaultSolver::new(&p, &self.q_vec, &a, &b_sub, &cones, self.settings()?)
+            .map_err(|e| ExecError::Solver(e.to_string()))?;
+        Ok(RowSubsetSolver { key, rows, a_gather, a_sub, b_sub, solver, used: self.stamp })
     }
 
     fn settings(&self) -> Result<DefaultSettings<f64>> {
@@ -747,36 +1082,30 @@ impl UpperBodyMpc {
         // ---- solve (wall time of the solver call only, for telemetry)
         let clock = std::time::Instant::now();
         let status;
-        let (solve_time, iterations);
-        match self.solver.as_mut() {
-            Some(solver) => {
-                let upd = solver
-                    .update_P(&self.p_vals)
-                    .and_then(|_| solver.update_q(&self.q_vec))
-                    .and_then(|_| solver.update_A(&self.a_vals))
-                    .and_then(|_| solver.update_b(&self.b_vec));
-                upd.map_err(|e| ExecError::Solver(e.to_string()))?;
-                solver.solve();
+        let mut key = self.screen(q0, halfspaces.len());
+        let mut iterations = 0;
+        let slot = loop {
+            let slot = self.solve_rows(key)?;
+            let solver = &self.solvers[slot].solver;
+            iterations += solver.info.iterations;
+            if !matches!(solver.solution.status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+                break slot;
             }
-            None => {
-                let mut p = self.p_csc.clone();
-                p.nzval.copy_from_slice(&self.p_vals);
-                let mut a = self.a_csc.clone();
-                a.nzval.copy_from_slice(&self.a_vals);
-                let cones = [SupportedConeT::NonnegativeConeT(self.m)];
-                let mut solver = DefaultSolver::new(&p, &self.q_vec, &a, &self.b_vec, &cones, self.settings()?)
-                    .map_err(|e| ExecError::Solver(e.to_string()))?;
-                solver.solve();
-                self.solver = Some(solver);
+            match self.widened(&self.solvers[slot].key, &solver.solution.x) {
+                Some(wider) => {
+                    self.stats.resolves += 1;
+                    key = wider;
+                }
+                None => break slot,
             }
-        }
-        let solver = self.solver.as_ref().ok_or_else(|| ExecError::Solver("solver missing after setup".into()))?;
-        solve_time = clock.elapsed().as_secs_f64();
+        };
+        let solver = &self.solvers[slot].solver;
+        let solve_time = clock.elapsed().as_secs_f64();
         cybo_runtime::metrics::mpc_solve(solve_time);
-        iterations = solver.info.iterations;
         let st = solver.solution.status;
         let x = &solver.solution.x;
         let ok = matches!(st, SolverStatus::Solved | SolverStatus::AlmostSolved) && x.iter().all(|v| v.is_finite());
+        self.last_x = ok.then(|| x.clone());
         let (positions, velocities) = if ok {
             status = if st == SolverStatus::Solved { MpcStatus::Solved } else { MpcStatus::AlmostSolved };
             // integrate the clipped velocities and clip positions: exact box feasibility
@@ -1063,6 +1392,121 @@ mod tests {
         let last: f64 = u_prev.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(first_change[0] > 0.9 * last, "{first_change:?} against {last}");
         assert!(first_change[1] < 0.8 * first_change[0], "{first_change:?}");
+    }
+
+    /// The full QP of `mpc`'s last tick, every row, solved afresh and tightly.
+    fn full_solution(mpc: &UpperBodyMpc) -> Vec<f64> {
+        let (nx, m, _) = mpc.dimensions();
+        let qp = mpc.last_qp();
+        let (pc, pr, ac, ar) = mpc.pattern();
+        let p = CscMatrix::new(nx, nx, pc.to_vec(), pr.to_vec(), qp.p.clone());
+        let a = CscMatrix::new(m, nx, ac.to_vec(), ar.to_vec(), qp.a.clone());
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .tol_gap_abs(1e-10)
+            .tol_gap_rel(1e-10)
+            .tol_feas(1e-10)
+            .build();
+        let cones = [SupportedConeT::NonnegativeConeT(m)];
+        let mut full = DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings.unwrap()).unwrap();
+        full.solve();
+        assert_eq!(full.solution.status, SolverStatus::Solved);
+        full.solution.x
+    }
+
+    /// Largest difference between `mpc`'s last solution and the full QP's.
+    fn off_full(mpc: &UpperBodyMpc) -> f64 {
+        let x = mpc.last_raw_solution().unwrap();
+        x.iter().zip(&full_solution(mpc)).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn leaving_out_implied_limit_rows_leaves_the_solution_as_it_is() {
+        // joint 0 starts 1.48 rad below its limit (2.5 − margin) and the target,
+        // far out at 3 rad, pulls it into the limit at full speed
+        let arm = SerialChain::planar([0.0, 0.0, 1.0], &[0.3, 0.25, 0.1], 2.0);
+        // solved tightly, so that the comparison sees the rows, not the tolerance
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { tolerance: 1e-10, ..cfg() }).unwrap();
+        let m = mpc.dimensions().1;
+        let far =
+            MpcTarget { position: Vector3::new(2.0 * 3f64.cos(), 0.0, 1.0 + 2.0 * 3f64.sin()), orientation: None };
+        let hs = [HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: 0.2 }];
+        let upper = 2.5 - cfg().joint_margin;
+        let mut binding_with_rows_left_out = 0;
+        let mut q = vec![1.0, 0.0, 0.0];
+        let mut u = vec![0.0; 3];
+        for _ in 0..40 {
+            let sol = mpc.solve(&arm, &q, &u, &far, &hs).unwrap();
+            assert!(matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved), "{:?}", sol.status);
+            let rows = mpc.stats().rows;
+            assert!(rows < m, "unused half-space slots are left out");
+            let diff = off_full(&mpc);
+            assert!(diff < 1e-5, "subset and full solutions differ by {diff} rad ({rows} of {m} rows)");
+            // joint 0's upper limit at stage k is row 2·3·(k − 1): binding at
+            // some stage while the row of stage 1 was left out
+            let binds = full_solution(&mpc).iter().step_by(3).any(|&v| v > upper - 1e-6);
+            if binds && !mpc.last_rows().contains(&0) {
+                binding_with_rows_left_out += 1;
+            }
+            q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+        }
+        // the limit binds from the first stage that can reach it, while the
+        // rows of the stages before are left out
+        assert!(binding_with_rows_left_out > 5, "{binding_with_rows_left_out} ticks");
+        assert_eq!(mpc.stats().solves, 40 + mpc.stats().resolves);
+    }
+
+    #[test]
+    fn a_solution_that_breaks_a_left_out_row_is_solved_again_with_it() {
+        let arm = SerialChain::g1_like(Side::Right, false);
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { tolerance: 1e-10, ..cfg() }).unwrap();
+        let m = mpc.dimensions().1;
+        let mut q = arm.rest_posture();
+        let mut u = vec![0.0; 7];
+        let hand = arm.fk(&q).translation.vector;
+        // a plane 10 cm under the hand, and a target where the hand is
+        let hs = [HalfSpace { point: BodyPoint::Hand, normal: [0.0, 0.0, 1.0], offset: hand.z - 0.10 }];
+        let here = MpcTarget { position: hand, orientation: None };
+        for _ in 0..3 {
+            let sol = mpc.solve(&arm, &q, &u, &here, &hs).unwrap();
+            q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+        }
+        // holding still, far from every limit and 10 cm over the plane: the
+        // plane's rows and a few implied-row groups, no speed limit
+        let hs_row0 = 7 * 20 * 4;
+        let speed_rows = 7 * 40..hs_row0;
+        let given = mpc.last_rows();
+        assert!(given.len() < 40, "{} of {m} rows while holding still", given.len());
+        assert!(given.contains(&hs_row0) && !given.contains(&(hs_row0 + 20)), "the half-space in use, not the others");
+        assert!(!given.iter().any(|r| speed_rows.contains(r)));
+        assert_eq!(mpc.stats().resolves, 0);
+        // then a target 40 cm out and 40 cm down: the plan now runs into the
+        // speed limits, which were left out, and is solved again with them
+        let low = MpcTarget { position: hand + Vector3::new(0.4, 0.0, -0.4), orientation: None };
+        let sol = mpc.solve(&arm, &q, &u, &low, &hs).unwrap();
+        assert!(matches!(sol.status, MpcStatus::Solved | MpcStatus::AlmostSolved), "{:?}", sol.status);
+        assert!(mpc.stats().resolves >= 1, "{:?}", mpc.stats());
+        assert!(mpc.last_rows().iter().any(|r| speed_rows.contains(r)), "some speed limit is back");
+        let diff = off_full(&mpc);
+        assert!(diff < 1e-5, "after the re-solve {diff} rad from the full QP");
+    }
+
+    #[test]
+    fn a_row_subset_covers_the_subsets_it_keeps_every_row_of() {
+        let key = |from: [u8; 2], vel: [bool; 2], hs: usize| RowKey {
+            limit_from: from.to_vec(),
+            velocity: vel.to_vec(),
+            halfspaces: hs,
+        };
+        let small = key([16, 21], [false, true], 1);
+        assert!(small.covers(&small));
+        assert!(key([11, 21], [false, true], 1).covers(&small), "limit rows from an earlier stage");
+        assert!(key([16, 16], [true, true], 2).covers(&small), "more of everything");
+        assert!(!key([16, 21], [false, false], 1).covers(&small), "a speed limit missing");
+        assert!(!key([21, 21], [false, true], 1).covers(&small), "limit rows missing");
+        assert!(!key([16, 21], [false, true], 0).covers(&small), "a half-space missing");
     }
 
     #[test]

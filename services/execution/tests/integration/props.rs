@@ -1,7 +1,10 @@
-//! Property tests: MPC limits on random targets, convergence of reachable
+//! Property tests: MPC limits on random targets, row screening against the
+//! full QP, convergence of reachable
 //! targets, unreachable ones reported, paths that avoid obstacles.
 
 use crate::sim::{KinSim, standing};
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 use cybo_execution::coordinator::{ExecStatus, Executor, ExecutorConfig, Reason, StepInput};
 use cybo_execution::g1::G1Arm;
 use cybo_execution::kinematics::{ArmKinematics, Side};
@@ -59,6 +62,43 @@ proptest! {
                 prop_assert!(c >= -2e-3, "half-space violated by {c}");
             }
         }
+    }
+
+    /// Row screening changes nothing: from random postures (anywhere within
+    /// the joint limits, so limits come within reach) towards random
+    /// targets, every tick's solution is the full QP's, every row given,
+    /// solved afresh (both tightly, so the comparison sees the rows, not the
+    /// tolerance; a binding row left out moves the solution by centimetres).
+    #[test]
+    fn row_screening_gives_the_full_qps_solution(
+        tx in 0.0f64..0.7, ty in -0.7f64..0.3, tz in -0.4f64..0.5,
+        top in -0.12f64..-0.02, f in prop::collection::vec(0.0f64..1.0, 7),
+    ) {
+        let arm = G1Arm::new(Side::Right, false);
+        let mut mpc = UpperBodyMpc::new(&arm, MpcConfig { tolerance: 1e-10, ..mpc_cfg() }).unwrap();
+        let target = MpcTarget { position: Vector3::new(tx, ty, tz), orientation: None };
+        let hs = table_halfspaces(top);
+        let mut q: Vec<f64> = arm.bounds().iter().zip(&f).map(|(b, f)| b.lower + 0.03 + f * (b.upper - b.lower - 0.06)).collect();
+        let mut u = vec![0.0; arm.dof()];
+        let (nx, m, _) = mpc.dimensions();
+        for _ in 0..12 {
+            let sol = mpc.solve(&arm, &q, &u, &target, &hs).unwrap();
+            let qp = mpc.last_qp();
+            let (pc, pr, ac, ar) = mpc.pattern();
+            let p = CscMatrix::new(nx, nx, pc.to_vec(), pr.to_vec(), qp.p.clone());
+            let a = CscMatrix::new(m, nx, ac.to_vec(), ar.to_vec(), qp.a.clone());
+            let settings = DefaultSettingsBuilder::default()
+                .verbose(false).tol_gap_abs(1e-10).tol_gap_rel(1e-10).tol_feas(1e-10).build().unwrap();
+            let mut full = DefaultSolver::new(&p, &qp.q, &a, &qp.b, &[SupportedConeT::NonnegativeConeT(m)], settings).unwrap();
+            full.solve();
+            prop_assert_eq!(full.solution.status, SolverStatus::Solved);
+            let x = mpc.last_raw_solution().unwrap();
+            let diff = x.iter().zip(&full.solution.x).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            prop_assert!(diff < 1e-4, "{diff} rad from the full QP ({:?})", mpc.stats());
+            q = sol.positions[0].clone();
+            u = sol.velocities[0].clone();
+        }
+        prop_assert!(mpc.stats().rows < m, "{:?}", mpc.stats());
     }
 
     /// Targets made from reachable postures (above the table) converge.
