@@ -1593,12 +1593,19 @@ fn free_point(
         .iter()
         .filter(|o| o.id != carried.ref_id && o.id != dest.ref_id)
         // standing in it: its bottom between the container's bottom and
-        // rim (the table under a basket has its centre under it too)
+        // rim (the table under a basket has its centre under it too), or a
+        // box that fits the container, rises above its floor and was
+        // extended down to the ground ([`Workspace::settle_on_floor`]):
+        // only its top was seen, the rest hidden by the carried object or
+        // the walls (tidy-desk seed 1: a bottle in the tray seen as its top
+        // 8 cm, and the can was lowered onto it and knocked it out)
         .filter(|o| {
             let floor = dest.centroid[2] - 0.5 * dest.extent[2];
+            let fits = o.half_extents[0].max(o.half_extents[1]) <= 0.5 * dest.extent[0].max(dest.extent[1]);
+            let column = o.bottom() <= 0.0 && o.top() > floor + 0.02 && fits;
             inside([o.center[0], o.center[1]])
                 && o.bottom() < dest.centroid[2] + 0.5 * dest.extent[2]
-                && o.bottom() >= floor - 0.03
+                && (o.bottom() >= floor - 0.03 || column)
         })
         .map(|o| ([o.center[0], o.center[1]], o.half_extents[0].max(o.half_extents[1])))
         .collect();
@@ -1985,6 +1992,28 @@ mod tests {
         )
         .unwrap_or_default();
         assert!(within_floor(&bottle, &pushed, p) && !within_floor(&bottle, &pushed, c), "{p:?} (was {c:?})");
+    }
+
+    #[test]
+    fn a_bottle_in_the_tray_seen_only_at_its_top_still_stands_there() {
+        // the carried can hid the bottle's lower part: its box was only the
+        // top, resting on nothing, and the workspace extended it to the floor
+        let can = handle("can_1", [0.30, -0.10, 1.0], [0.066, 0.066, 0.12]);
+        let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
+        let mut ws = Workspace {
+            obstacles: vec![
+                obstacle("desk_1", [0.45, -0.35, 0.375], [0.3, 0.7, 0.375]),
+                obstacle("bottle_1", [0.40, -0.40, 0.94], [0.033, 0.033, 0.04]),
+            ],
+        };
+        ws.settle_on_floor();
+        assert!(ws.obstacles[1].bottom() <= 0.0, "the bottle's top, extended to the floor");
+        let p = free_spot(&mut carried_place(&can, &tray), &can, &tray, &ws, BASE, None);
+        let p = p.expect("the spot at the tray's centre is the bottle's: it moves");
+        assert!((p[0] - 0.40).hypot(p[1] + 0.40) >= 0.033 + 0.033 + FREE_SPOT_GAP_M - 1e-9, "{p:?} off the bottle");
+        // the desk under the tray, extended the same way, is not in it
+        let desk_only = Workspace { obstacles: vec![ws.obstacles[0].clone()] };
+        assert_eq!(free_spot(&mut carried_place(&can, &tray), &can, &tray, &desk_only, BASE, None), None);
     }
 
     /// Where the tests' robot stands (world xy): in front of the desk, on
