@@ -1535,11 +1535,15 @@ fn free_spot(
     // tray between the stages (tidy-desk seed 11: 22 cm, from over the
     // destination to the start of the lowering, and the can lowered on the
     // diagonal swept the bottle out of the tray).
-    // (A spot the container has moved away from, pushed or re-measured, is
-    // chosen afresh.)
-    let kept = chosen.filter(|p| within_floor(carried, dest, *p));
+    // A spot just off the floor of a container seen a little smaller or
+    // shifted is moved onto the floor, not chosen afresh (tidy-desk seed 15:
+    // the tray seen 7 mm narrower dropped the can's spot on the near side,
+    // the one chosen afresh was across the tray, and the can carried over
+    // there knocked the bottle between them over the rim); a spot the
+    // container has moved away from, pushed, is chosen afresh.
+    let kept = chosen.and_then(|p| onto_floor(carried, dest, p));
     let from = kept.unwrap_or([over.x, over.y]);
-    let best = free_point(carried, dest, world, base, from).or(kept)?;
+    let best = free_point(carried, dest, world, base, from, kept.is_some()).or(kept)?;
     let (dx, dy) = (best[0] - over.x, best[1] - over.y);
     for st in stages.iter_mut().filter(|s| matches!(s.phase, Phase::OverDestination | Phase::Lower)) {
         if let Goal::HandTo { position, .. } = &mut st.goal {
@@ -1551,11 +1555,36 @@ fn free_spot(
 }
 
 /// Whether `carried` stood at `p` (world xy) stays inside `dest`'s floor,
-/// [`FREE_SPOT_WALL_M`] off its walls.
+/// [`FREE_SPOT_WALL_M`] off its walls (the tests' check of [`onto_floor`]).
+#[cfg(test)]
 fn within_floor(carried: &TargetHandle, dest: &TargetHandle, p: [f64; 2]) -> bool {
     let l = container_local(dest, p);
     let [hx, hy] = floor_half(carried, dest);
     l[0].abs() <= hx + 1e-9 && l[1].abs() <= hy + 1e-9
+}
+
+/// How much (m) less than [`FREE_SPOT_TIGHT_GAP_M`] a spot chosen before
+/// may keep to the others and still stay (perceived sides move by a
+/// centimetre from view to view).
+const FREE_SPOT_KEEP_SLACK_M: f64 = 0.01;
+
+/// How far (m) a chosen spot may lie off a container's floor, as seen
+/// again, and still be kept, moved onto it (a container's perceived box
+/// moves by a centimetre or so from view to view).
+const FREE_SPOT_REMEASURE_M: f64 = 0.03;
+
+/// `p` (world xy) moved onto `dest`'s floor for `carried`
+/// ([`floor_half`]), or `None` when it lies more than
+/// [`FREE_SPOT_REMEASURE_M`] off it.
+fn onto_floor(carried: &TargetHandle, dest: &TargetHandle, p: [f64; 2]) -> Option<[f64; 2]> {
+    let l = container_local(dest, p);
+    let [hx, hy] = floor_half(carried, dest);
+    let on = [l[0].clamp(-hx, hx), l[1].clamp(-hy, hy)];
+    if (l[0] - on[0]).hypot(l[1] - on[1]) > FREE_SPOT_REMEASURE_M {
+        return None;
+    }
+    let (s, c) = dest.yaw.sin_cos();
+    Some([dest.centroid[0] + c * on[0] - s * on[1], dest.centroid[1] + s * on[0] + c * on[1]])
 }
 
 /// `p` (world xy) in `dest`'s frame (centred, along its yaw).
@@ -1582,6 +1611,7 @@ fn free_point(
     world: &Workspace,
     base: [f64; 2],
     here: [f64; 2],
+    chosen_before: bool,
 ) -> Option<[f64; 2]> {
     let (s, c) = dest.yaw.sin_cos();
     let inside = |p: [f64; 2]| {
@@ -1643,6 +1673,14 @@ fn free_point(
         })
     };
     if clearance(here) >= need && !behind(here) {
+        return None;
+    }
+    // A spot chosen before, as a tight one, stays while it is within
+    // [`FREE_SPOT_KEEP_SLACK_M`] of tight: else a centimetre of new view
+    // flipped it between the tight spot and a free one behind what stands
+    // in the tray (tidy-desk seed 15: 17 cm across the tray and back within
+    // a second, and the can carried over swept the bottle over the rim).
+    if chosen_before && clearance(here) >= r + FREE_SPOT_TIGHT_GAP_M - FREE_SPOT_KEEP_SLACK_M && !behind(here) {
         return None;
     }
     // the free point nearest the planned one (the far corner of a tray can
@@ -1992,6 +2030,18 @@ mod tests {
         )
         .unwrap_or_default();
         assert!(within_floor(&bottle, &pushed, p) && !within_floor(&bottle, &pushed, c), "{p:?} (was {c:?})");
+        // the tray seen again 2 cm narrower and 1 cm shorter, the spot now
+        // just off its floor: kept, moved onto the floor, not chosen afresh
+        let narrower = handle("tray_1", [0.40, -0.40, 0.78], [0.34, 0.25, 0.06]);
+        let cup = obstacle("cup_1", [0.40, -0.40, 0.83], [0.04, 0.04, 0.05]);
+        let world = Workspace { obstacles: vec![cup] };
+        // (the corner on the robot's right; the choice made afresh is the other one)
+        let edge = [0.40 - (0.18 - 0.0325 - FREE_SPOT_WALL_M), -0.40 - (0.13 - 0.0325 - FREE_SPOT_WALL_M)];
+        assert!(within_floor(&bottle, &tray, edge) && !within_floor(&bottle, &narrower, edge));
+        let p = free_spot(&mut carried_place(&bottle, &narrower), &bottle, &narrower, &world, BASE, Some(edge));
+        let p = p.unwrap_or_default();
+        assert!(within_floor(&bottle, &narrower, p), "{p:?}");
+        assert!((p[0] - edge[0]).hypot(p[1] - edge[1]) < 0.02, "{p:?} stays by {edge:?}");
     }
 
     #[test]
@@ -2014,6 +2064,26 @@ mod tests {
         // the desk under the tray, extended the same way, is not in it
         let desk_only = Workspace { obstacles: vec![ws.obstacles[0].clone()] };
         assert_eq!(free_spot(&mut carried_place(&can, &tray), &can, &tray, &desk_only, BASE, None), None);
+    }
+
+    #[test]
+    fn a_tight_spot_chosen_before_stays_through_a_centimetre_of_new_view() {
+        let bottle = handle("bottle_1", [0.36, 0.1, 1.0], [0.065, 0.065, 0.22]);
+        let tray = handle("tray_1", [0.40, -0.40, 0.78], [0.36, 0.26, 0.06]);
+        let chosen = [0.30, -0.45];
+        // the cup now seen 5 mm nearer than the tight gap allows
+        let at = 0.30 + 0.04 + 0.0325 + FREE_SPOT_TIGHT_GAP_M - 0.005;
+        let world = Workspace { obstacles: vec![obstacle("cup_1", [at, -0.45, 0.83], [0.04, 0.04, 0.05])] };
+        let p = free_spot(&mut carried_place(&bottle, &tray), &bottle, &tray, &world, BASE, Some(chosen));
+        assert_eq!(p, Some(chosen));
+        // chosen afresh, the spot keeps the full gap
+        let fresh = free_spot(&mut carried_place(&bottle, &tray), &bottle, &tray, &world, BASE, None);
+        let f = fresh.unwrap_or_default();
+        assert!((f[0] - at).hypot(f[1] + 0.45) >= 0.04 + 0.0325 + FREE_SPOT_GAP_M - 1e-9, "{f:?}");
+        // a cup seen 2 cm nearer than that: the spot moves
+        let nearer = Workspace { obstacles: vec![obstacle("cup_1", [at - 0.015, -0.45, 0.83], [0.04, 0.04, 0.05])] };
+        let moved = free_spot(&mut carried_place(&bottle, &tray), &bottle, &tray, &nearer, BASE, Some(chosen));
+        assert_ne!(moved, Some(chosen));
     }
 
     /// Where the tests' robot stands (world xy): in front of the desk, on
