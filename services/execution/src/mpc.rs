@@ -369,9 +369,10 @@ const SOLVER_CACHE: usize = 8;
 
 /// The position-limit rows of one joint side are kept from a stage that is
 /// a multiple of this plus one, at or before the first stage where the limit
-/// is reachable: fewer distinct row subsets for a few more rows (bench: with
-/// groups of 5, about 10 of the 280 rows; with single stages 4 rows but
-/// 17 times as many distinct subsets).
+/// is reachable: fewer distinct row subsets for a few more rows (closed-loop
+/// bench, computed from its QPs with 8 solvers kept: with groups of 5, about
+/// 10 of the 280 rows and 8 solver builds in 1000 ticks; with single stages
+/// 4 rows but 139 builds).
 const ROW_GROUP: usize = 5;
 
 /// A joint's velocity rows are given to the solver when last tick's plan,
