@@ -66,9 +66,12 @@ proptest! {
 
     /// Row screening changes nothing: from random postures (anywhere within
     /// the joint limits, so limits come within reach) towards random
-    /// targets, every tick's solution is the full QP's, every row given,
-    /// solved afresh (both tightly, so the comparison sees the rows, not the
-    /// tolerance; a binding row left out moves the solution by centimetres).
+    /// targets, every tick's solution keeps every row of the full QP and is
+    /// as good as the full QP's optimum, solved afresh with every row (both
+    /// tightly). Positions are not compared: where the cost is nearly flat
+    /// (the small posture and trust weights) two solves at 1e-10 land
+    /// 1.7e-4 rad apart; a binding row left out breaks that row by
+    /// centimetres.
     #[test]
     fn row_screening_gives_the_full_qps_solution(
         tx in 0.0f64..0.7, ty in -0.7f64..0.3, tz in -0.4f64..0.5,
@@ -93,8 +96,29 @@ proptest! {
             full.solve();
             prop_assert_eq!(full.solution.status, SolverStatus::Solved);
             let x = mpc.last_raw_solution().unwrap();
-            let diff = x.iter().zip(&full.solution.x).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-            prop_assert!(diff < 1e-4, "{diff} rad from the full QP ({:?})", mpc.stats());
+            // every row of the full QP: A x ≤ b
+            let mut ax = vec![0.0; m];
+            for c in 0..nx {
+                for i in a.colptr[c]..a.colptr[c + 1] {
+                    ax[a.rowval[i]] += a.nzval[i] * x[c];
+                }
+            }
+            let worst = ax.iter().zip(&qp.b).map(|(l, r)| (l - r) / (1.0 + r.abs())).fold(f64::NEG_INFINITY, f64::max);
+            prop_assert!(worst < 1e-6, "a row of the full QP broken by {worst} ({:?})", mpc.stats());
+            // ½ xᵀPx + qᵀx, P given as its upper triangle
+            let cost = |x: &[f64]| {
+                let mut v: f64 = x.iter().zip(&qp.q).map(|(a, b)| a * b).sum();
+                for c in 0..nx {
+                    for i in p.colptr[c]..p.colptr[c + 1] {
+                        let r = p.rowval[i];
+                        let w = if r == c { 0.5 } else { 1.0 };
+                        v += w * p.nzval[i] * x[r] * x[c];
+                    }
+                }
+                v
+            };
+            let (mine, best) = (cost(x), cost(&full.solution.x));
+            prop_assert!(mine <= best + 1e-7 * (1.0 + best.abs()), "cost {mine} against the full QP's {best} ({:?})", mpc.stats());
             q = sol.positions[0].clone();
             u = sol.velocities[0].clone();
         }
