@@ -94,7 +94,15 @@ pub struct MpcConfig {
     pub w_pos: f64,
     /// Position tracking weight of the last stage.
     pub w_terminal: f64,
-    /// Orientation weight relative to position, applied when the target has an orientation.
+    /// Orientation weight relative to position, applied when the target has
+    /// an orientation (the coordinator gives one while a hand carries
+    /// something: the grasp's, heading following the pelvis). Measured at
+    /// 0.4 on 24 December: a bottle lifted tilted 5° in the grasp instead
+    /// of 12° (tidy-desk seed 6, where the 12° knocked the can beside it
+    /// off the desk), and the paper bench's full system came out 159/160
+    /// instead of 158/160, but 3.4 % more ticks, and tidy-desk with
+    /// tabletop-sorting on seeds 21–40 38/40 against 39/40; within the noise
+    /// of one run, so the default stays.
     pub w_rot: f64,
     /// Null-space posture weight.
     pub w_posture: f64,
