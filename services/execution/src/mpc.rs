@@ -405,7 +405,7 @@ pub struct MpcStats {
 struct RowKey {
     /// Per joint side (upper, lower of each joint): the first stage whose
     /// position-limit row is kept (`horizon + 1`: none).
-    limit_from: Vec<u8>,
+    limit_from: Vec<usize>,
     /// Per joint: its velocity rows (every stage, both signs).
     velocity: Vec<bool>,
     /// Half-space slots in use (their rows are always kept).
@@ -432,6 +432,7 @@ const REUSE_EXTRA_STAGES: usize = 2;
 /// A Clarabel solver for one subset of the QP's rows, with its gather maps.
 struct RowSubsetSolver {
     key: RowKey,
+    keep: Vec<bool>,      // per row of the full A, whether it is kept (`kept_rows`)
     rows: Vec<usize>,     // kept rows of the full A, ascending
     a_gather: Vec<usize>, // per nonzero of the subset's A, its index in the full A
     a_sub: Vec<f64>,
@@ -734,7 +735,7 @@ impl UpperBodyMpc {
             let hi = self.upper[j].max(q0[j]);
             let lo = self.lower[j].min(q0[j]);
             for room in [hi - q0[j], q0[j] - lo] {
-                limit_from.push(first(room, self.cfg.dt * self.vmax[j]).min(u8::MAX as usize) as u8);
+                limit_from.push(first(room, self.cfg.dt * self.vmax[j]));
             }
         }
         let velocity = match &self.last_x {
@@ -764,8 +765,8 @@ impl UpperBodyMpc {
         for k in 1..=nn {
             for j in 0..n {
                 let r = self.pos_row0 + ((k - 1) * n + j) * 2;
-                keep[r] = k >= key.limit_from[2 * j] as usize;
-                keep[r + 1] = k >= key.limit_from[2 * j + 1] as usize;
+                keep[r] = k >= key.limit_from[2 * j];
+                keep[r + 1] = k >= key.limit_from[2 * j + 1];
             }
         }
         for k in 0..nn {
@@ -791,13 +792,14 @@ impl UpperBodyMpc {
         s
     }
 
-    /// `key` widened by every left-out row that `x` breaks (beyond the
-    /// tolerance), or `None` when `x` keeps them all.
-    fn widened(&self, key: &RowKey, x: &[f64]) -> Option<RowKey> {
+    /// The row subset of cache slot `slot` widened by every row it leaves
+    /// out that its solution breaks (beyond the tolerance), or `None` when
+    /// the solution keeps them all.
+    fn widened(&self, slot: usize) -> Option<RowKey> {
         let n = self.n;
         let nn = self.cfg.horizon;
-        let keep = self.kept_rows(key);
-        let slack = self.slack(x);
+        let RowSubsetSolver { key, keep, solver, .. } = &self.solvers[slot];
+        let slack = self.slack(&solver.solution.x);
         let tol = self.cfg.tolerance;
         let broken = |r: usize| !keep[r] && slack[r] < -tol * (1.0 + self.b_vec[r].abs());
         let mut wide = key.clone();
@@ -913,7 +915,7 @@ impl UpperBodyMpc {
         let cones = [SupportedConeT::NonnegativeConeT(rows.len())];
         let solver = DefaultSolver::new(&p, &self.q_vec, &a, &b_sub, &cones, self.settings()?)
             .map_err(|e| ExecError::Solver(e.to_string()))?;
-        Ok(RowSubsetSolver { key, rows, a_gather, a_sub, b_sub, solver, used: self.stamp })
+        Ok(RowSubsetSolver { key, keep, rows, a_gather, a_sub, b_sub, solver, used: self.stamp })
     }
 
     fn settings(&self) -> Result<DefaultSettings<f64>> {
@@ -1100,7 +1102,7 @@ impl UpperBodyMpc {
             if !matches!(solver.solution.status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
                 break slot;
             }
-            match self.widened(&self.solvers[slot].key, &solver.solution.x) {
+            match self.widened(slot) {
                 Some(wider) => {
                     self.stats.resolves += 1;
                     key = wider;
@@ -1504,7 +1506,7 @@ mod tests {
 
     #[test]
     fn a_row_subset_covers_the_subsets_it_keeps_every_row_of() {
-        let key = |from: [u8; 2], vel: [bool; 2], hs: usize| RowKey {
+        let key = |from: [usize; 2], vel: [bool; 2], hs: usize| RowKey {
             limit_from: from.to_vec(),
             velocity: vel.to_vec(),
             halfspaces: hs,
