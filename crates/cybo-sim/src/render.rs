@@ -174,8 +174,6 @@ struct RowNoise {
     hi: Vec<u32>,
     /// Standard normal sample per pixel (table entry picked by the draw).
     g: Vec<f32>,
-    /// Each pixel's right neighbour's z (the last pixel's own).
-    right: Vec<f32>,
 }
 
 /// The shaded colour and id of one flat face of one primitive.
@@ -254,7 +252,7 @@ impl Renderer {
             old_z: vec![0.0; w],
             old_tag: vec![0; w],
             noise,
-            row_noise: RowNoise { lo: vec![0; w], hi: vec![0; w], g: vec![0.0; w], right: vec![0.0; w] },
+            row_noise: RowNoise { lo: vec![0; w], hi: vec![0; w], g: vec![0.0; w] },
             wall_id,
         }
     }
@@ -652,7 +650,7 @@ impl Renderer {
             if (z < zmin) | (z > zmax) { 0 } else { mm }
         };
         let table = &*self.noise;
-        let RowNoise { lo, hi, g, right } = &mut self.row_noise;
+        let RowNoise { lo, hi, g } = &mut self.row_noise;
         for v in 0..h {
             let row = &self.zbuf[v * w..(v + 1) * w];
             // Below the last row is the row itself (no step there).
@@ -695,15 +693,17 @@ impl Renderer {
                 let z_mm = mm(zn);
                 if z.is_finite() & keep { z_mm } else { 0 }
             };
-            // The last column's right neighbour is itself. (A shifted copy
-            // of the row, so that one loop of equal-length slices covers
-            // every pixel and only `w % 8` of them are left to scalar code.)
-            right[..w - 1].copy_from_slice(&row[1..]);
-            right[w - 1] = row[w - 1];
-            let (right, below, g, lo, hi) = (&right[..w], &below_row[..w], &g[..w], &lo[..w], &hi[..w]);
-            for i in 0..w {
-                drow[i] = noisy(row[i], right[i], below[i], g[i], lo[i], hi[i]);
+            // Every column but the last has its right neighbour at the next
+            // index: one loop over equal-length slices (the row and the row
+            // shifted by one, without a copy of either), which vectorises.
+            // The last column's right neighbour is itself.
+            let n = w - 1;
+            let (z, right, below, gs, los, his) = (&row[..n], &row[1..], &below_row[..n], &g[..n], &lo[..n], &hi[..n]);
+            let out_row = &mut drow[..n];
+            for i in 0..n {
+                out_row[i] = noisy(z[i], right[i], below[i], gs[i], los[i], his[i]);
             }
+            drow[n] = noisy(row[n], row[n], below_row[n], g[n], lo[n], hi[n]);
         }
     }
 }

@@ -864,7 +864,8 @@ impl Sim {
 
     /// Render and report everything the body senses. The frame is moved
     /// out, not copied: the simulator's frame buffer is left empty and the
-    /// next render allocates a new one.
+    /// next render allocates a new one, unless buffers are handed back
+    /// first ([`Self::recycle_frame`]).
     pub fn observe(&mut self) -> Observation {
         self.render();
         Observation {
@@ -874,6 +875,27 @@ impl Sim {
             frame: std::mem::take(&mut self.frame),
             labels: self.labels(),
             robot: self.robot_state(),
+        }
+    }
+
+    /// Hands back the buffers of a frame an observer is done with (from
+    /// [`Self::observe`]): the next render writes into them in place, where
+    /// an empty buffer would be allocated and zero-filled (2.1 MB a frame at
+    /// 640×480). Each image's buffer is taken only where the simulator has
+    /// none; whatever they hold is overwritten, every pixel of every image
+    /// (a frame rendered into them is the frame rendered afresh, bit for
+    /// bit; a test checks it).
+    pub fn recycle_frame(&mut self, frame: Frame) {
+        let Frame { rgb, depth, ids, .. } = frame;
+        let own = &mut self.frame;
+        if own.rgb.capacity() == 0 {
+            own.rgb = rgb;
+        }
+        if own.depth.capacity() == 0 {
+            own.depth = depth;
+        }
+        if own.ids.capacity() == 0 {
+            own.ids = ids;
         }
     }
 

@@ -12,7 +12,7 @@
 //! the body, base velocities are clamped to the gait's limits, and an
 //! e-stop latches zero motion until the next `Reset`.
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard, Weak};
 use std::time::{Duration, Instant};
 
 use cybo_proto::v1 as pb;
@@ -103,11 +103,77 @@ fn log_moved(sim: &Sim, seen_at: &mut Vec<nalgebra::Vector3<f64>>) {
     }
 }
 
+/// Image buffers of observations their receiver is done with, for the
+/// next render to write into (see [`Pooled`]): the colour buffers, and the
+/// depth and id buffers together (both `u16`, one pixel each).
+#[derive(Default)]
+struct FramePool {
+    bytes: Vec<Vec<u8>>,
+    words: Vec<Vec<u16>>,
+}
+
+impl std::fmt::Debug for FramePool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FramePool").field("bytes", &self.bytes.len()).field("words", &self.words.len()).finish()
+    }
+}
+
+/// Buffers of each kind the pool keeps: a lockstep episode has one frame
+/// in flight; the rest is freed.
+const POOL_FRAMES: usize = 2;
+
+/// A pixel type a [`FramePool`] stacks.
+trait PoolPixel: bytemuck::Pod + Send + Sync {
+    /// The pool's stack for this type, and how many buffers it keeps.
+    fn stack(pool: &mut FramePool) -> (&mut Vec<Vec<Self>>, usize);
+}
+
+impl PoolPixel for u8 {
+    fn stack(pool: &mut FramePool) -> (&mut Vec<Vec<u8>>, usize) {
+        (&mut pool.bytes, POOL_FRAMES)
+    }
+}
+
+impl PoolPixel for u16 {
+    fn stack(pool: &mut FramePool) -> (&mut Vec<Vec<u16>>, usize) {
+        (&mut pool.words, 2 * POOL_FRAMES)
+    }
+}
+
+/// An image buffer that goes back to its backend's pool when the last
+/// holder of its bytes drops them: in process, once grounding has read
+/// the frame; over the network, once it is sent. The next render then
+/// writes into it instead of allocating and zero-filling 2 MB a frame
+/// (`Sim::recycle_frame`).
+struct Pooled<T: PoolPixel> {
+    buf: Vec<T>,
+    pool: Weak<Mutex<FramePool>>,
+}
+
+impl<T: PoolPixel> AsRef<[u8]> for Pooled<T> {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(&self.buf)
+    }
+}
+
+impl<T: PoolPixel> Drop for Pooled<T> {
+    fn drop(&mut self) {
+        let Some(pool) = self.pool.upgrade() else { return };
+        let mut pool = pool.lock().unwrap_or_else(|p| p.into_inner());
+        let (stack, keep) = T::stack(&mut pool);
+        if stack.len() < keep {
+            stack.push(std::mem::take(&mut self.buf));
+        }
+    }
+}
+
 /// The simulated body behind the bridge.
 #[derive(Debug, Clone)]
 pub struct SimBackend {
     state: Arc<Mutex<State>>,
     settings: SimSettings,
+    /// Buffers of frames already observed (see [`Pooled`]).
+    pool: Arc<Mutex<FramePool>>,
 }
 
 impl SimBackend {
@@ -115,6 +181,7 @@ impl SimBackend {
         SimBackend {
             state: Arc::new(Mutex::new(State { sim: None, scene: String::new(), latest: None, seen_at: Vec::new() })),
             settings,
+            pool: Arc::default(),
         }
     }
 
@@ -159,8 +226,19 @@ impl SimBackend {
             let t = sim.time();
             return Ok(pb::Observation { stamp: Some(stamp(t)), frame: None, robot: Some(robot_to_pb(&robot, t)) });
         }
+        {
+            let mut pool = self.pool.lock().unwrap_or_else(|p| p.into_inner());
+            let (rgb, depth, ids) = (pool.bytes.pop(), pool.words.pop(), pool.words.pop());
+            drop(pool);
+            sim.recycle_frame(cybo_sim::Frame {
+                rgb: rgb.unwrap_or_default(),
+                depth: depth.unwrap_or_default(),
+                ids: ids.unwrap_or_default(),
+                ..Default::default()
+            });
+        }
         let obs = sim.observe();
-        Ok(observation_to_pb(obs))
+        Ok(observation_to_pb(obs, Some(&self.pool)))
     }
 
     /// `Step(command, dt)`. Lockstep: advance by `dt` following the
@@ -318,20 +396,18 @@ fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
     format!("{}({})", c.key, args.join(", "))
 }
 
-/// A `u16` image's pixels as the little-endian bytes the wire carries.
-struct U16Le(Vec<u16>);
-
-impl AsRef<[u8]> for U16Le {
-    fn as_ref(&self) -> &[u8] {
-        bytemuck::cast_slice(&self.0)
-    }
+/// `v` as the bytes the wire carries, without a copy, going back to `pool`
+/// (if any) when dropped.
+fn pooled_bytes<T: PoolPixel>(v: Vec<T>, pool: Option<&Arc<Mutex<FramePool>>>) -> bytes::Bytes {
+    let pool = pool.map(Arc::downgrade).unwrap_or_default();
+    bytes::Bytes::from_owner(Pooled { buf: v, pool })
 }
 
 /// `v` as little-endian bytes: on a little-endian host the pixels
 /// themselves, without a copy (a frame's depth and ids are 1.2 MB).
-fn u16_bytes(v: Vec<u16>) -> bytes::Bytes {
+fn u16_bytes(v: Vec<u16>, pool: Option<&Arc<Mutex<FramePool>>>) -> bytes::Bytes {
     if cfg!(target_endian = "little") {
-        bytes::Bytes::from_owner(U16Le(v))
+        pooled_bytes(v, pool)
     } else {
         v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>().into()
     }
@@ -370,9 +446,10 @@ fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
     }
 }
 
-/// The simulator's observation as the wire observation (the RGB buffer
-/// moves; depth and ids are re-encoded as little-endian bytes).
-pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
+/// The simulator's observation as the wire observation (the image buffers
+/// move; depth and ids are little-endian bytes). With a pool, each image's
+/// buffer goes back to it when its bytes are dropped.
+fn observation_to_pb(obs: cybo_sim::Observation, pool: Option<&Arc<Mutex<FramePool>>>) -> pb::Observation {
     let f = obs.frame;
     let i = &obs.camera.intrinsics;
     let (width, height) = (f.width, f.height);
@@ -389,9 +466,9 @@ pub fn observation_to_pb(obs: cybo_sim::Observation) -> pb::Observation {
             cy: i.cy,
         }),
         camera_pose: Some(pose_to_pb(&obs.camera.pose)),
-        rgb: Some(image(pb::ImageEncoding::Rgb8, f.rgb.into())),
-        depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(f.depth))),
-        instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(f.ids))),
+        rgb: Some(image(pb::ImageEncoding::Rgb8, pooled_bytes(f.rgb, pool))),
+        depth: Some(image(pb::ImageEncoding::DepthU16Mm, u16_bytes(f.depth, pool))),
+        instance_ids: Some(image(pb::ImageEncoding::InstanceU16, u16_bytes(f.ids, pool))),
         labels: obs
             .labels
             .iter()
@@ -463,7 +540,7 @@ mod tests {
 
     #[test]
     fn u16_images_go_out_little_endian() {
-        let b = u16_bytes(vec![0x0102, 0xFFFE, 0, 1000]);
+        let b = u16_bytes(vec![0x0102, 0xFFFE, 0, 1000], None);
         assert_eq!(&b[..], &[0x02, 0x01, 0xFE, 0xFF, 0, 0, 0xE8, 0x03]);
     }
 
@@ -525,6 +602,54 @@ mod tests {
         assert!((segs[0].0 - 0.05).abs() < 1e-12);
         assert!(segs[1].0.is_infinite());
         assert_eq!(segs[1].1.joint_targets[0].position, 0.2);
+    }
+
+    /// An observation's image buffers, once dropped, are what the next
+    /// frame is rendered into, and that frame is the one a backend that
+    /// never reuses a buffer sends.
+    #[test]
+    fn dropped_frames_are_rendered_into_again_with_the_same_pixels() {
+        let reset = pb::ResetBodyRequest { scene: "tidy-desk".into(), seed: 2 };
+        let (a, b) = (SimBackend::new(SimSettings::default()), SimBackend::new(SimSettings::default()));
+        for backend in [&a, &b] {
+            if let Err(e) = backend.reset(&reset) {
+                panic!("reset: {e}");
+            }
+        }
+        let images = |o: &pb::Observation| {
+            let f = o.frame.clone().unwrap_or_default();
+            [f.rgb, f.depth, f.instance_ids].map(|i| i.unwrap_or_default().data)
+        };
+        let (mut kept, mut sent_by_b) = (Vec::new(), Vec::new());
+        for k in 0..4 {
+            let (oa, ob) = match (a.observe(&pb::ObserveRequest::default()), b.observe(&pb::ObserveRequest::default()))
+            {
+                (Ok(oa), Ok(ob)) => (oa, ob),
+                (ra, rb) => panic!("observe {k}: {:?} {:?}", ra.err(), rb.err()),
+            };
+            let (ia, ib) = (images(&oa), images(&ob));
+            assert_eq!(ia, ib, "frame {k}");
+            let at: Vec<usize> = ia.iter().map(|d| d.as_ptr() as usize).collect();
+            if k > 0 {
+                // the previous frame's buffers, depth and ids in either order
+                let mut was: Vec<usize> = kept.clone();
+                let mut now = at.clone();
+                was[1..].sort_unstable();
+                now[1..].sort_unstable();
+                assert_eq!(now, was, "frame {k} went into the buffers of frame {}", k - 1);
+            }
+            kept = at;
+            // `b` keeps every frame it sent, so it always renders afresh
+            sent_by_b.push(ob);
+            drop((oa, ia));
+            for backend in [&a, &b] {
+                if let Err(e) =
+                    backend.step(&pb::StepBodyRequest { command: Some(pb::BodyCommand::default()), dt: 0.1 })
+                {
+                    panic!("step: {e}");
+                }
+            }
+        }
     }
 
     #[test]

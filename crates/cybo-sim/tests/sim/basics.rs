@@ -125,6 +125,39 @@ fn observed_frames_are_the_rendered_ones() {
     }
 }
 
+/// A frame rendered into handed-back buffers, whatever they hold, is the
+/// frame rendered into fresh ones: every pixel of every image is written.
+/// The bridge hands each observation's buffers back this way.
+#[test]
+fn frames_rendered_into_recycled_buffers_are_the_fresh_ones() {
+    let mut a = Sim::builtin("tidy-desk", 5).unwrap_or_else(|e| panic!("{e}"));
+    let mut b = Sim::builtin("tidy-desk", 5).unwrap_or_else(|e| panic!("{e}"));
+    for k in 0..4u8 {
+        let mut old = a.observe().frame;
+        let fresh = b.observe().frame;
+        assert_eq!(old, fresh, "frame {k}");
+        // garbage in every pixel, and buffers too short or too long
+        old.rgb.fill(0xA5 ^ k);
+        old.depth.fill(0xBEEF);
+        old.ids.fill(0x7777);
+        match k {
+            1 => old.depth.truncate(1000),
+            2 => old.ids.extend(std::iter::repeat_n(9, 5000)),
+            _ => {}
+        }
+        let at = (old.rgb.as_ptr() as usize, old.depth.as_ptr() as usize, old.ids.as_ptr() as usize);
+        a.recycle_frame(old);
+        stand(&mut a, 0.1);
+        stand(&mut b, 0.1);
+        let (again, twin) = (a.observe().frame, b.observe().frame);
+        assert_eq!(again, twin, "frame {k} rendered into recycled buffers");
+        let reused = (again.rgb.as_ptr() as usize, again.depth.as_ptr() as usize, again.ids.as_ptr() as usize);
+        assert_eq!(reused, at, "frame {k}: the buffers handed back were written in place");
+        a.recycle_frame(again);
+        b.recycle_frame(twin);
+    }
+}
+
 #[test]
 fn a_known_box_renders_at_the_right_depth_and_id() {
     let spec = SceneSpec::from_toml(BOX_SCENE, "box.toml").unwrap_or_else(|e| panic!("{e}"));
