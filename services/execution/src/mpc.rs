@@ -102,7 +102,13 @@ pub struct MpcConfig {
     /// off the desk), and the paper bench's full system came out 159/160
     /// instead of 158/160, but 3.4 % more ticks, and tidy-desk with
     /// tabletop-sorting on seeds 21–40 38/40 against 39/40; within the noise
-    /// of one run, so the default stays.
+    /// of one run, so the default stays. Tried again the same night at 0.4 in
+    /// the Lift and Lower phases only (where tabletop-sorting seed 10's can,
+    /// tilted 16° while lowered, caught the tray's wall and shoved the tray,
+    /// and the bottle in it fell off the table): tidy-desk seed 6 and
+    /// tabletop-sorting seed 10 succeeded, but tidy-desk seeds 2 and 3 failed
+    /// instead (158/160 again), the no-supervisor variant 116/160, with
+    /// 3.0 % more ticks. Not taken either.
     pub w_rot: f64,
     /// Null-space posture weight.
     pub w_posture: f64,
