@@ -1487,7 +1487,14 @@ const FREE_SPOT_GRID: usize = 7;
 /// Gap (m) kept between an object put into a container and the walls of
 /// its perceived box: that box is a centimetre or two larger than the
 /// container each side, and the wall is a centimetre thick (an orange put
-/// 6 mm inside the perceived box of a basket landed on its rim).
+/// 6 mm inside the perceived box of a basket landed on its rim). Tried on
+/// 24 December, not kept: adding the sideways swing of the carried
+/// object's bottom, tilted 15° in the hand (half its height times sin 15°;
+/// tabletop-sorting seed 10's can, tilted 16° while lowered 1.5 cm from the
+/// tray's wall, caught it and shoved the tray, and the bottle in it fell off
+/// the table). Sorting came out 20/20, but tidy-desk fell from 19/20 to
+/// 14/20 with two premature `done`s: three things in the tray, each kept
+/// 1–3 cm further from the walls, crowded one another.
 const FREE_SPOT_WALL_M: f64 = 0.03;
 /// Gap (m) kept between an object put into a container and the objects
 /// already in it: their tracks are a centimetre or two off, the carried one
