@@ -15,7 +15,10 @@
 //! with the same arithmetic. Their p99 is what this machine adds to work of
 //! that length that reads nothing, and that reads the weights once; where
 //! tract-onnx's tail is near the second's, the tail is the host's, not the
-//! runtime's. Before the timed run both paths take
+//! runtime's. With `CYBO_POLICY_COLD=<n>`, each of the four items also
+//! takes `n` steps timed right after a read of 128 MB (which leaves none of
+//! its code or data in any cache level) and their medians are printed: what
+//! a step costs when the machine has evicted everything it uses. Before the timed run both paths take
 //! [`WARMUP_STEPS`] untimed steps on the same observations (first-touch page
 //! faults, tract's lazily allocated scratch space, the allocator reaching its
 //! steady state), then go back to their initial recurrent state, so the timed
@@ -98,6 +101,46 @@ fn rounds_for(target: f64, work: impl Fn(u64, u64)) -> u64 {
     n
 }
 
+/// `n` steps of each item, each right after a read of 128 MB (one load
+/// per cache line): the medians of steps that find nothing in any cache.
+fn cold_steps(
+    n: usize,
+    native: &mut NativePolicy,
+    tract: &mut TractPolicy,
+    rounds: u64,
+    weights: &[f32],
+    sweep_rounds: u64,
+) {
+    let evict: Vec<u64> = vec![1; 16 << 20];
+    let flush = || black_box(evict.iter().step_by(8).sum::<u64>());
+    let mut t = [vec![], vec![], vec![], vec![]];
+    for k in 0..n {
+        let o = obs(k);
+        let mut timed = |i: usize, step: &mut dyn FnMut()| {
+            flush();
+            let t0 = Instant::now();
+            step();
+            t[i].push(t0.elapsed().as_secs_f64());
+        };
+        timed(0, &mut || {
+            black_box(native.forward(black_box(&o)));
+        });
+        timed(1, &mut || {
+            black_box(tract.forward(black_box(&o), None).unwrap());
+        });
+        timed(2, &mut || {
+            black_box(fixed_work(black_box(rounds), k as u64));
+        });
+        timed(3, &mut || {
+            black_box(sweep_then_work(black_box(weights), black_box(sweep_rounds), k as u64));
+        });
+    }
+    let [a, b, c, d] = t.map(|mut v| quantile(&mut v, 0.5) * 1e6);
+    println!(
+        "cold (after a 128 MB read), medians of {n}: native {a:.2} µs, tract-onnx {b:.2} µs, arithmetic floor {c:.2} µs, weights-read floor {d:.2} µs"
+    );
+}
+
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[((v.len() as f64 - 1.0) * q).round() as usize]
@@ -134,6 +177,9 @@ fn bench(c: &mut Criterion) {
     let sweep_rounds = rounds_for(target, |n, k| {
         black_box(sweep_then_work(black_box(&weights), black_box(n), k));
     });
+    if let Some(cold) = std::env::var("CYBO_POLICY_COLD").ok().and_then(|v| v.parse::<usize>().ok()) {
+        cold_steps(cold, &mut native, &mut tract, rounds, &weights, sweep_rounds);
+    }
     native.reset_to_initial();
     tract.set_state(LstmState::zeros());
     let mut tn = Vec::with_capacity(n);
