@@ -7,19 +7,23 @@
 //!
 //! Every step is timed on its own with `Instant`, native and tract-onnx
 //! alternating, so the p99 includes whatever the machine does meanwhile
-//! (preemption, a busy neighbour). Two more timed items in the same loop
-//! are the host's floors, each sized before the timed run to take as long
-//! as tract-onnx's median step: plain arithmetic (a serial xorshift chain:
-//! no memory traffic, nothing to allocate), and one sum over a buffer the
-//! size of the policy's weights (124.6 KB, what a step must read) padded
-//! with the same arithmetic. Their p99 is what this machine adds to work of
-//! that length that reads nothing, and that reads the weights once; where
-//! tract-onnx's tail is near the second's, the tail is the host's, not the
-//! runtime's. With `CYBO_POLICY_COLD=<n>`, each of the four items also
-//! takes `n` steps timed right after a read of 128 MB (which leaves none of
-//! its code or data in any cache level) and their medians are printed: what
-//! a step costs when the machine has evicted everything it uses. Before the timed run both paths take
-//! [`WARMUP_STEPS`] untimed steps on the same observations (first-touch page
+//! (preemption, a busy neighbour).
+//!
+//! Two more timed items in the same loop are the host's floors, each sized
+//! before the timed run to take as long as tract-onnx's median step: plain
+//! arithmetic (a serial xorshift chain: no memory traffic, nothing to
+//! allocate), and one sum over a buffer the size of the policy's weights
+//! (124.6 KB, what a step must read) padded with the same arithmetic. Their
+//! p99 is what this machine adds to work of that length that reads nothing,
+//! and that reads the weights once; where tract-onnx's tail is near the
+//! second's, the tail is the host's, not the runtime's.
+//!
+//! With `CYBO_POLICY_COLD=<n>`, each of the four items also takes `n` steps
+//! timed right after a read of 128 MB (which leaves none of its code or
+//! data in any cache level) and their medians are printed: what a step
+//! costs when the machine has evicted everything it uses.
+//!
+//! Before the timed run both paths take [`WARMUP_STEPS`] untimed steps on the same observations (first-touch page
 //! faults, tract's lazily allocated scratch space, the allocator reaching its
 //! steady state), then go back to their initial recurrent state, so the timed
 //! steps see exactly the inputs and states they saw without the warm-up.
