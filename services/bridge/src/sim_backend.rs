@@ -238,7 +238,7 @@ impl SimBackend {
             });
         }
         let obs = sim.observe();
-        Ok(observation_to_pb(obs, Some(&self.pool)))
+        Ok(observation_to_pb(obs, &Arc::downgrade(&self.pool)))
     }
 
     /// `Step(command, dt)`. Lockstep: advance by `dt` following the
@@ -397,15 +397,14 @@ fn condition_text(c: &cybo_sim::ConditionStatus) -> String {
 }
 
 /// `v` as the bytes the wire carries, without a copy, going back to `pool`
-/// (if any) when dropped.
-fn pooled_bytes<T: PoolPixel>(v: Vec<T>, pool: Option<&Arc<Mutex<FramePool>>>) -> bytes::Bytes {
-    let pool = pool.map(Arc::downgrade).unwrap_or_default();
-    bytes::Bytes::from_owner(Pooled { buf: v, pool })
+/// (while it lives) when dropped.
+fn pooled_bytes<T: PoolPixel>(v: Vec<T>, pool: &Weak<Mutex<FramePool>>) -> bytes::Bytes {
+    bytes::Bytes::from_owner(Pooled { buf: v, pool: pool.clone() })
 }
 
 /// `v` as little-endian bytes: on a little-endian host the pixels
 /// themselves, without a copy (a frame's depth and ids are 1.2 MB).
-fn u16_bytes(v: Vec<u16>, pool: Option<&Arc<Mutex<FramePool>>>) -> bytes::Bytes {
+fn u16_bytes(v: Vec<u16>, pool: &Weak<Mutex<FramePool>>) -> bytes::Bytes {
     if cfg!(target_endian = "little") {
         pooled_bytes(v, pool)
     } else {
@@ -447,9 +446,9 @@ fn robot_to_pb(r: &cybo_sim::RobotObservation, t: f64) -> pb::RobotState {
 }
 
 /// The simulator's observation as the wire observation (the image buffers
-/// move; depth and ids are little-endian bytes). With a pool, each image's
-/// buffer goes back to it when its bytes are dropped.
-fn observation_to_pb(obs: cybo_sim::Observation, pool: Option<&Arc<Mutex<FramePool>>>) -> pb::Observation {
+/// move; depth and ids are little-endian bytes). Each image's buffer goes
+/// back to `pool` when its bytes are dropped.
+fn observation_to_pb(obs: cybo_sim::Observation, pool: &Weak<Mutex<FramePool>>) -> pb::Observation {
     let f = obs.frame;
     let i = &obs.camera.intrinsics;
     let (width, height) = (f.width, f.height);
@@ -540,7 +539,7 @@ mod tests {
 
     #[test]
     fn u16_images_go_out_little_endian() {
-        let b = u16_bytes(vec![0x0102, 0xFFFE, 0, 1000], None);
+        let b = u16_bytes(vec![0x0102, 0xFFFE, 0, 1000], &Weak::new());
         assert_eq!(&b[..], &[0x02, 0x01, 0xFE, 0xFF, 0, 0, 0xE8, 0x03]);
     }
 
