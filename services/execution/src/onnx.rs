@@ -11,7 +11,7 @@
 //!                                                  W = [W_ih | W_hh], gates i, o, f, c
 //! h_out, c_out = Squeeze(h_n), Squeeze(c_n)        [1,64]
 //! z      = Gemm(h_out, W1, b1)                     [1,32]
-//! action = Gemm(Relu(Exp(Min(z, 0)) − 1 − z) + z, W2, b2)  [1,12]
+//! action = Gemm(Max(Min(Exp(z) − 1, 0), z), W2, b2)  [1,12]
 //! outputs action, h_out, c_out
 //! ```
 //!
@@ -34,14 +34,20 @@
 //!   gets here, by `build_observation`): it keeps tract's declutter pass from
 //!   pushing the `Concat` into the product, which would split it into a 47-
 //!   and a 64-wide one again.
-//! - `ELU(z) = Relu(e^min(z,0) − 1 − z) + z` (α = 1), which tract runs as a
-//!   min, an exp and one fused elementwise chain (`OptBinChain`) instead of its
+//! - `ELU(z) = Max(Min(e^z − 1, 0), z)` (α = 1), which tract runs as an exp
+//!   and one fused elementwise chain (`OptBinChain`) instead of its
 //!   compare/select expansion of `Elu`. tract folds a run of binary ops into
 //!   one chain only while each takes the previous result as its first
-//!   operand, hence `z` added last. That form keeps a NaN z a NaN (z is added
-//!   back outside the Relu), unlike `Max(z, e^min(z,0) − 1)`; it differs from
-//!   ELU only at z = −∞, which a finite state and finite weights cannot
-//!   produce.
+//!   operand, hence `z` last. For z > 0, `e^z − 1 > 0` and the `Min` gives 0;
+//!   for z ≤ 0, `e^z − 1 ≥ z`. A z past e^z's range gives +∞ − 1, which the
+//!   `Min` takes to 0, so the form is exact there too, and ELU(−∞) = −1. It
+//!   replaced `Relu(e^min(z,0) − 1 − z) + z` (one node more, 5–6 % of a step;
+//!   `tests/peers/README.md`), whose one advantage, carrying a NaN z through
+//!   where tract's `Min`/`Max` return the other operand, cannot come into
+//!   play: a NaN observation is refused by `build_observation`, the weights
+//!   are checked finite at load, and a NaN in `h_in` or `c_in` already comes
+//!   out finite from the `Max` fence and the fused cell (so, unlike the native
+//!   path, this graph does not carry a NaN state through to the action).
 //!
 //! The LSTM's tanh of the g gate is tract's tanh kernel, where the native path
 //! computes `2σ(2g) − 1`; the agreement tests hold both paths to the
@@ -154,14 +160,12 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
         node("Squeeze", &["h_n", "axis0"], &["h_out"], vec![]),
         node("Squeeze", &["c_n", "axis0"], &["c_out"], vec![]),
         node("Gemm", &["h_out", "W1", "b1"], &["z1"], vec![attr_int("transB", 1)]),
-        // ELU(z) = Relu(e^min(z, 0) − 1 − z) + z, z added last so that the
-        // −1, −z, Relu, +z run is one chain
-        node("Min", &["z1", "zero"], &["z1_neg"], vec![]),
-        node("Exp", &["z1_neg"], &["exp_neg"], vec![]),
-        node("Sub", &["exp_neg", "one"], &["elu_neg"], vec![]),
-        node("Sub", &["elu_neg", "z1"], &["elu_gap"], vec![]),
-        node("Relu", &["elu_gap"], &["elu_lift"], vec![]),
-        node("Add", &["elu_lift", "z1"], &["a1"], vec![]),
+        // ELU(z) = Max(Min(e^z − 1, 0), z), the previous result first in each
+        // binary op so that the −1, Min, Max run is one chain (module doc)
+        node("Exp", &["z1"], &["exp_z"], vec![]),
+        node("Sub", &["exp_z", "one"], &["expm1_z"], vec![]),
+        node("Min", &["expm1_z", "zero"], &["elu_neg"], vec![]),
+        node("Max", &["elu_neg", "z1"], &["a1"], vec![]),
         node("Gemm", &["a1", "W2", "b2"], &["action"], vec![attr_int("transB", 1)]),
     ];
     let graph = pb::GraphProto {
@@ -481,7 +485,7 @@ mod tests {
     }
 
     /// The LSTM step runs as tract's fused cell, the ELU's tail as one
-    /// elementwise chain (see the module doc): 13 computing nodes in all.
+    /// elementwise chain (see the module doc): 12 computing nodes in all.
     #[test]
     fn the_cell_and_the_elu_are_fused() {
         let p = TractPolicy::from_onnx_bytes(&export_policy_onnx(&weights())).unwrap();
@@ -490,9 +494,9 @@ mod tests {
         assert_eq!(ops.iter().filter(|n| *n == "LstmEpilogue").count(), 1, "{model}");
         assert!(!ops.iter().any(|n| n == "Scan" || n == "Slice" || n == "Sigmoid"), "{model}");
         let chains: Vec<&String> = ops.iter().filter(|n| n.starts_with("OptBinChain")).collect();
-        assert_eq!(chains, ["OptBinChain(Sub+Sub+Max+Add)"], "{model}");
+        assert_eq!(chains, ["OptBinChain(Sub+Min+Max)"], "{model}");
         let computing = ops.iter().filter(|n| *n != "Const" && *n != "Source").count();
-        assert_eq!(computing, 13, "{model}");
+        assert_eq!(computing, 12, "{model}");
     }
 
     /// A model declaring a symbolic batch runs with batch 1, as the export does.
