@@ -14,7 +14,10 @@
 //! [`ExecError::field`] the offending field path for INVALID_ARGUMENT. The
 //! input types live in [`types`] (plain Rust, converted from proto at the
 //! boundary). Joint-level bodies run [`policy::WalkingController`] at 50 Hz
-//! on the tick's base command (velocity and gait id).
+//! on the tick's base command (velocity and gait id): the bridge's `g1`
+//! backend does so in its `low` mode, next to the body, since `Step` comes
+//! at the agent's tick (10 Hz); velocity-level bodies (the simulator, the
+//! G1 in `loco` mode) walk by themselves.
 //!
 //! Modules: [`gait`] (the 12-clip / 7-primitive table), [`policy`] and
 //! [`onnx`] (unitree's G1 walking policy, native and tract-onnx),

@@ -16,7 +16,11 @@
 //!    stiffness ramped in over `ramp` (the startup ramp), velocities clamped
 //!    to the URDF velocity limits, and the position error bounded so that
 //!    `kp·(q* − q) + kd·|dq* − dq|` stays within the joint's effort limit
-//!    (the torque clamp; the feed-forward torque is zero).
+//!    (the torque clamp; the feed-forward torque is zero). In `low` mode the
+//!    legs (joints 0–11) follow the walking policy's targets
+//!    ([`LegDrive`], see `walk`) instead of the command: limit clamp, ramp
+//!    and torque clamp as above, but no target rate limit, since the policy
+//!    was trained to move its PD targets a step at a time at 50 Hz.
 //!
 //! Damping: every motor enabled with `kp = 0`, `kd = DAMPING_KD`, zero
 //! torque — the body sags slowly instead of holding or falling limp.
@@ -51,6 +55,21 @@ pub fn default_gains(joint: usize) -> (f64, f64) {
     }
 }
 
+/// Leg joints a walking policy drives (G1 order 0–11).
+pub const LEG_JOINTS: usize = 12;
+
+/// A walking policy's PD targets for the legs (joints 0–11), held between
+/// its 50 Hz steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LegDrive {
+    /// Position targets, rad.
+    pub q: [f64; LEG_JOINTS],
+    /// Stiffness, N·m/rad (clamped to [`MAX_KP`]).
+    pub kp: [f64; LEG_JOINTS],
+    /// Damping, N·m·s/rad (clamped to [`MAX_KD`]).
+    pub kd: [f64; LEG_JOINTS],
+}
+
 /// What the body is asked to do, as accepted by the bridge (already
 /// validated: finite numbers, known joints, increasing times).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -66,6 +85,8 @@ pub struct Command {
     pub kd: Vec<f64>,
     /// Base velocity (vx, vy, wz), `loco` mode only.
     pub base: Option<[f64; 3]>,
+    /// Gait id (0..=11) of the base command (0 without one).
+    pub gait: u8,
     /// Hand closure 0..1 (left, right).
     pub hands: [Option<f64>; 2],
 }
@@ -278,6 +299,18 @@ impl Controller {
     /// The next command at `now`, from the latest state and command (with
     /// its arrival time).
     pub fn tick(&mut self, now: Instant, state: Option<&Measured>, command: Option<(&Command, Instant)>) -> Output {
+        self.tick_with_legs(now, state, command, None)
+    }
+
+    /// [`Controller::tick`], with the legs driven by `legs` when given
+    /// (every other rule as there; the legs' targets are not rate limited).
+    pub fn tick_with_legs(
+        &mut self,
+        now: Instant,
+        state: Option<&Measured>,
+        command: Option<(&Command, Instant)>,
+        legs: Option<&LegDrive>,
+    ) -> Output {
         let Some(m) = state.filter(|m| now.saturating_duration_since(m.at) <= self.settings.lowstate_timeout) else {
             self.disarm();
             return Output { phase: Phase::Blind, joints: vec![], mode_machine: 0, ramp: 0.0, clamped: false };
@@ -319,6 +352,13 @@ impl Controller {
                 }
             }
         }
+        if let Some(l) = legs {
+            for j in 0..LEG_JOINTS {
+                want_q[j] = l.q[j];
+                want_dq[j] = 0.0;
+                gains[j] = (l.kp[j].clamp(0.0, MAX_KP), l.kd[j].clamp(0.0, MAX_KD));
+            }
+        }
         let dt = self.settings.period.as_secs_f64();
         let mut clamped = false;
         let mut next_q = cmd_q;
@@ -329,11 +369,13 @@ impl Controller {
             let mut q = lim.clamp(want_q[j]);
             clamped |= q != want_q[j];
             self.hold_q[j] = q;
-            // Rate limit from the previous target.
-            let max_step = MAX_TARGET_SPEED.min(lim.velocity) * dt;
-            let stepped = q.clamp(cmd_q[j] - max_step, cmd_q[j] + max_step);
-            clamped |= stepped != q;
-            q = stepped;
+            // Rate limit from the previous target (not for policy-driven legs).
+            if legs.is_none() || j >= LEG_JOINTS {
+                let max_step = MAX_TARGET_SPEED.min(lim.velocity) * dt;
+                let stepped = q.clamp(cmd_q[j] - max_step, cmd_q[j] + max_step);
+                clamped |= stepped != q;
+                q = stepped;
+            }
             next_q[j] = q;
             // Velocity clamp.
             let dq = want_dq[j].clamp(-lim.velocity, lim.velocity);
@@ -479,6 +521,43 @@ mod tests {
         assert!(last.joints[elbow].0 <= lim.upper + 1e-9);
         assert!(kp * (last.joints[elbow].0 - 0.0) <= lim.effort + 1e-9);
         assert_eq!((last.joints[elbow].2, last.joints[elbow].3), (kp, kd));
+    }
+
+    #[test]
+    fn policy_driven_legs_skip_the_rate_limit_but_keep_the_other_rules() {
+        let settings = ControlSettings { ramp: Duration::from_millis(100), ..Default::default() };
+        let mut c = Controller::new(settings, limits());
+        let t0 = Instant::now();
+        let elbow = cybo_g1::index("left_elbow_joint").unwrap_or(18);
+        // The command also drives a leg (0) and the elbow; the legs come from the drive.
+        let cmd = Command {
+            joints: vec![0, elbow],
+            points: vec![(0.0, vec![0.9, 0.5], vec![])],
+            kp: vec![10.0, 40.0],
+            ..Default::default()
+        };
+        let mut drive = LegDrive { q: [0.0; LEG_JOINTS], kp: [100.0; LEG_JOINTS], kd: [2.0; LEG_JOINTS] };
+        drive.q[0] = -0.3;
+        drive.q[3] = 99.0; // far past the knee's limit
+        drive.kp[5] = 1e6; // past MAX_KP
+        let m = measured(t0, 0.0);
+        let first = c.tick_with_legs(t0, Some(&m), Some((&cmd, t0)), Some(&drive));
+        assert_eq!(first.joints[0].0, -0.3, "the leg jumps to the policy's target (no 3 rad/s limit)");
+        assert!((first.joints[elbow].0 - 0.006).abs() < 1e-9, "the arm is still rate limited");
+        assert_eq!(first.joints[0].2, 0.0, "the stiffness ramp starts at zero for the legs too");
+        let later = t0 + Duration::from_millis(200);
+        // (the command re-sent: one point is fresh for the watchdog's 100 ms)
+        let out = c.tick_with_legs(later, Some(&Measured { at: later, ..m }), Some((&cmd, later)), Some(&drive));
+        assert_eq!((out.joints[0].0, out.joints[0].2, out.joints[0].3), (-0.3, 100.0, 2.0), "the drive's gains");
+        let knee = cybo_g1::joint_limits()[3];
+        assert!(out.joints[3].0 <= knee.upper + 1e-9, "limit clamp");
+        assert!(out.joints[3].2 * out.joints[3].0 <= knee.effort + 1e-9, "torque clamp");
+        assert_eq!(out.joints[5].2, MAX_KP, "gains clamped");
+        assert!(out.clamped);
+        // Without a drive the command's leg target is rate limited again from where it was.
+        let next = later + Duration::from_millis(2);
+        let out = c.tick(next, Some(&Measured { at: next, ..m }), Some((&cmd, later)));
+        assert!((out.joints[0].0 - (-0.3 + 0.006)).abs() < 1e-9, "{:?}", out.joints[0]);
     }
 
     #[test]

@@ -13,7 +13,8 @@
 //!   (velocity `{"velocity":[vx,vy,omega],"duration":s}`, FSM ids); `low`
 //!   mode first releases the built-in controller through `motion_switcher`
 //!   (CheckMode, then ReleaseMode until the mode name is empty) and publishes
-//!   nothing on `rt/lowcmd` before that.
+//!   nothing on `rt/lowcmd` before that; its legs follow the pretrained
+//!   walking policy at 50 Hz ([`walk`]), on the latest base command.
 //!
 //! gRPC mapping: `Observe` = the latest state (and a camera frame when a
 //! [`CameraSource`] is configured); `Step` = replace the command (`dt` is
@@ -30,6 +31,7 @@
 pub mod control;
 pub mod dds;
 pub mod msg;
+pub mod walk;
 
 use std::collections::VecDeque;
 use std::net::IpAddr;
@@ -37,12 +39,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use cybo_execution::gait::GaitId;
 use cybo_proto::v1 as pb;
 use cybo_runtime::config::{BridgeConfig, G1Mode};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 use crate::camera::CameraSource;
-use control::{Command, ControlSettings, Controller, Measured, Phase};
+use control::{Command, ControlSettings, Controller, LegDrive, Measured, Phase};
 use dds::{BodyLink, DdsError, Participant, RpcClient};
 use msg::{HAND_MOTORS, HandCmd, HandState, LowState, MotorCmd};
 
@@ -196,7 +199,12 @@ struct Shared {
     /// Body events since the last `Step`.
     events: Vec<pb::BodyEvent>,
     arm_weight: f64,
+    /// The base velocity in force (`loco`: the last sent; `low`: the walking
+    /// policy's command) and its gait id.
     base: [f64; 3],
+    gait: u8,
+    /// `low`: the walking policy that drives the legs.
+    walker: Option<walk::Walker>,
     published: VecDeque<Instant>,
     published_total: u64,
     lowstate_crc_mismatches: u64,
@@ -233,6 +241,13 @@ impl G1Backend {
         let link = BodyLink::new(&participant)?;
         let sport = participant.rpc("sport")?;
         let switcher = participant.rpc("motion_switcher")?;
+        let walker = match settings.mode {
+            G1Mode::Low => Some(
+                walk::Walker::pretrained()
+                    .map_err(|e| G1Error::Unavailable(format!("cannot load the walking policy for low mode: {e}")))?,
+            ),
+            G1Mode::Loco => None,
+        };
         let shared = Shared {
             state: None,
             hands: [None, None],
@@ -243,6 +258,8 @@ impl G1Backend {
             events: vec![],
             arm_weight: 0.0,
             base: [0.0; 3],
+            gait: 0,
+            walker,
             published: VecDeque::with_capacity(PUBLISH_LOG),
             published_total: 0,
             lowstate_crc_mismatches: 0,
@@ -387,8 +404,14 @@ impl G1Backend {
                 }
             }
             let measured = sh.state.as_ref().map(|(s, at)| Measured::from_lowstate(s, *at));
+            let legs = self.walk(&mut sh);
             let Shared { controller, command, .. } = &mut *sh;
-            let out = controller.tick(now, measured.as_ref(), command.as_ref().map(|(c, at)| (c, *at)));
+            let out = controller.tick_with_legs(
+                now,
+                measured.as_ref(),
+                command.as_ref().map(|(c, at)| (c, *at)),
+                legs.as_ref(),
+            );
             sh.phase = out.phase;
             if out.phase != was_phase {
                 match out.phase {
@@ -477,6 +500,31 @@ impl G1Backend {
             } else {
                 // Overran: start again from now rather than bursting.
                 next = now + PERIOD;
+            }
+        }
+    }
+
+    /// `low`: the walking policy's tick (tracking when the controller
+    /// tracked last tick, with the latest state); a reading or action it
+    /// refuses latches the e-stop.
+    fn walk(&self, sh: &mut Shared) -> Option<LegDrive> {
+        let Shared { walker: Some(walker), state, phase, base, gait, controller, events, .. } = sh else {
+            return None;
+        };
+        let (s, _) = state.as_ref()?;
+        let tracking = *phase == Phase::Tracking;
+        let step =
+            GaitId::try_from(u32::from(*gait)).and_then(|g| walker.tick(tracking, s, *base, g).map(|d| d.copied()));
+        match step {
+            Ok(drive) => drive,
+            Err(e) => {
+                tracing::error!(error = %e, "walking policy failed: e-stop");
+                controller.estop();
+                events.push(pb::BodyEvent {
+                    kind: pb::BodyEventKind::Estop as i32,
+                    detail: format!("walking policy failed ({e}): e-stop latched until Reset"),
+                });
+                None
             }
         }
     }
@@ -582,13 +630,7 @@ impl G1Backend {
         let mode = self.inner.settings.mode;
         let mut events = Vec::new();
         if let Some(b) = cmd.base.as_mut() {
-            if mode == G1Mode::Low {
-                cmd.base = None;
-                events.push(pb::BodyEvent {
-                    kind: pb::BodyEventKind::Clamped as i32,
-                    detail: "base velocity ignored in low mode (the walking policy drives the legs)".to_owned(),
-                });
-            } else {
+            {
                 let clamped = [
                     b[0].clamp(-LOCO_MAX_VX, LOCO_MAX_VX),
                     b[1].clamp(-LOCO_MAX_VY, LOCO_MAX_VY),
@@ -603,8 +645,8 @@ impl G1Backend {
                 *b = clamped;
             }
         }
-        if mode == G1Mode::Loco && cmd.joints.iter().any(|&j| j < cybo_g1::WAIST_YAW) {
-            // Unitree's walking owns the legs.
+        if cmd.joints.iter().any(|&j| j < cybo_g1::WAIST_YAW) {
+            // A walking controller owns the legs: Unitree's (loco) or the policy (low).
             let keep: Vec<usize> = (0..cmd.joints.len()).filter(|&k| cmd.joints[k] >= cybo_g1::WAIST_YAW).collect();
             cmd.joints = keep.iter().map(|&k| cmd.joints[k]).collect();
             for p in &mut cmd.points {
@@ -621,10 +663,15 @@ impl G1Backend {
             }
             events.push(pb::BodyEvent {
                 kind: pb::BodyEventKind::Clamped as i32,
-                detail: "leg targets ignored in loco mode (Unitree's walking drives the legs)".to_owned(),
+                detail: match mode {
+                    G1Mode::Loco => "leg targets ignored in loco mode (Unitree's walking drives the legs)",
+                    G1Mode::Low => "leg targets ignored in low mode (the walking policy drives the legs)",
+                }
+                .to_owned(),
             });
         }
         let velocity = cmd.base;
+        let gait = cmd.gait;
         let duration = (cmd.horizon() + self.inner.settings.control.watchdog).as_secs_f64();
         let estopped = {
             let mut sh = lock(&self.inner.shared);
@@ -632,6 +679,11 @@ impl G1Backend {
             if !estopped {
                 if let Some(v) = velocity {
                     sh.base = v;
+                    sh.gait = gait;
+                } else if mode == G1Mode::Low {
+                    // a command without a base command: the policy stands
+                    sh.base = [0.0; 3];
+                    sh.gait = gait;
                 }
                 sh.command = Some((cmd, Instant::now()));
             }
@@ -643,7 +695,7 @@ impl G1Backend {
                 kind: pb::BodyEventKind::Estop as i32,
                 detail: "e-stop latched: motion ignored until Reset".to_owned(),
             });
-        } else if let Some(v) = velocity {
+        } else if let Some(v) = velocity.filter(|_| mode == G1Mode::Loco) {
             self.send_velocity(v, duration);
         }
         Ok(pb::StepBodyResponse { stamp: Some(self.now_stamp()), events })
@@ -780,6 +832,7 @@ pub fn command_from_pb(c: &pb::BodyCommand) -> Result<Command, G1Error> {
         joints: k.joints,
         points: k.points,
         base: k.base.map(|(v, _gait)| v),
+        gait: k.base.map_or(0, |(_, gait)| gait),
         hands: k.hands,
         ..Command::default()
     };

@@ -384,24 +384,61 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     assert!(release_t < first_cmd, "ReleaseMode ({release_t}) before the first rt/lowcmd ({first_cmd})");
     assert!(rpc.iter().any(|r| r["service"] == "motion_switcher" && r["api_id"] == 1001), "CheckMode called");
 
-    // Joint order: late in the first tracking phase, every joint at the
-    // peer's pose except the left elbow (index 18) at its target, with
-    // Unitree's gains in the protocol order (knees kp 100).
+    // Joint order: late in the first tracking phase, every waist and arm
+    // joint at the peer's pose except the left elbow (index 18) at its
+    // target, with Unitree's example gains; the legs (0–11) driven by the
+    // walking policy, with its deploy gains in the protocol order (knees kp
+    // 150, kd 4) and targets near its default pose.
     let late = recs
         .iter()
         .rfind(|r| sent(r) > t_tracking && sent(r) < last_send && tracking(r))
         .context("no tracking command")?;
     for i in 0..29 {
         let q = f(&late["q"][i]);
+        assert_eq!(late["mode"][i].as_u64(), Some(1), "joint {i} enabled");
+        if i < 12 {
+            let default = cybo_execution::policy::DEFAULT_ANGLES[i];
+            assert!(q.is_finite() && (q - default).abs() < 1.0, "leg joint {i}: q {q}, default {default}");
+            continue;
+        }
         let want = if i == 18 { 0.3 } else { 0.01 * i as f64 };
         assert!((q - want).abs() < 2e-3, "joint {i}: q {q}, want {want}");
-        assert_eq!(late["mode"][i].as_u64(), Some(1), "joint {i} enabled");
     }
     let kp: Vec<f64> = (0..29).map(|i| f(&late["kp"][i])).collect();
-    assert_eq!(&kp[..6], &[60.0, 60.0, 60.0, 100.0, 40.0, 40.0], "left leg gains in order");
-    assert_eq!(&kp[6..12], &[60.0, 60.0, 60.0, 100.0, 40.0, 40.0], "right leg gains in order");
+    let kd: Vec<f64> = (0..29).map(|i| f(&late["kd"][i])).collect();
+    let (leg_kp, leg_kd) = (cybo_execution::policy::KP, cybo_execution::policy::KD);
+    for i in 0..12 {
+        assert!(
+            (kp[i] - leg_kp[i]).abs() < 1e-3 && (kd[i] - leg_kd[i]).abs() < 1e-3,
+            "leg {i}: kp {}, kd {}",
+            kp[i],
+            kd[i]
+        );
+    }
     assert!(kp[12..].iter().all(|k| *k == 60.0 || *k == 40.0));
     assert_eq!(late["mode"][29].as_u64(), Some(0), "unused slots disabled");
+    // The policy steps at 50 Hz: while the bridge tracks, the leg targets
+    // change about every 20 ms (each step moves them, the peer's pose and
+    // the gait clock being what they are), never at the 500 Hz rate. Counted
+    // over every pair of consecutive tracking commands less than 10 ms apart
+    // (rt/lowcmd starts only once motion_switcher has released, well into
+    // the first phase; the later phases add to it).
+    let legs = |r: &Value| -> Vec<f64> { (0..12).map(|i| f(&r["q"][i])).collect() };
+    let (mut secs, mut changes, mut pairs) = (0.0, 0usize, 0usize);
+    for w in recs.windows(2) {
+        let dt = sent(&w[1]) - sent(&w[0]);
+        if tracking(&w[0]) && tracking(&w[1]) && (0.0..0.01).contains(&dt) {
+            secs += dt;
+            pairs += 1;
+            changes += usize::from(legs(&w[0]) != legs(&w[1]));
+        }
+    }
+    eprintln!(
+        "walking policy: leg targets changed {changes} times over {secs:.2} s of tracking ({pairs} command pairs)"
+    );
+    assert!(secs > 0.5, "{secs:.2} s of tracking commands");
+    let rate = changes as f64 / secs;
+    assert!((25.0..=55.0).contains(&rate), "leg targets changed {rate:.1} times a second, not ~50");
 
     // Watchdog: damping within 100 ms of the last command (measured from
     // the latest moment the bridge can have taken it: the Step's answer;
