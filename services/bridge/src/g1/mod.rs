@@ -53,11 +53,12 @@ use msg::{HAND_MOTORS, HandCmd, HandState, LowState, MotorCmd};
 pub const PERIOD: Duration = Duration::from_millis(2);
 /// Hand commands go out every this many control ticks (50 Hz).
 pub const HAND_EVERY: u64 = 10;
-/// Largest |vx| sent to Unitree's walking, m/s (conservative).
+/// Largest |vx| sent to Unitree's walking (`loco`) or the walking policy
+/// (`low`), m/s (conservative).
 pub const LOCO_MAX_VX: f64 = 1.0;
-/// Largest |vy| sent to Unitree's walking, m/s.
+/// Largest |vy| sent to either walking, m/s.
 pub const LOCO_MAX_VY: f64 = 0.5;
-/// Largest |wz| sent to Unitree's walking, rad/s.
+/// Largest |wz| sent to either walking, rad/s.
 pub const LOCO_MAX_WZ: f64 = 1.0;
 /// How long an RPC that must be confirmed waits for its answer.
 pub const RPC_TIMEOUT: Duration = Duration::from_millis(1000);
@@ -629,21 +630,20 @@ impl G1Backend {
         let mut cmd = command_from_pb(command)?;
         let mode = self.inner.settings.mode;
         let mut events = Vec::new();
+        // The same bounds for Unitree's walking (loco) and the policy (low).
         if let Some(b) = cmd.base.as_mut() {
-            {
-                let clamped = [
-                    b[0].clamp(-LOCO_MAX_VX, LOCO_MAX_VX),
-                    b[1].clamp(-LOCO_MAX_VY, LOCO_MAX_VY),
-                    b[2].clamp(-LOCO_MAX_WZ, LOCO_MAX_WZ),
-                ];
-                if clamped != *b {
-                    events.push(pb::BodyEvent {
-                        kind: pb::BodyEventKind::Clamped as i32,
-                        detail: format!("base velocity clamped to {clamped:?}"),
-                    });
-                }
-                *b = clamped;
+            let clamped = [
+                b[0].clamp(-LOCO_MAX_VX, LOCO_MAX_VX),
+                b[1].clamp(-LOCO_MAX_VY, LOCO_MAX_VY),
+                b[2].clamp(-LOCO_MAX_WZ, LOCO_MAX_WZ),
+            ];
+            if clamped != *b {
+                events.push(pb::BodyEvent {
+                    kind: pb::BodyEventKind::Clamped as i32,
+                    detail: format!("base velocity clamped to {clamped:?}"),
+                });
             }
+            *b = clamped;
         }
         if cmd.joints.iter().any(|&j| j < cybo_g1::WAIST_YAW) {
             // A walking controller owns the legs: Unitree's (loco) or the policy (low).
