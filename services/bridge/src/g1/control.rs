@@ -489,12 +489,15 @@ mod tests {
         assert_eq!(c.tick(now, Some(&m), Some((&cmd, t0))).phase, Phase::Watchdog);
     }
 
+    /// A controller with a 100 ms stiffness ramp, the start time, the left elbow's index.
+    fn ramp_100ms() -> (Controller, Instant, usize) {
+        let settings = ControlSettings { ramp: Duration::from_millis(100), ..Default::default() };
+        (Controller::new(settings, limits()), Instant::now(), cybo_g1::index("left_elbow_joint").unwrap_or(18))
+    }
+
     #[test]
     fn ramp_rate_limit_and_clamps() {
-        let settings = ControlSettings { ramp: Duration::from_millis(100), ..Default::default() };
-        let mut c = Controller::new(settings, limits());
-        let t0 = Instant::now();
-        let elbow = cybo_g1::index("left_elbow_joint").unwrap_or(18);
+        let (mut c, t0, elbow) = ramp_100ms();
         // A target far past the upper limit.
         let cmd = Command {
             joints: vec![elbow],
@@ -525,10 +528,7 @@ mod tests {
 
     #[test]
     fn policy_driven_legs_skip_the_rate_limit_but_keep_the_other_rules() {
-        let settings = ControlSettings { ramp: Duration::from_millis(100), ..Default::default() };
-        let mut c = Controller::new(settings, limits());
-        let t0 = Instant::now();
-        let elbow = cybo_g1::index("left_elbow_joint").unwrap_or(18);
+        let (mut c, t0, elbow) = ramp_100ms();
         // The command also drives a leg (0) and the elbow; the legs come from the drive.
         let cmd = Command {
             joints: vec![0, elbow],
