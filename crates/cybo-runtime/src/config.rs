@@ -421,6 +421,7 @@ pub enum CameraKind {
 /// g1_watchdog_ms = 100         # g1: no fresh command this long past its last point -> damping
 /// g1_lowstate_timeout_ms = 100 # g1: no rt/lowstate this long -> stop publishing motion
 /// g1_ramp_ms = 2000            # g1: stiffness ramp from the measured pose
+/// g1_policy = ""               # g1 low: walking policy file (.pt or .onnx); "" = unitree's pretrained
 /// camera = "none"              # g1: "none", "replay" or "realsense"
 /// camera_replay = ""           # g1: folder of recorded frames for camera = "replay"
 /// ```
@@ -452,6 +453,11 @@ pub struct BridgeConfig {
     pub g1_lowstate_timeout_ms: u64,
     /// `g1`: the stiffness ramp from the measured pose after (re)arming, ms.
     pub g1_ramp_ms: u64,
+    /// `g1`, `low` mode: the walking policy's file, a TorchScript zip
+    /// (`.pt`, unitree_rl_gym's format) or an ONNX file (`.onnx`, the policy
+    /// I/O contract of `cybo_execution::onnx`); empty: unitree's pretrained
+    /// G1 policy, built in.
+    pub g1_policy: String,
     /// `g1`: the RGB-D source.
     pub camera: CameraKind,
     /// `g1`, `camera = "replay"`: folder of recorded frames.
@@ -472,6 +478,7 @@ impl Default for BridgeConfig {
             g1_watchdog_ms: 100,
             g1_lowstate_timeout_ms: 100,
             g1_ramp_ms: 2_000,
+            g1_policy: String::new(),
             camera: CameraKind::None,
             camera_replay: String::new(),
         }

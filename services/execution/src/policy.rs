@@ -182,6 +182,19 @@ pub trait LegPolicy: std::fmt::Debug + Send {
     fn reset(&mut self);
 }
 
+/// A boxed policy is a policy (a body choosing its policy file at start).
+impl<P: LegPolicy + ?Sized> LegPolicy for Box<P> {
+    fn conditioning(&self) -> Conditioning {
+        (**self).conditioning()
+    }
+    fn step(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
+        (**self).step(obs, gait)
+    }
+    fn reset(&mut self) {
+        (**self).reset();
+    }
+}
+
 /// `acc + x·y` lane by lane, four lanes: the shape LLVM turns into one SSE
 /// multiply and one add (`x`, `y` hold at least four values).
 #[inline(always)]

@@ -130,6 +130,8 @@ pub struct G1Settings {
     pub mode: G1Mode,
     /// The controller's timing.
     pub control: ControlSettings,
+    /// `low` mode's walking policy.
+    pub policy: walk::PolicyFile,
 }
 
 impl G1Settings {
@@ -149,6 +151,11 @@ impl G1Settings {
         if c.g1_ramp_ms > 10_000 {
             return Err(invalid("bridge.g1_ramp_ms", format!("{} must be at most 10000 ms", c.g1_ramp_ms)));
         }
+        let policy = match c.g1_policy.as_str() {
+            "" => walk::PolicyFile::Pretrained,
+            path => walk::PolicyFile::read(std::path::Path::new(path))
+                .map_err(|message| invalid("bridge.g1_policy", format!("{path}: {message}")))?,
+        };
         Ok(G1Settings {
             domain: c.dds_domain,
             interfaces: resolve_interface(&c.dds_interface)?,
@@ -159,6 +166,7 @@ impl G1Settings {
                 ramp: Duration::from_millis(c.g1_ramp_ms),
                 period: PERIOD,
             },
+            policy,
         })
     }
 }
@@ -244,7 +252,7 @@ impl G1Backend {
         let switcher = participant.rpc("motion_switcher")?;
         let walker = match settings.mode {
             G1Mode::Low => Some(
-                walk::Walker::pretrained()
+                walk::Walker::from_file(&settings.policy)
                     .map_err(|e| G1Error::Unavailable(format!("cannot load the walking policy for low mode: {e}")))?,
             ),
             G1Mode::Loco => None,
@@ -924,5 +932,10 @@ mod tests {
         c.g1_watchdog_ms = 100;
         c.dds_domain = 300;
         assert_eq!(G1Settings::from_config(&c).map_err(field).err().as_deref(), Some("bridge.dds_domain"));
+        let mut c = BridgeConfig { dds_interface: "127.0.0.1".to_owned(), ..BridgeConfig::default() };
+        c.g1_policy = "no/such/policy.onnx".to_owned();
+        assert_eq!(G1Settings::from_config(&c).map_err(field).err().as_deref(), Some("bridge.g1_policy"));
+        c.g1_policy = concat!(env!("CARGO_MANIFEST_DIR"), "/../execution/data/g1_motion_policy.onnx").to_owned();
+        assert!(matches!(G1Settings::from_config(&c).map(|s| s.policy), Ok(walk::PolicyFile::Onnx(_))));
     }
 }

@@ -22,8 +22,12 @@
 //! (this repository has no dynamics simulator of the legs; the policy's own
 //! tests check the runtime against an independent reference, not a walk).
 
+use std::path::Path;
+use std::sync::Arc;
+
 use cybo_execution::error::ExecError;
 use cybo_execution::gait::{BaseVelocity, GaitId};
+use cybo_execution::onnx::TractPolicy;
 use cybo_execution::policy::{ACTIONS, LegPolicy, LegProprio, NativePolicy, WalkingController};
 
 use super::control::{LEG_JOINTS, LegDrive};
@@ -36,18 +40,52 @@ const TICK_S: f64 = 0.002;
 
 const _: () = assert!(ACTIONS == LEG_JOINTS);
 
+/// Which walking policy `low` mode loads (`bridge.g1_policy`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicyFile {
+    /// unitree_rl_gym's pretrained G1 policy, vendored in `cybo-g1`.
+    Pretrained,
+    /// A TorchScript zip in unitree_rl_gym's format (run natively).
+    TorchScript(Arc<[u8]>),
+    /// An ONNX file with the policy I/O contract (run with tract-onnx; a
+    /// declared `gait_id` input gets the gait id).
+    Onnx(Arc<[u8]>),
+}
+
+impl PolicyFile {
+    /// Reads and checks a policy file (`.pt` or `.onnx`, by its extension):
+    /// it must load, so a bad file is refused at start, naming why.
+    pub fn read(path: &Path) -> Result<Self, String> {
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        let make: fn(Arc<[u8]>) -> PolicyFile = match ext.as_deref() {
+            Some("pt") => PolicyFile::TorchScript,
+            Some("onnx") => PolicyFile::Onnx,
+            _ => return Err("not a policy file: the name must end in .pt (TorchScript) or .onnx".to_owned()),
+        };
+        let bytes: Arc<[u8]> = std::fs::read(path).map_err(|e| format!("cannot read it: {e}"))?.into();
+        let file = make(bytes);
+        Walker::from_file(&file).map_err(|e| e.to_string())?;
+        Ok(file)
+    }
+}
+
 /// The walking policy and its held targets.
 #[derive(Debug)]
-pub struct Walker<P: LegPolicy = NativePolicy> {
+pub struct Walker<P: LegPolicy = Box<dyn LegPolicy>> {
     ctl: WalkingController<P>,
     drive: Option<LegDrive>,
     ticks: u64,
 }
 
-impl Walker<NativePolicy> {
-    /// The pretrained G1 policy vendored in `cybo-g1`.
-    pub fn pretrained() -> Result<Self, ExecError> {
-        Ok(Self::new(NativePolicy::from_torchscript_zip(cybo_g1::policy_motion_pt())?))
+impl Walker<Box<dyn LegPolicy>> {
+    /// The policy of a [`PolicyFile`].
+    pub fn from_file(file: &PolicyFile) -> Result<Self, ExecError> {
+        let policy: Box<dyn LegPolicy> = match file {
+            PolicyFile::Pretrained => Box::new(NativePolicy::from_torchscript_zip(cybo_g1::policy_motion_pt())?),
+            PolicyFile::TorchScript(bytes) => Box::new(NativePolicy::from_torchscript_zip(bytes)?),
+            PolicyFile::Onnx(bytes) => Box::new(TractPolicy::from_onnx_bytes(bytes)?),
+        };
+        Ok(Self::new(policy))
     }
 }
 
@@ -223,7 +261,7 @@ mod tests {
 
     #[test]
     fn the_pretrained_policy_gives_targets_within_reach_of_the_default_pose() {
-        let mut w = Walker::pretrained().unwrap();
+        let mut w = Walker::from_file(&PolicyFile::Pretrained).unwrap();
         let s = standing();
         for _ in 0..100 {
             let d = *w.tick(true, &s, [0.3, 0.0, 0.0], gait(0)).unwrap().unwrap();
@@ -231,5 +269,48 @@ mod tests {
                 assert!(q.is_finite() && (q - default).abs() < 0.75, "joint {j}: {q}");
             }
         }
+    }
+
+    fn committed_onnx() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../execution/data/g1_motion_policy.onnx")
+    }
+
+    #[test]
+    fn the_onnx_export_walks_like_the_pretrained_file() {
+        let onnx = PolicyFile::read(&committed_onnx()).unwrap();
+        assert!(matches!(onnx, PolicyFile::Onnx(_)));
+        let mut a = Walker::from_file(&PolicyFile::Pretrained).unwrap();
+        let mut b = Walker::from_file(&onnx).unwrap();
+        let mut s = standing();
+        let mut worst = 0.0f64;
+        for k in 0..200 {
+            s.imu_state.gyroscope = [0.1 * (k as f32 * 0.1).sin(), 0.0, 0.05];
+            let da = *a.tick(true, &s, [0.4, 0.0, 0.1], gait(0)).unwrap().unwrap();
+            let db = *b.tick(true, &s, [0.4, 0.0, 0.1], gait(0)).unwrap().unwrap();
+            for j in 0..LEG_JOINTS {
+                worst = worst.max((da.q[j] - db.q[j]).abs());
+            }
+            assert_eq!((da.kp, da.kd), (db.kp, db.kd));
+        }
+        // the two runtimes agree to 1e-5 per action (× 0.25 action scale)
+        assert!(worst < 0.25e-5, "native vs tract-onnx leg targets differ by {worst}");
+    }
+
+    #[test]
+    fn a_policy_file_that_cannot_be_used_is_refused_saying_why() {
+        let dir = std::env::temp_dir().join(format!("cybo-walk-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let e = PolicyFile::read(&dir.join("policy.bin")).unwrap_err();
+        assert!(e.contains(".pt") && e.contains(".onnx"), "{e}");
+        let e = PolicyFile::read(&dir.join("missing.onnx")).unwrap_err();
+        assert!(e.contains("cannot read"), "{e}");
+        let junk = dir.join("junk.onnx");
+        std::fs::write(&junk, b"not a model").unwrap();
+        assert!(PolicyFile::read(&junk).is_err());
+        let junk = dir.join("junk.pt");
+        std::fs::write(&junk, b"not a zip").unwrap();
+        let e = PolicyFile::read(&junk).unwrap_err();
+        assert!(e.contains("zip"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
