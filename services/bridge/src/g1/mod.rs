@@ -413,7 +413,7 @@ impl G1Backend {
                 }
             }
             let measured = sh.state.as_ref().map(|(s, at)| Measured::from_lowstate(s, *at));
-            let legs = self.walk(&mut sh);
+            let legs = walk_legs(&mut sh);
             let Shared { controller, command, .. } = &mut *sh;
             let out = controller.tick_with_legs(
                 now,
@@ -509,31 +509,6 @@ impl G1Backend {
             } else {
                 // Overran: start again from now rather than bursting.
                 next = now + PERIOD;
-            }
-        }
-    }
-
-    /// `low`: the walking policy's tick (tracking when the controller
-    /// tracked last tick, with the latest state); a reading or action it
-    /// refuses latches the e-stop.
-    fn walk(&self, sh: &mut Shared) -> Option<LegDrive> {
-        let Shared { walker: Some(walker), state, phase, base, gait, controller, events, .. } = sh else {
-            return None;
-        };
-        let (s, _) = state.as_ref()?;
-        let tracking = *phase == Phase::Tracking;
-        let step =
-            GaitId::try_from(u32::from(*gait)).and_then(|g| walker.tick(tracking, s, *base, g).map(|d| d.copied()));
-        match step {
-            Ok(drive) => drive,
-            Err(e) => {
-                tracing::error!(error = %e, "walking policy failed: e-stop");
-                controller.estop();
-                events.push(pb::BodyEvent {
-                    kind: pb::BodyEventKind::Estop as i32,
-                    detail: format!("walking policy failed ({e}): e-stop latched until Reset"),
-                });
-                None
             }
         }
     }
@@ -739,6 +714,30 @@ impl G1Backend {
     }
 }
 
+/// `low`: the walking policy's tick (tracking when the controller
+/// tracked last tick, with the latest state); a reading or action it
+/// refuses latches the e-stop.
+fn walk_legs(sh: &mut Shared) -> Option<LegDrive> {
+    let Shared { walker: Some(walker), state, phase, base, gait, controller, events, .. } = sh else {
+        return None;
+    };
+    let (s, _) = state.as_ref()?;
+    let tracking = *phase == Phase::Tracking;
+    let step = GaitId::try_from(u32::from(*gait)).and_then(|g| walker.tick(tracking, s, *base, g).map(|d| d.copied()));
+    match step {
+        Ok(drive) => drive,
+        Err(e) => {
+            tracing::error!(error = %e, "walking policy failed: e-stop");
+            controller.estop();
+            events.push(pb::BodyEvent {
+                kind: pb::BodyEventKind::Estop as i32,
+                detail: format!("walking policy failed ({e}): e-stop latched until Reset"),
+            });
+            None
+        }
+    }
+}
+
 fn hand_cmd(side: usize, closure: f64, damp: bool) -> HandCmd {
     let q = control::hand_targets(side, closure);
     HandCmd {
@@ -919,6 +918,54 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(command_from_pb(&c).map_err(field).err().as_deref(), Some("command.base.velocity.wz"));
+    }
+
+    fn low_mode_shared(state: LowState) -> Shared {
+        Shared {
+            state: Some((state, Instant::now())),
+            hands: [None, None],
+            command: None,
+            controller: Controller::new(ControlSettings::default(), *cybo_g1::joint_limits()),
+            released: true,
+            phase: Phase::Tracking,
+            events: vec![],
+            arm_weight: 0.0,
+            base: [0.3, 0.0, 0.0],
+            gait: 0,
+            walker: walk::Walker::from_file(&walk::PolicyFile::Pretrained).ok(),
+            published: VecDeque::new(),
+            published_total: 0,
+            lowstate_crc_mismatches: 0,
+        }
+    }
+
+    fn upright() -> LowState {
+        let mut s = LowState::default();
+        s.imu_state.quaternion = [1.0, 0.0, 0.0, 0.0];
+        s
+    }
+
+    #[test]
+    fn low_mode_legs_come_from_the_policy_while_tracking() {
+        let mut sh = low_mode_shared(upright());
+        assert!(sh.walker.is_some());
+        assert!(walk_legs(&mut sh).is_some_and(|d| d.kp == cybo_execution::policy::KP));
+        sh.phase = Phase::Watchdog;
+        assert_eq!(walk_legs(&mut sh), None, "no legs while damping");
+        sh.walker = None;
+        sh.phase = Phase::Tracking;
+        assert_eq!(walk_legs(&mut sh), None, "loco mode has no walker");
+    }
+
+    #[test]
+    fn a_reading_the_walking_policy_refuses_latches_the_estop_naming_it() {
+        let mut bad = upright();
+        bad.imu_state.gyroscope[1] = f32::NAN;
+        let mut sh = low_mode_shared(bad);
+        assert_eq!(walk_legs(&mut sh), None);
+        assert!(sh.controller.is_estopped());
+        let e = sh.events.iter().find(|e| e.kind == pb::BodyEventKind::Estop as i32).map(|e| e.detail.clone());
+        assert!(e.as_deref().is_some_and(|d| d.contains("proprio.gyro")), "{e:?}");
     }
 
     #[test]
