@@ -1,9 +1,10 @@
 //! `low` mode's legs: unitree_rl_gym's G1 walking policy, run at 50 Hz by
 //! the 500 Hz loop on the robot's own proprioception.
 //!
-//! The policy is execution's runtime ([`cybo_execution::policy`]: the native
-//! LSTM → MLP read from `motion.pt`, its 47-value observation, the gait's
-//! command profile). It runs here, next to the body, and not in the
+//! The policy is execution's runtime ([`cybo_execution::policy`]: by default
+//! the native LSTM → MLP of unitree's `motion.pt`, its 47-value observation,
+//! the gait's command profile; `bridge.g1_policy` picks another `.pt`, or an
+//! `.onnx` run with tract-onnx, see [`PolicyFile`]). It runs here, next to the body, and not in the
 //! execution service, because execution's `Step` comes at the agent's tick
 //! (10 Hz by default) over an RPC, while the policy was trained to see the
 //! IMU and the leg joints every 20 ms. Execution's part is the base command
@@ -113,7 +114,7 @@ impl<P: LegPolicy> Walker<P> {
 
     /// One 500 Hz tick. `tracking`: whether the controller tracks a command
     /// (else the walk stops and resets). `base`: the velocity in force (zero:
-    /// stand and step in place, as the policy does), with its gait. Returns
+    /// the policy's targets for standing still), with its gait. Returns
     /// the legs' targets, or an error naming what the policy refused (a
     /// non-finite reading, a non-finite action).
     pub fn tick(
