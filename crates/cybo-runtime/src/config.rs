@@ -378,7 +378,7 @@ pub enum G1Mode {
     /// the waist and arms overlaid on `rt/arm_sdk`.
     #[default]
     Loco,
-    /// Full low-level control on `rt/lowcmd` (execution's walking policy);
+    /// Full low-level control on `rt/lowcmd` (the legs driven by the walking policy, run in the bridge);
     /// the built-in controller is released through `motion_switcher` first.
     Low,
 }
@@ -455,7 +455,7 @@ pub struct BridgeConfig {
     pub g1_ramp_ms: u64,
     /// `g1`, `low` mode: the walking policy's file, a TorchScript zip
     /// (`.pt`, unitree_rl_gym's format) or an ONNX file (`.onnx`, the policy
-    /// I/O contract of `cybo_execution::onnx`); empty: unitree's pretrained
+    /// I/O contract of `cybo_locomotion::onnx`); empty: unitree's pretrained
     /// G1 policy, built in.
     pub g1_policy: String,
     /// `g1`: the RGB-D source.

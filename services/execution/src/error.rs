@@ -66,6 +66,18 @@ impl ExecError {
     }
 }
 
+/// The walking runtime's errors are the same cases (`cybo_locomotion`).
+impl From<cybo_locomotion::error::LocoError> for ExecError {
+    fn from(e: cybo_locomotion::error::LocoError) -> Self {
+        use cybo_locomotion::error::LocoError;
+        match e {
+            LocoError::InvalidArgument { field, reason } => Self::InvalidArgument { field, reason },
+            LocoError::PolicyFormat(m) => Self::PolicyFormat(m),
+            LocoError::Onnx(m) => Self::Onnx(m),
+        }
+    }
+}
+
 /// Result alias of the crate.
 pub type Result<T, E = ExecError> = std::result::Result<T, E>;
 

@@ -20,7 +20,8 @@
 //! G1 in `loco` mode) walk by themselves.
 //!
 //! Modules: [`gait`] (the 12-clip / 7-primitive table), [`policy`] and
-//! [`onnx`] (unitree's G1 walking policy, native and tract-onnx),
+//! [`onnx`] (unitree's G1 walking policy, native and tract-onnx; these three
+//! live in `cybo-locomotion`, which the bridge shares, and are re-exported),
 //! [`kinematics`] and [`g1`] (arm models), [`mpc`] (upper-body MPC with
 //! Clarabel, DLS fallback), [`nav`] (stance, A*, path follower),
 //! [`primitives`] (manipulation phase machines), [`coordinator`].
@@ -31,12 +32,10 @@
 pub mod coordinator;
 pub mod error;
 pub mod g1;
-pub mod gait;
 pub mod kinematics;
 pub mod mpc;
 pub mod nav;
-pub mod onnx;
-pub mod policy;
+pub use cybo_locomotion::{gait, onnx, policy};
 pub mod primitives;
 pub mod server;
 pub mod types;

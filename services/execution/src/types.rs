@@ -148,7 +148,7 @@ impl Subtask {
         if let Some(g) = self.locomotion.goal {
             all_finite("subtask.locomotion.goal", &[g.x, g.y, g.yaw])?;
         }
-        self.locomotion.gait_id.map(|g| GaitId::parse("subtask.locomotion.gait_id", g)).transpose()
+        Ok(self.locomotion.gait_id.map(|g| GaitId::parse("subtask.locomotion.gait_id", g)).transpose()?)
     }
 }
 

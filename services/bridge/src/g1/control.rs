@@ -55,8 +55,8 @@ pub fn default_gains(joint: usize) -> (f64, f64) {
     }
 }
 
-/// Leg joints a walking policy drives (G1 order 0–11).
-pub const LEG_JOINTS: usize = 12;
+/// Leg joints a walking policy drives (G1 order 0–11: those before the waist).
+pub const LEG_JOINTS: usize = cybo_g1::WAIST_YAW;
 
 /// A walking policy's PD targets for the legs (joints 0–11), held between
 /// its 50 Hz steps.
@@ -83,7 +83,8 @@ pub struct Command {
     pub kp: Vec<f64>,
     /// Damping gains per driven joint (empty: the defaults).
     pub kd: Vec<f64>,
-    /// Base velocity (vx, vy, wz), `loco` mode only.
+    /// Base velocity (vx, vy, wz): `loco` sends it to Unitree's walking,
+    /// `low` gives it to the walking policy.
     pub base: Option<[f64; 3]>,
     /// Gait id (0..=11) of the base command (0 without one).
     pub gait: u8,

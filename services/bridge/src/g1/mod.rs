@@ -39,7 +39,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use cybo_execution::gait::GaitId;
+use cybo_locomotion::gait::GaitId;
 use cybo_proto::v1 as pb;
 use cybo_runtime::config::{BridgeConfig, G1Mode};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -208,10 +208,9 @@ struct Shared {
     /// Body events since the last `Step`.
     events: Vec<pb::BodyEvent>,
     arm_weight: f64,
-    /// The base velocity in force (`loco`: the last sent; `low`: the walking
-    /// policy's command) and its gait id.
+    /// The base velocity in force, as the state reports it (`loco`: the last
+    /// sent; `low`: the latest command's, zero without one).
     base: [f64; 3],
-    gait: u8,
     /// `low`: the walking policy that drives the legs.
     walker: Option<walk::Walker>,
     published: VecDeque<Instant>,
@@ -267,7 +266,6 @@ impl G1Backend {
             events: vec![],
             arm_weight: 0.0,
             base: [0.0; 3],
-            gait: 0,
             walker,
             published: VecDeque::with_capacity(PUBLISH_LOG),
             published_total: 0,
@@ -654,7 +652,6 @@ impl G1Backend {
             });
         }
         let velocity = cmd.base;
-        let gait = cmd.gait;
         let duration = (cmd.horizon() + self.inner.settings.control.watchdog).as_secs_f64();
         let estopped = {
             let mut sh = lock(&self.inner.shared);
@@ -662,11 +659,9 @@ impl G1Backend {
             if !estopped {
                 if let Some(v) = velocity {
                     sh.base = v;
-                    sh.gait = gait;
                 } else if mode == G1Mode::Low {
                     // a command without a base command: the policy stands
                     sh.base = [0.0; 3];
-                    sh.gait = gait;
                 }
                 sh.command = Some((cmd, Instant::now()));
             }
@@ -718,12 +713,14 @@ impl G1Backend {
 /// tracked last tick, with the latest state); a reading or action it
 /// refuses latches the e-stop.
 fn walk_legs(sh: &mut Shared) -> Option<LegDrive> {
-    let Shared { walker: Some(walker), state, phase, base, gait, controller, events, .. } = sh else {
+    let Shared { walker: Some(walker), state, phase, command, controller, events, .. } = sh else {
         return None;
     };
     let (s, _) = state.as_ref()?;
     let tracking = *phase == Phase::Tracking;
-    let step = GaitId::try_from(u32::from(*gait)).and_then(|g| walker.tick(tracking, s, *base, g).map(|d| d.copied()));
+    // the latest command's base velocity and gait (none: stand, gait 0)
+    let (base, gait) = command.as_ref().map_or(([0.0; 3], 0), |(c, _)| (c.base.unwrap_or([0.0; 3]), c.gait));
+    let step = GaitId::try_from(u32::from(gait)).and_then(|g| walker.tick(tracking, s, base, g).map(|d| d.copied()));
     match step {
         Ok(drive) => drive,
         Err(e) => {
@@ -930,8 +927,7 @@ mod tests {
             phase: Phase::Tracking,
             events: vec![],
             arm_weight: 0.0,
-            base: [0.3, 0.0, 0.0],
-            gait: 0,
+            base: [0.0; 3],
             walker: walk::Walker::from_file(&walk::PolicyFile::Pretrained).ok(),
             published: VecDeque::new(),
             published_total: 0,
@@ -949,7 +945,19 @@ mod tests {
     fn low_mode_legs_come_from_the_policy_while_tracking() {
         let mut sh = low_mode_shared(upright());
         assert!(sh.walker.is_some());
-        assert!(walk_legs(&mut sh).is_some_and(|d| d.kp == cybo_execution::policy::KP));
+        assert!(walk_legs(&mut sh).is_some_and(|d| d.kp == cybo_locomotion::policy::KP));
+        // the latest command's base velocity and gait are what the policy walks on
+        let mut walking = low_mode_shared(upright());
+        let cmd = Command { base: Some([0.5, 0.0, 0.2]), gait: 4, ..Command::default() };
+        walking.command = Some((cmd, Instant::now()));
+        let mut direct = walk::Walker::from_file(&walk::PolicyFile::Pretrained).ok();
+        let gait = GaitId::parse("gait", 4).ok();
+        let want = match (direct.as_mut(), gait) {
+            (Some(w), Some(g)) => w.tick(true, &upright(), [0.5, 0.0, 0.2], g).ok().flatten().copied(),
+            _ => None,
+        };
+        let standing = walk_legs(&mut low_mode_shared(upright()));
+        assert!(want.is_some() && walk_legs(&mut walking) == want && standing != want);
         sh.phase = Phase::Watchdog;
         assert_eq!(walk_legs(&mut sh), None, "no legs while damping");
         sh.walker = None;

@@ -1,7 +1,7 @@
 //! `low` mode's legs: unitree_rl_gym's G1 walking policy, run at 50 Hz by
 //! the 500 Hz loop on the robot's own proprioception.
 //!
-//! The policy is execution's runtime ([`cybo_execution::policy`]: by default
+//! The policy runtime is the one execution uses ([`cybo_locomotion::policy`]: by default
 //! the native LSTM → MLP of unitree's `motion.pt`, its 47-value observation,
 //! the gait's command profile; `bridge.g1_policy` picks another `.pt`, or an
 //! `.onnx` run with tract-onnx, see [`PolicyFile`]). It runs here, next to the body, and not in the
@@ -26,10 +26,10 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use cybo_execution::error::ExecError;
-use cybo_execution::gait::{BaseVelocity, GaitId};
-use cybo_execution::onnx::TractPolicy;
-use cybo_execution::policy::{ACTIONS, LegPolicy, LegProprio, NativePolicy, WalkingController};
+use cybo_locomotion::error::LocoError;
+use cybo_locomotion::gait::{BaseVelocity, GaitId};
+use cybo_locomotion::onnx::TractPolicy;
+use cybo_locomotion::policy::{ACTIONS, LegPolicy, LegProprio, NativePolicy, WalkingController};
 
 use super::control::{LEG_JOINTS, LegDrive};
 use super::msg::LowState;
@@ -37,7 +37,7 @@ use super::msg::LowState;
 /// 500 Hz ticks per policy step (50 Hz).
 pub const POLICY_EVERY: u64 = 10;
 /// Seconds per 500 Hz tick.
-const TICK_S: f64 = 0.002;
+const TICK_S: f64 = super::PERIOD.as_secs_f64();
 
 const _: () = assert!(ACTIONS == LEG_JOINTS);
 
@@ -80,7 +80,7 @@ pub struct Walker<P: LegPolicy = Box<dyn LegPolicy>> {
 
 impl Walker<Box<dyn LegPolicy>> {
     /// The policy of a [`PolicyFile`].
-    pub fn from_file(file: &PolicyFile) -> Result<Self, ExecError> {
+    pub fn from_file(file: &PolicyFile) -> Result<Self, LocoError> {
         let policy: Box<dyn LegPolicy> = match file {
             PolicyFile::Pretrained => Box::new(NativePolicy::from_torchscript_zip(cybo_g1::policy_motion_pt())?),
             PolicyFile::TorchScript(bytes) => Box::new(NativePolicy::from_torchscript_zip(bytes)?),
@@ -123,7 +123,7 @@ impl<P: LegPolicy> Walker<P> {
         state: &LowState,
         base: [f64; 3],
         gait: GaitId,
-    ) -> Result<Option<&LegDrive>, ExecError> {
+    ) -> Result<Option<&LegDrive>, LocoError> {
         if !tracking {
             if self.drive.is_some() || self.ticks > 0 {
                 self.ctl.reset();
@@ -147,7 +147,7 @@ impl<P: LegPolicy> Walker<P> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use cybo_execution::policy::{Conditioning, DEFAULT_ANGLES, KD, KP, OBS_DIM};
+    use cybo_locomotion::policy::{Conditioning, DEFAULT_ANGLES, KD, KP, OBS_DIM};
 
     /// Records what reaches the policy; acts `0.1 × step count` on joint 0.
     #[derive(Debug, Default)]
@@ -165,7 +165,7 @@ mod tests {
             &mut self,
             obs: &[f32; OBS_DIM],
             gait: Option<GaitId>,
-        ) -> cybo_execution::error::Result<[f32; ACTIONS]> {
+        ) -> cybo_locomotion::error::Result<[f32; ACTIONS]> {
             self.obs.push(*obs);
             self.gaits.push(gait);
             let mut a = [0.0; ACTIONS];

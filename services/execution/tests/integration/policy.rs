@@ -8,7 +8,7 @@ use cybo_execution::policy::{
     ACTIONS, Conditioning, DEFAULT_ANGLES, LegPolicy, LegProprio, LstmState, NativePolicy, OBS_DIM, PolicyWeights,
     WalkingController,
 };
-use cybo_execution::{ExecError, Result};
+use cybo_locomotion::error::{LocoError, Result};
 use std::path::PathBuf;
 
 fn root() -> PathBuf {
@@ -149,5 +149,5 @@ fn gait_input_policies_get_the_id_others_the_profile() {
     let mut bad = proprio.clone();
     bad.dq[5] = f64::NAN;
     let err = native.step(&bad, carry, fast, 0.02).unwrap_err();
-    assert!(matches!(err, ExecError::InvalidArgument { ref field, .. } if field == "proprio.dq[5]"));
+    assert!(matches!(err, LocoError::InvalidArgument { ref field, .. } if field == "proprio.dq[5]"));
 }

@@ -397,7 +397,7 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
         let q = f(&late["q"][i]);
         assert_eq!(late["mode"][i].as_u64(), Some(1), "joint {i} enabled");
         if i < 12 {
-            let default = cybo_execution::policy::DEFAULT_ANGLES[i];
+            let default = cybo_locomotion::policy::DEFAULT_ANGLES[i];
             assert!(q.is_finite() && (q - default).abs() < 1.0, "leg joint {i}: q {q}, default {default}");
             continue;
         }
@@ -406,7 +406,7 @@ async fn g1_low_mode_against_unitrees_sdk() -> anyhow::Result<()> {
     }
     let kp: Vec<f64> = (0..29).map(|i| f(&late["kp"][i])).collect();
     let kd: Vec<f64> = (0..29).map(|i| f(&late["kd"][i])).collect();
-    let (leg_kp, leg_kd) = (cybo_execution::policy::KP, cybo_execution::policy::KD);
+    let (leg_kp, leg_kd) = (cybo_locomotion::policy::KP, cybo_locomotion::policy::KD);
     for i in 0..12 {
         assert!(
             (kp[i] - leg_kp[i]).abs() < 1e-3 && (kd[i] - leg_kd[i]).abs() < 1e-3,

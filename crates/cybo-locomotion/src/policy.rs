@@ -12,7 +12,7 @@
 //! We never unpickle anything: the tensor order and shapes are fixed facts of
 //! this file, and every entry's byte size is checked before use.
 
-use crate::error::{ExecError, Result, all_finite};
+use crate::error::{LocoError, Result, all_finite};
 use crate::gait::{BaseVelocity, GaitId};
 use std::io::Read;
 
@@ -86,25 +86,25 @@ impl PolicyWeights {
     /// Reads the weights from the bytes of unitree_rl_gym's `motion.pt`.
     pub fn from_torchscript_zip(bytes: &[u8]) -> Result<Self> {
         let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
-            .map_err(|e| ExecError::PolicyFormat(format!("not a zip archive: {e}")))?;
+            .map_err(|e| LocoError::PolicyFormat(format!("not a zip archive: {e}")))?;
         // The archive's top-level folder name is the module name; find the
         // `data/N` entries under it whatever it is called.
         let mut prefix = None;
         for i in 0..zip.len() {
-            let entry = zip.by_index(i).map_err(|e| ExecError::PolicyFormat(format!("entry {i}: {e}")))?;
+            let entry = zip.by_index(i).map_err(|e| LocoError::PolicyFormat(format!("entry {i}: {e}")))?;
             if let Some(p) = entry.name().strip_suffix("data.pkl") {
                 prefix = Some(p.to_owned());
                 break;
             }
         }
-        let prefix = prefix.ok_or_else(|| ExecError::PolicyFormat("no data.pkl: not a TorchScript file".into()))?;
+        let prefix = prefix.ok_or_else(|| LocoError::PolicyFormat("no data.pkl: not a TorchScript file".into()))?;
         let mut tensor = |index: usize, len: usize| -> Result<Vec<f32>> {
             let name = format!("{prefix}data/{index}");
-            let mut entry = zip.by_name(&name).map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            let mut entry = zip.by_name(&name).map_err(|e| LocoError::PolicyFormat(format!("{name}: {e}")))?;
             let mut raw = Vec::with_capacity(len * 4);
-            entry.read_to_end(&mut raw).map_err(|e| ExecError::PolicyFormat(format!("{name}: {e}")))?;
+            entry.read_to_end(&mut raw).map_err(|e| LocoError::PolicyFormat(format!("{name}: {e}")))?;
             if raw.len() != len * 4 {
-                return Err(ExecError::PolicyFormat(format!(
+                return Err(LocoError::PolicyFormat(format!(
                     "{name}: {} bytes, expected {} f32 values",
                     raw.len(),
                     len
@@ -112,7 +112,7 @@ impl PolicyWeights {
             }
             let vals: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
             if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
-                return Err(ExecError::PolicyFormat(format!("{name}[{i}] is not finite")));
+                return Err(LocoError::PolicyFormat(format!("{name}[{i}] is not finite")));
             }
             Ok(vals)
         };
@@ -448,10 +448,10 @@ pub fn build_observation(
     crate::error::finite("t", t)?;
     let norm = proprio.quat_wxyz.iter().map(|v| v * v).sum::<f64>().sqrt();
     if norm < 1e-6 {
-        return Err(ExecError::invalid("proprio.quat_wxyz", "zero quaternion"));
+        return Err(LocoError::invalid("proprio.quat_wxyz", "zero quaternion"));
     }
     if let Some(i) = last_action.iter().position(|v| !v.is_finite()) {
-        return Err(ExecError::invalid(format!("last_action[{i}]"), "must be finite"));
+        return Err(LocoError::invalid(format!("last_action[{i}]"), "must be finite"));
     }
     let mut o = [0.0f32; OBS_DIM];
     for k in 0..3 {
@@ -525,7 +525,7 @@ impl<P: LegPolicy> WalkingController<P> {
         let obs = build_observation(proprio, cmd, &self.last_action, t)?;
         let action = self.policy.step(&obs, gait_in)?;
         if let Some(i) = action.iter().position(|v| !v.is_finite()) {
-            return Err(ExecError::Onnx(format!("policy produced non-finite action[{i}]")));
+            return Err(LocoError::Onnx(format!("policy produced non-finite action[{i}]")));
         }
         self.last_action = action;
         let mut q = [0.0; ACTIONS];
@@ -663,6 +663,6 @@ mod tests {
 
     #[test]
     fn rejects_what_is_not_the_policy_file() {
-        assert!(matches!(PolicyWeights::from_torchscript_zip(b"not a zip"), Err(ExecError::PolicyFormat(_))));
+        assert!(matches!(PolicyWeights::from_torchscript_zip(b"not a zip"), Err(LocoError::PolicyFormat(_))));
     }
 }

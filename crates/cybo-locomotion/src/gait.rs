@@ -20,7 +20,7 @@
 //! for the G1 (its pretrained walking policy was trained on |v| ≤ 1 m/s) and
 //! are the same for every clip of a group.
 
-use crate::error::{ExecError, Result};
+use crate::error::{LocoError, Result};
 use serde::{Deserialize, Serialize};
 
 /// Number of clip-level gait ids.
@@ -104,12 +104,12 @@ pub struct GaitId(u8);
 
 impl GaitId {
     /// Validates a raw gait id; an unknown one is an
-    /// [`ExecError::InvalidArgument`] naming `field`.
+    /// [`LocoError::InvalidArgument`] naming `field`.
     pub fn parse(field: &str, raw: i64) -> Result<Self> {
         if (0..GAIT_COUNT as i64).contains(&raw) {
             Ok(GaitId(raw as u8))
         } else {
-            Err(ExecError::invalid(field, format!("unknown gait id {raw}, expected 0..={}", GAIT_COUNT - 1)))
+            Err(LocoError::invalid(field, format!("unknown gait id {raw}, expected 0..={}", GAIT_COUNT - 1)))
         }
     }
 
@@ -138,7 +138,7 @@ impl GaitId {
 }
 
 impl TryFrom<u32> for GaitId {
-    type Error = ExecError;
+    type Error = LocoError;
     fn try_from(raw: u32) -> Result<Self> {
         GaitId::parse("gait_id", i64::from(raw))
     }

@@ -58,7 +58,7 @@
 //! The committed file `services/execution/data/g1_motion_policy.onnx` is what
 //! [`export_policy_onnx`] writes for `motion.pt`; a test keeps the two equal.
 
-use crate::error::{ExecError, Result};
+use crate::error::{LocoError, Result};
 use crate::gait::GaitId;
 use crate::policy::{
     ACTIONS, Conditioning, FUSED_IN, GATES, HIDDEN, LegPolicy, LstmState, MLP_HIDDEN, OBS_DIM, PolicyWeights,
@@ -208,8 +208,8 @@ pub fn export_policy_onnx(w: &PolicyWeights) -> Vec<u8> {
     model.encode_to_vec()
 }
 
-fn onnx_err(e: impl std::fmt::Display) -> ExecError {
-    ExecError::Onnx(e.to_string())
+fn onnx_err(e: impl std::fmt::Display) -> LocoError {
+    LocoError::Onnx(e.to_string())
 }
 
 /// An ONNX leg policy with the I/O contract above, run with tract-onnx.
@@ -274,11 +274,11 @@ impl TractPolicy {
             model.input_outlets().map_err(onnx_err)?.iter().map(|o| model.node(o.node).name.clone()).collect();
         let find = |n: &str| names.iter().position(|x| x == n);
         let slot =
-            |n: &str| find(n).ok_or_else(|| ExecError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")));
+            |n: &str| find(n).ok_or_else(|| LocoError::Onnx(format!("model has no input `{n}`; inputs: {names:?}")));
         let order = [slot("obs")?, slot("h_in")?, slot("c_in")?];
         let gait_slot = find(GAIT_INPUT);
         if let Some(extra) = (0..names.len()).find(|i| !order.contains(i) && gait_slot != Some(*i)) {
-            return Err(ExecError::Onnx(format!("model input `{}` is not part of the policy contract", names[extra])));
+            return Err(LocoError::Onnx(format!("model input `{}` is not part of the policy contract", names[extra])));
         }
         let mut shapes = vec![(order[0], [1, OBS_DIM]), (order[1], [1, HIDDEN]), (order[2], [1, HIDDEN])];
         shapes.extend(gait_slot.map(|g| (g, [1, 1])));
@@ -287,7 +287,7 @@ impl TractPolicy {
             let contract = Tensor::zero::<f32>(&dims).map_err(onnx_err)?;
             let dt_ok = declared.datum_type.concretize().is_none_or(|dt| dt == f32::datum_type());
             if !dt_ok || !declared.shape.matches(&contract, None).map_err(onnx_err)? {
-                return Err(ExecError::Onnx(format!(
+                return Err(LocoError::Onnx(format!(
                     "model input `{}` is declared {}, the policy contract has {dims:?} f32",
                     names[ix],
                     declared.format_dt_shape()
@@ -299,12 +299,12 @@ impl TractPolicy {
         typed.declutter().map_err(onnx_err)?;
         typed.optimize().map_err(onnx_err)?;
         if typed.outputs.len() < 3 {
-            return Err(ExecError::Onnx(format!("expected 3 outputs, got {}", typed.outputs.len())));
+            return Err(LocoError::Onnx(format!("expected 3 outputs, got {}", typed.outputs.len())));
         }
         for (ix, name) in [(1, "h_out"), (2, "c_out")] {
             let fact = typed.output_fact(ix).map_err(onnx_err)?;
             if !is_f32_of_shape(fact, &[1, HIDDEN]) {
-                return Err(ExecError::Onnx(format!("output {ix} (`{name}`) is {fact:?}, expected 1,{HIDDEN},F32")));
+                return Err(LocoError::Onnx(format!("output {ix} (`{name}`) is {fact:?}, expected 1,{HIDDEN},F32")));
             }
         }
         let plan = TypedSimplePlan::new(typed).map_err(onnx_err)?;
@@ -336,7 +336,7 @@ impl TractPolicy {
         if Arc::get_mut(t).is_none() {
             *t = Arc::new(Tensor::zero::<f32>(t.shape()).map_err(onnx_err)?);
         }
-        let tensor = Arc::get_mut(t).ok_or_else(|| ExecError::Onnx("input tensor still shared".into()))?;
+        let tensor = Arc::get_mut(t).ok_or_else(|| LocoError::Onnx("input tensor still shared".into()))?;
         let mut view = tensor.try_as_plain_ram_mut().map_err(onnx_err)?;
         view.as_slice_mut::<f32>().map_err(onnx_err)?.copy_from_slice(values);
         Ok(TValue::from_const(Arc::clone(t)))
@@ -374,7 +374,7 @@ impl TractPolicy {
 
     fn run_plan(&mut self, obs: &[f32; OBS_DIM], gait: Option<GaitId>) -> Result<[f32; ACTIONS]> {
         if self.state.turn_state.values.len() != self.state.model().nodes.len() {
-            return Err(ExecError::Onnx("tract state has no value table".into()));
+            return Err(LocoError::Onnx("tract state has no value table".into()));
         }
         let obs_v = Self::fill(&mut self.obs_t, obs)?;
         self.state.set_value(self.src[0], obs_v).map_err(onnx_err)?;
@@ -391,7 +391,7 @@ impl TractPolicy {
             let view = t.try_as_plain_ram().map_err(onnx_err)?;
             let s = view.as_slice::<f32>().map_err(onnx_err)?;
             if s.len() != dst.len() {
-                return Err(ExecError::Onnx(format!("output of {} values, expected {}", s.len(), dst.len())));
+                return Err(LocoError::Onnx(format!("output of {} values, expected {}", s.len(), dst.len())));
             }
             dst.copy_from_slice(s);
             Ok(())
@@ -425,12 +425,7 @@ mod tests {
     use super::*;
 
     fn weights() -> PolicyWeights {
-        let pt = std::fs::read(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../crates/cybo-g1/third_party/unitree/unitree_rl_gym/deploy/pre_train/g1/motion.pt"
-        ))
-        .unwrap();
-        PolicyWeights::from_torchscript_zip(&pt).unwrap()
+        PolicyWeights::from_torchscript_zip(cybo_g1::policy_motion_pt()).unwrap()
     }
 
     /// The export with a declared `gait_id` input that shifts every action by
@@ -551,6 +546,6 @@ mod tests {
         }
         let err = TractPolicy::from_onnx_bytes(&m.encode_to_vec()).unwrap_err();
         assert!(err.to_string().contains("h_in"), "{err}");
-        assert!(matches!(TractPolicy::from_onnx_bytes(b"junk"), Err(ExecError::Onnx(_))));
+        assert!(matches!(TractPolicy::from_onnx_bytes(b"junk"), Err(LocoError::Onnx(_))));
     }
 }
