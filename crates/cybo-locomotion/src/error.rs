@@ -40,12 +40,12 @@ impl LocoError {
 pub type Result<T, E = LocoError> = std::result::Result<T, E>;
 
 /// Rejects a non-finite value, naming `field`.
-pub(crate) fn finite(field: &str, v: f64) -> Result<f64> {
+pub fn finite(field: &str, v: f64) -> Result<f64> {
     if v.is_finite() { Ok(v) } else { Err(LocoError::invalid(field, format!("must be finite, got {v}"))) }
 }
 
 /// Rejects a slice holding a non-finite value, naming `field[i]`.
-pub(crate) fn all_finite(field: &str, vs: &[f64]) -> Result<()> {
+pub fn all_finite(field: &str, vs: &[f64]) -> Result<()> {
     match vs.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
         Some(i) => Err(LocoError::invalid(format!("{field}[{i}]"), format!("must be finite, got {}", vs[i]))),

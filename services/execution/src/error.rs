@@ -81,17 +81,14 @@ impl From<cybo_locomotion::error::LocoError> for ExecError {
 /// Result alias of the crate.
 pub type Result<T, E = ExecError> = std::result::Result<T, E>;
 
-/// Rejects a non-finite value, naming `field`.
+/// Rejects a non-finite value, naming `field` (`cybo_locomotion`'s check).
 pub(crate) fn finite(field: &str, v: f64) -> Result<f64> {
-    if v.is_finite() { Ok(v) } else { Err(ExecError::invalid(field, format!("must be finite, got {v}"))) }
+    Ok(cybo_locomotion::error::finite(field, v)?)
 }
 
 /// Rejects a slice holding a non-finite value, naming `field[i]`.
 pub(crate) fn all_finite(field: &str, vs: &[f64]) -> Result<()> {
-    match vs.iter().position(|v| !v.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(ExecError::invalid(format!("{field}[{i}]"), format!("must be finite, got {}", vs[i]))),
-    }
+    Ok(cybo_locomotion::error::all_finite(field, vs)?)
 }
 
 #[cfg(test)]
